@@ -1,0 +1,1 @@
+"""Plots a researcher would rather look at than read (matplotlib, Agg backend)."""
