@@ -16,6 +16,7 @@ from motionscale.errors import MotionscaleError
 
 COMMAND_GROUPS = (
     "motionscale.data.commands",
+    "motionscale.model.commands",
 )
 
 

@@ -1,0 +1,304 @@
+"""The encoder-decoder motion model: Wayformer early-fusion scene encoder + MotionLM joint decoder.
+
+Scene inputs are a dict ``name -> (features [B, N, T_m, F], valid [B, N, T_m])`` named as in
+:attr:`ModelConfig.modalities`. The decoder sequence is the ``M x T`` grid of (agent, step)
+positions flattened *time-major* (index ``t * M + m``), so one sampling step appends one block
+of M positions to the KV cache. The input at (m, t) embeds agent m's action at step t - 1 (a
+start token at t = 0) and attends to every agent's inputs at steps <= t: the "blocked
+staircase" mask, which makes agents conditionally independent within a step (report eq. 2).
+
+All attention/FFN matrices are bias-free, so the non-embedding parameters are exactly the
+report's ``(12 n + 16 m) d^2``; LayerNorms, embeddings, the per-modality input projections and
+the output head are the rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from motionscale.model.config import ModelConfig
+
+SceneInputs = dict[str, tuple[Tensor, Tensor]]
+
+
+class Attention(nn.Module):
+    """Multi-head attention through ``scaled_dot_product_attention``; self or cross."""
+
+    def __init__(self, width: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.dropout = dropout
+        self.query = nn.Linear(width, width, bias=False)
+        self.key_value = nn.Linear(width, 2 * width, bias=False)
+        self.out = nn.Linear(width, width, bias=False)
+
+    def split_heads(self, x: Tensor) -> Tensor:
+        """[B, L, d] -> [B, H, L, d / H]."""
+        b, length, d = x.shape
+        return x.view(b, length, self.heads, d // self.heads).transpose(1, 2)
+
+    def project_key_value(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Keys and values ``[B, H, L, d / H]`` of ``x`` (cached for cross-attention)."""
+        k, v = self.key_value(x).chunk(2, dim=-1)
+        return self.split_heads(k), self.split_heads(v)
+
+    def attend(self, x: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
+        """Queries from ``x`` against the given keys/values; ``mask`` True = may attend."""
+        q = self.split_heads(self.query(x))
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        b, _, length, _ = y.shape
+        return self.out(y.transpose(1, 2).reshape(b, length, -1))
+
+    def forward(self, x: Tensor, context: Tensor, mask: Tensor | None) -> Tensor:
+        """Attend from ``x`` to ``context`` (pass ``x`` itself for self-attention)."""
+        k, v = self.project_key_value(context)
+        return self.attend(x, k, v, mask)
+
+
+class FeedForward(nn.Module):
+    """Position-wise MLP with hidden size 4d."""
+
+    def __init__(self, width: int, dropout: float) -> None:
+        super().__init__()
+        self.up = nn.Linear(width, 4 * width, bias=False)
+        self.down = nn.Linear(4 * width, width, bias=False)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.dropout(self.down(F.gelu(self.up(x))))
+
+
+class EncoderBlock(nn.Module):
+    """Pre-LN self-attention + FFN block (12 d^2 parameters)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.norm_attn = nn.LayerNorm(cfg.width)
+        self.attn = Attention(cfg.width, cfg.num_heads, cfg.dropout)
+        self.norm_ffn = nn.LayerNorm(cfg.width)
+        self.ffn = FeedForward(cfg.width, cfg.dropout)
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        h = self.norm_attn(x)
+        x = x + self.attn(h, h, mask)
+        return x + self.ffn(self.norm_ffn(x))
+
+
+class DecoderBlock(nn.Module):
+    """Pre-LN causal self-attention + cross-attention to the scene + FFN (16 d^2 parameters)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.norm_self = nn.LayerNorm(cfg.width)
+        self.self_attn = Attention(cfg.width, cfg.num_heads, cfg.dropout)
+        self.norm_cross = nn.LayerNorm(cfg.width)
+        self.cross_attn = Attention(cfg.width, cfg.num_heads, cfg.dropout)
+        self.norm_ffn = nn.LayerNorm(cfg.width)
+        self.ffn = FeedForward(cfg.width, cfg.dropout)
+
+    def forward(self, x: Tensor, self_k: Tensor, self_v: Tensor, self_mask: Tensor,
+                cross_k: Tensor, cross_v: Tensor, cross_mask: Tensor) -> Tensor:
+        """One block given the self-attention keys/values (all positions visible to ``x``)."""
+        x = x + self.self_attn.attend(self.norm_self(x), self_k, self_v, self_mask)
+        x = x + self.cross_attn.attend(self.norm_cross(x), cross_k, cross_v, cross_mask)
+        return x + self.ffn(self.norm_ffn(x))
+
+
+@dataclass
+class SceneEncoding:
+    """Encoder output: ``tokens [B, E, d]`` and ``valid [B, E]``."""
+
+    tokens: Tensor
+    valid: Tensor
+
+
+@dataclass
+class DecodeState:
+    """KV cache of an incremental decode: per-layer self K/V buffers and cross K/V."""
+
+    self_k: list[Tensor]
+    self_v: list[Tensor]
+    cross_k: list[Tensor]
+    cross_v: list[Tensor]
+    cross_mask: Tensor
+    agent_types: Tensor
+    agent_valid: Tensor
+    step: int = 0
+
+
+def staircase_mask(agent_valid: Tensor, query_steps: Tensor, key_steps: int) -> Tensor:
+    """Decoder self-attention mask ``[B, 1, Q*M, key_steps*M]`` (True = may attend).
+
+    Position (m, t) sees (m', t') when t' <= t and agent m' exists; it always sees itself, so a
+    padded agent's row is never empty.
+    """
+    b, m = agent_valid.shape
+    device = agent_valid.device
+    q_step = query_steps.to(device).repeat_interleave(m)
+    q_agent = torch.arange(m, device=device).repeat(query_steps.numel())
+    k_step = torch.arange(key_steps, device=device).repeat_interleave(m)
+    k_agent = torch.arange(m, device=device).repeat(key_steps)
+    causal = k_step[None, :] <= q_step[:, None]
+    itself = (k_step[None, :] == q_step[:, None]) & (k_agent[None, :] == q_agent[:, None])
+    exists = agent_valid[:, k_agent]  # [B, K]
+    return ((causal[None] & exists[:, None, :]) | itself[None])[:, None]
+
+
+class MotionLM(nn.Module):
+    """Joint motion-token model: ``logits = model(scene, agent_types, agent_valid, tokens)``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.width
+        self.input_proj = nn.ModuleDict({name: nn.Linear(spec.feature_dim, d) for name, spec in cfg.modalities.items()})
+        self.input_time = nn.ParameterDict(
+            {name: nn.Parameter(torch.zeros(spec.num_steps, d)) for name, spec in cfg.modalities.items()})
+        self.modality_type = nn.Parameter(torch.zeros(len(cfg.modalities), d))
+        if cfg.latent_queries:
+            self.latents = nn.Parameter(torch.randn(cfg.latent_queries, d) * 0.02)
+            self.latent_norm = nn.LayerNorm(d)
+            self.latent_attn = Attention(d, cfg.num_heads, cfg.dropout)
+        self.encoder = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.layers))
+        self.encoder_norm = nn.LayerNorm(d)
+
+        self.token_embedding = nn.Embedding(cfg.vocab_size + 1, d)  # last index: start token
+        self.step_embedding = nn.Embedding(cfg.num_steps, d)
+        self.agent_embedding = nn.Embedding(cfg.num_agents, d)
+        self.type_embedding = nn.Embedding(cfg.num_agent_types, d)
+        self.decoder = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.layers))
+        self.decoder_norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, cfg.vocab_size, bias=False)
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, std=0.02)
+            if getattr(module, "bias", None) is not None:
+                nn.init.zeros_(module.bias)
+
+    @property
+    def start_token(self) -> int:
+        """Token index fed at step 0."""
+        return self.cfg.vocab_size
+
+    # -- encoder ---------------------------------------------------------------------------
+    def encode(self, scene: SceneInputs) -> SceneEncoding:
+        """Project every modality, add time and modality embeddings, run the encoder stack."""
+        tokens, valid = [], []
+        for index, (name, spec) in enumerate(self.cfg.modalities.items()):
+            try:
+                features, mask = scene[name]
+            except KeyError:
+                raise KeyError(f"scene input {name!r} missing; the model expects {list(self.cfg.modalities)}") from None
+            b = features.shape[0]
+            x = self.input_proj[name](features) + self.input_time[name] + self.modality_type[index]
+            tokens.append(x.reshape(b, spec.num_tokens, -1))
+            valid.append(mask.reshape(b, spec.num_tokens).bool())
+        x = torch.cat(tokens, dim=1)
+        key_valid = torch.cat(valid, dim=1)
+        # An example with no valid input would give all-masked rows (NaN); let it see token 0.
+        empty = ~key_valid.any(dim=1, keepdim=True)
+        key_valid = key_valid.clone()
+        key_valid[:, :1] |= empty
+        if self.cfg.latent_queries:
+            latents = self.latents.expand(x.shape[0], -1, -1)
+            x = latents + self.latent_attn(self.latent_norm(latents), x, key_valid[:, None, None, :])
+            key_valid = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+        mask = key_valid[:, None, None, :]
+        for block in self.encoder:
+            x = block(x, mask)
+        return SceneEncoding(self.encoder_norm(x), key_valid)
+
+    # -- decoder ---------------------------------------------------------------------------
+    def embed_inputs(self, prev_tokens: Tensor, steps: Tensor, agent_types: Tensor) -> Tensor:
+        """Embeddings ``[B, S*M, d]`` of inputs at ``steps`` given the previous actions ``[B, M, S]``."""
+        b, m, s = prev_tokens.shape
+        agents = torch.arange(m, device=prev_tokens.device)
+        x = (self.token_embedding(prev_tokens)
+             + self.step_embedding(steps)[None, None, :, :]
+             + self.agent_embedding(agents)[None, :, None, :]
+             + self.type_embedding(agent_types)[:, :, None, :])
+        return x.transpose(1, 2).reshape(b, s * m, -1)
+
+    def shift_right(self, tokens: Tensor) -> Tensor:
+        """Decoder inputs for teacher forcing: the start token, then the targets of steps < T-1."""
+        start = torch.full_like(tokens[..., :1], self.start_token)
+        return torch.cat([start, tokens[..., :-1]], dim=-1)
+
+    def forward(self, scene: SceneInputs, agent_types: Tensor, agent_valid: Tensor, tokens: Tensor) -> Tensor:
+        """Teacher-forced logits ``[B, M, T, V]`` for target tokens ``[B, M, T]``."""
+        enc = self.encode(scene)
+        b, m, t = tokens.shape
+        steps = torch.arange(t, device=tokens.device)
+        x = self.embed_inputs(self.shift_right(tokens), steps, agent_types)
+        self_mask = staircase_mask(agent_valid.bool(), steps, t)
+        cross_mask = enc.valid[:, None, None, :]
+        for block in self.decoder:
+            k, v = block.self_attn.project_key_value(block.norm_self(x))
+            ck, cv = block.cross_attn.project_key_value(enc.tokens)
+            x = block(x, k, v, self_mask, ck, cv, cross_mask)
+        logits = self.head(self.decoder_norm(x))
+        return logits.view(b, t, m, -1).transpose(1, 2)
+
+    # -- incremental decoding --------------------------------------------------------------
+    def start_decode(self, enc: SceneEncoding, agent_types: Tensor, agent_valid: Tensor, rollouts: int = 1) -> DecodeState:
+        """A KV cache for ``rollouts`` joint samples of each example (batch becomes B * rollouts).
+
+        Cross-attention keys/values are computed once per example and shared by its rollouts.
+        """
+        cfg = self.cfg
+        b = enc.tokens.shape[0]
+        heads, head_dim = cfg.num_heads, cfg.width // cfg.num_heads
+        cross_k, cross_v = [], []
+        for block in self.decoder:
+            k, v = block.cross_attn.project_key_value(enc.tokens)
+            cross_k.append(k.repeat_interleave(rollouts, dim=0))
+            cross_v.append(v.repeat_interleave(rollouts, dim=0))
+        shape = (b * rollouts, heads, cfg.decoder_tokens, head_dim)
+        dtype = cross_k[0].dtype
+        return DecodeState(
+            self_k=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
+            self_v=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
+            cross_k=cross_k, cross_v=cross_v,
+            cross_mask=enc.valid.repeat_interleave(rollouts, dim=0)[:, None, None, :],
+            agent_types=agent_types.repeat_interleave(rollouts, dim=0),
+            agent_valid=agent_valid.bool().repeat_interleave(rollouts, dim=0),
+        )
+
+    def decode_step(self, state: DecodeState, prev_tokens: Tensor | None) -> Tensor:
+        """Logits ``[B', M, V]`` for the next step; ``prev_tokens [B', M]`` are the actions just
+        taken (``None`` at step 0). Costs O(t) in the step index thanks to the cache."""
+        t, m = state.step, self.cfg.num_agents
+        if t >= self.cfg.num_steps:
+            raise ValueError(f"all {self.cfg.num_steps} steps are already decoded")
+        b = state.agent_types.shape[0]
+        if prev_tokens is None:
+            if t != 0:
+                raise ValueError("prev_tokens is required after step 0")
+            prev_tokens = torch.full((b, m), self.start_token, dtype=torch.long, device=state.agent_types.device)
+        steps = torch.tensor([t], device=prev_tokens.device)
+        x = self.embed_inputs(prev_tokens[:, :, None], steps, state.agent_types)
+        end = (t + 1) * m
+        self_mask = staircase_mask(state.agent_valid, steps, t + 1)
+        for i, block in enumerate(self.decoder):
+            k, v = block.self_attn.project_key_value(block.norm_self(x))
+            state.self_k[i][:, :, t * m:end] = k
+            state.self_v[i][:, :, t * m:end] = v
+            x = block(x, state.self_k[i][:, :, :end], state.self_v[i][:, :, :end], self_mask,
+                      state.cross_k[i], state.cross_v[i], state.cross_mask)
+        state.step += 1
+        return self.head(self.decoder_norm(x))
+
+
+def token_loss(logits: Tensor, targets: Tensor, valid: Tensor) -> Tensor:
+    """Mean cross-entropy over valid target tokens (``logits [B, M, T, V]``, ``targets/valid [B, M, T]``)."""
+    losses = F.cross_entropy(logits.flatten(0, 2).float(), targets.flatten(), reduction="none")
+    weights = valid.flatten().to(losses.dtype)
+    return (losses * weights).sum() / weights.sum().clamp_min(1.0)
