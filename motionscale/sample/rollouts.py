@@ -1,0 +1,67 @@
+"""Sample R joint rollouts of motion tokens per example, step by step through the KV cache."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from motionscale.errors import ConfigError
+from motionscale.model.motionlm import MotionLM, SceneInputs
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Nucleus sampling settings (the report's defaults: top-p 0.95, temperature 1)."""
+
+    top_p: float = 0.95
+    temperature: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.top_p <= 1.0:
+            raise ConfigError(f"sampling.top_p must be in (0, 1], got {self.top_p}")
+        if self.temperature <= 0.0:
+            raise ConfigError(f"sampling.temperature must be > 0, got {self.temperature}")
+
+
+def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator | None = None) -> Tensor:
+    """One token per row of ``logits [..., V]`` from the smallest set whose probability >= top_p."""
+    flat = logits.reshape(-1, logits.shape[-1]).float() / cfg.temperature
+    probs = torch.softmax(flat, dim=-1)
+    if cfg.top_p < 1.0:
+        sorted_probs, order = probs.sort(dim=-1, descending=True)
+        # Keep a token when the mass before it is below top_p (the most likely token always stays).
+        keep = (sorted_probs.cumsum(dim=-1) - sorted_probs) < cfg.top_p
+        sorted_probs = sorted_probs * keep
+        probs = torch.zeros_like(probs).scatter_(-1, order, sorted_probs)
+    tokens = torch.multinomial(probs, 1, generator=generator)
+    return tokens.view(logits.shape[:-1])
+
+
+@torch.no_grad()
+def sample_rollouts(
+    model: MotionLM,
+    scene: SceneInputs,
+    agent_types: Tensor,
+    agent_valid: Tensor,
+    rollouts: int,
+    cfg: SamplingConfig = SamplingConfig(),
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Tokens ``[B, R, M, T]`` of ``rollouts`` joint samples per example.
+
+    The scene is encoded once per example; every step costs one cached decoder pass over the
+    ``B x R x M`` new positions. Deterministic for a seeded ``generator`` on a fixed device.
+    """
+    if rollouts < 1:
+        raise ConfigError(f"rollouts must be >= 1, got {rollouts}")
+    model.eval()
+    state = model.start_decode(model.encode(scene), agent_types, agent_valid, rollouts)
+    b, m, steps = agent_types.shape[0], model.cfg.num_agents, model.cfg.num_steps
+    tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=agent_types.device)
+    previous = None
+    for t in range(steps):
+        previous = top_p_sample(model.decode_step(state, previous), cfg, generator)
+        tokens[:, :, t] = previous
+    return tokens.view(b, rollouts, m, steps)

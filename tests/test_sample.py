@@ -1,0 +1,49 @@
+"""Nucleus sampling and cached joint rollouts."""
+
+import pytest
+import torch
+
+from motionscale.errors import ConfigError
+from motionscale.model import ModelConfig, MotionLM
+from motionscale.model.accounting import dummy_batch
+from motionscale.sample import SamplingConfig, sample_rollouts, top_p_sample
+
+
+def test_top_p_keeps_the_nucleus_only():
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.15, 0.05]])).repeat(4000, 1)
+    g = torch.Generator().manual_seed(0)
+    tokens = top_p_sample(logits, SamplingConfig(top_p=0.8), g)
+    counts = torch.bincount(tokens, minlength=4).float() / tokens.numel()
+    # nucleus {0, 1} (mass 0.8), renormalised to 0.625 / 0.375
+    assert counts[2] == 0 and counts[3] == 0
+    assert counts[0] == pytest.approx(0.625, abs=0.03)
+
+
+def test_top_p_one_follows_the_softmax():
+    probs = torch.tensor([0.1, 0.2, 0.3, 0.4])
+    tokens = top_p_sample(torch.log(probs).repeat(20000, 1), SamplingConfig(top_p=1.0), torch.Generator().manual_seed(1))
+    freq = torch.bincount(tokens, minlength=4).float() / tokens.numel()
+    torch.testing.assert_close(freq, probs, atol=0.015, rtol=0)
+
+
+def test_tiny_top_p_or_temperature_is_greedy():
+    logits = torch.randn(50, 169, generator=torch.Generator().manual_seed(2))
+    assert torch.equal(top_p_sample(logits, SamplingConfig(top_p=1e-6)), logits.argmax(-1))
+    assert torch.equal(top_p_sample(logits, SamplingConfig(temperature=1e-4)), logits.argmax(-1))
+
+
+def test_rollouts_are_deterministic_and_shaped():
+    cfg = ModelConfig(layers=1, width=32, num_steps=5)
+    model = MotionLM(cfg)
+    scene, types, valid, _ = dummy_batch(cfg, batch=2)
+    run = lambda seed: sample_rollouts(model, scene, types, valid, 6, generator=torch.Generator().manual_seed(seed))
+    a, b, c = run(0), run(0), run(1)
+    assert a.shape == (2, 6, cfg.num_agents, 5)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert int(a.min()) >= 0 and int(a.max()) < cfg.vocab_size
+
+
+@pytest.mark.parametrize("kwargs", [dict(top_p=0.0), dict(top_p=1.5), dict(temperature=0.0)])
+def test_bad_sampling_config(kwargs):
+    with pytest.raises(ConfigError):
+        SamplingConfig(**kwargs)
