@@ -19,9 +19,9 @@ from motionscale.io import atomic_write
 
 TYPE_COLORS = {
     ObjectType.VEHICLE: "#1f6fb4",
-    ObjectType.PEDESTRIAN: "#d9480f",
+    ObjectType.PEDESTRIAN: "#ae3ec9",
     ObjectType.CYCLIST: "#2b8a3e",
-    ObjectType.OTHER: "#7950f2",
+    ObjectType.OTHER: "#495057",
     ObjectType.UNSET: "#868e96",
 }
 SDC_COLOR = "#e8590c"
@@ -81,7 +81,7 @@ def _draw_map(ax, scene: Scene, t: int) -> list:
             if len(pts) >= 3:
                 polygons.setdefault(kind, []).append(pts)
         elif kind == MapFeatureType.STOP_SIGN:
-            ax.plot(pts[:1, 0], pts[:1, 1], marker="8", color="#c92a2a", markersize=7, zorder=4, linestyle="none")
+            polygons.setdefault(kind, []).append(pts[:1])
         else:
             lines.setdefault(kind, []).append(pts)
     for key, segs in lines.items():
@@ -94,6 +94,12 @@ def _draw_map(ax, scene: Scene, t: int) -> list:
         ax.add_collection(LineCollection(segs, **style))
     fills = {MapFeatureType.CROSSWALK: ("#dee2e6", "crosswalk"), MapFeatureType.SPEED_BUMP: ("#ffd8a8", "speed bump"),
              MapFeatureType.DRIVEWAY: ("#f1f3f5", "driveway")}
+    stop_signs = polygons.pop(MapFeatureType.STOP_SIGN, [])
+    if stop_signs:
+        xy = np.concatenate(stop_signs)
+        ax.plot(xy[:, 0], xy[:, 1], marker="8", color="#c92a2a", markeredgecolor="white", markersize=8,
+                zorder=4, linestyle="none")
+        handles.append(Line2D([], [], marker="8", color="w", markerfacecolor="#c92a2a", markersize=8, label="stop sign"))
     for kind, polys in polygons.items():
         color, label = fills[kind]
         ax.add_collection(PatchCollection([Polygon(p, closed=True) for p in polys], facecolor=color,
@@ -108,9 +114,9 @@ def _draw_map(ax, scene: Scene, t: int) -> list:
     now = tl.step == t
     if now.any():
         colors = [_LIGHT_COLORS.get(LaneState(int(s)), "#adb5bd") for s in tl.state[now]]
-        ax.scatter(tl.stop_point[now, 0], tl.stop_point[now, 1], c=colors, s=28, marker="s",
-                   edgecolors="black", linewidths=0.4, zorder=5)
-        handles.append(Line2D([], [], marker="s", color="w", markerfacecolor="#2f9e44", markeredgecolor="k",
+        ax.scatter(tl.stop_point[now, 0], tl.stop_point[now, 1], c=colors, s=40, marker="o",
+                   edgecolors="black", linewidths=0.8, zorder=5)
+        handles.append(Line2D([], [], marker="o", color="w", markerfacecolor="#2f9e44", markeredgecolor="k",
                               label="signal (state now)"))
     return handles
 
@@ -176,7 +182,7 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.grid(True, color="#f1f3f5", lw=0.5, zorder=0)
-    step_time = scene.timestamps[t] if scene.timestamps.size else 0.0
+    step_time = scene.timestamps[t] - scene.timestamps[0] if scene.timestamps.size else 0.0
     ax.set_title(title or f"scenario {scene.scenario_id}  ·  step {t} (t = {step_time:.1f} s)"
                  + (f"  ·  {scene.source}" if scene.source else ""), fontsize=10)
     fig.tight_layout()
