@@ -17,6 +17,7 @@ from motionscale.errors import MotionscaleError
 COMMAND_GROUPS = (
     "motionscale.data.commands",
     "motionscale.model.commands",
+    "motionscale.train.commands",
 )
 
 

@@ -1,0 +1,1 @@
+"""Compute-budgeted training: config, schedule, loop, checkpoints, metrics."""

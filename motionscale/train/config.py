@@ -1,0 +1,135 @@
+"""Training configuration: a plain dataclass, loadable from a TOML/JSON file, overridable by flags.
+
+Every setting lives here; the CLI flags override the file; the resolved config is saved in the run
+directory. An unknown or out-of-range setting is refused with a :class:`ConfigError` naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from motionscale.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One compute-budgeted training run.
+
+    The number of optimiser steps follows from the budget: examples seen ``D = budget_flops /
+    train_flops_per_example`` (training FLOPs = 3 x forward, the report's convention) and
+    ``steps = ceil(D / batch)``. The learning rate warms up linearly for ``warmup_steps`` (0 =
+    the report's 3000 steps, scaled down to 10% of the planned steps for short runs) to
+    ``peak_lr``, then follows a cosine to ``min_lr`` at the last planned step.
+    """
+
+    data: str = ""
+    out: str = "runs/run"
+    layers: int = 2
+    width: int = 64
+    heads: int = 0
+    latent_queries: int = 0
+    budget_flops: float = 1e13
+    batch: int = 32
+    seed: int = 0
+    peak_lr: float = 2e-4
+    min_lr: float = 2e-5
+    warmup_steps: int = 0
+    weight_decay: float = 0.01
+    beta1: float = 0.9
+    beta2: float = 0.95
+    grad_clip: float = 1.0
+    eval_every: int = 0
+    eval_batches: int = 0
+    checkpoint_every: int = 0
+    log_every: int = 10
+    num_workers: int = 0
+    device: str = "auto"
+    precision: str = "auto"
+    compile: bool = False
+    threads: int = 0
+    max_steps: int = 0
+
+    def __post_init__(self) -> None:
+        positive = ("layers", "width", "batch", "log_every")
+        non_negative = ("heads", "latent_queries", "warmup_steps", "eval_every", "eval_batches",
+                        "checkpoint_every", "num_workers", "threads", "max_steps", "seed")
+        for name in positive + non_negative:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"train.{name} must be an integer, got {value!r}")
+            if value < (1 if name in positive else 0):
+                raise ConfigError(f"train.{name} must be {'>= 1' if name in positive else '>= 0'}, got {value}")
+        for name in ("budget_flops", "peak_lr", "min_lr", "weight_decay", "grad_clip", "beta1", "beta2"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"train.{name} must be a finite number, got {value!r}")
+        if self.budget_flops <= 0:
+            raise ConfigError(f"train.budget_flops must be > 0, got {self.budget_flops}")
+        if not 0 < self.min_lr <= self.peak_lr:
+            raise ConfigError(f"train.min_lr ({self.min_lr}) must be in (0, peak_lr = {self.peak_lr}]")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            raise ConfigError("train.weight_decay and train.grad_clip must be >= 0")
+        if not (0 <= self.beta1 < 1 and 0 <= self.beta2 < 1):
+            raise ConfigError("train.beta1 and train.beta2 must be in [0, 1)")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"train.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ConfigError(f"train.precision must be auto, fp32 or bf16, got {self.precision!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """All settings as a JSON-serialisable dict."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        """A copy with ``changes`` applied (validated; unknown names refused)."""
+        return from_dict({**self.to_dict(), **changes})
+
+
+def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
+    """Build a config from a dict, refusing unknown settings by name."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{source}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    coerced = {}
+    for name, value in values.items():
+        # TOML/JSON write 1e13 as a float and 3 as an int: accept ints for float settings.
+        if fields[name].type == "float" and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        coerced[name] = value
+    return TrainConfig(**coerced)
+
+
+def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
+    """Settings from a ``.toml`` or ``.json`` file (a ``[train]`` table in TOML is also accepted)."""
+    path = Path(path)
+    try:
+        text = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    try:
+        if path.suffix == ".toml":
+            values = tomllib.loads(text.decode())
+            values = values.get("train", values)
+        else:
+            values = json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid {path.suffix.lstrip('.') or 'JSON'}: {exc}") from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: expected a table of settings")
+    return values
+
+
+def warmup_for(config: TrainConfig, total_steps: int) -> int:
+    """Warm-up steps actually used: the setting, or 3000 capped at 10% of the planned steps."""
+    if config.warmup_steps:
+        return min(config.warmup_steps, total_steps)
+    return max(1, min(3000, total_steps // 10))
