@@ -65,7 +65,7 @@ def read_scenes(
     if tfrecords:
         for record in iter_records(tfrecords, skip_corrupt=skip_corrupt, stats=stats):
             try:
-                convert = converters[detect_layout(record.data)]
+                convert = converters[detect_layout(record.data, path=record.path, record=record.index)]
                 yield convert(record.data, path=record.path, record=record.index)
             except DataError as error:
                 if not skip_corrupt:
