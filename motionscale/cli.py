@@ -18,6 +18,7 @@ COMMAND_GROUPS = (
     "motionscale.data.commands",
     "motionscale.model.commands",
     "motionscale.train.commands",
+    "motionscale.tokens.commands",
 )
 
 
