@@ -19,6 +19,7 @@ COMMAND_GROUPS = (
     "motionscale.model.commands",
     "motionscale.train.commands",
     "motionscale.tokens.commands",
+    "motionscale.scaling.commands",
 )
 
 

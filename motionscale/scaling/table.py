@@ -1,0 +1,172 @@
+"""Runs tables: one row per training run, read from CSV or Parquet and validated column by column.
+
+Columns the analyses use (any other column is kept and may be named as a metric):
+
+- ``params``: non-embedding parameters N; ``examples``: training examples seen D;
+- ``compute``: training FLOPs C. When absent it is derived (see :func:`training_compute`);
+- ``loss`` (or any metric column such as ``min_ade``, ``wade``, ``loss_av``);
+- ``band``: optional compute-budget label used to group iso-FLOP bands;
+- ``model``, ``inference_flops``: for inference-compute crossovers.
+
+Values are validated only when a column is asked for, so a table may carry unrelated columns with
+gaps. Every refusal is a :class:`~motionscale.errors.SchemaError` naming the file, the column and
+the 1-based data row (the header is not counted; in a CSV file row k is on line k + 1).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from motionscale.errors import SchemaError
+
+# The project's convention (SPEC §3): training compute = 3 x forward FLOPs per example x examples.
+COMPUTE_FROM_COLUMN = "compute column"
+COMPUTE_FROM_FORWARD = "C = 3 * forward_flops * examples (3 x forward FLOPs per example x examples seen)"
+COMPUTE_FROM_TOKENS = "C ~= 6 * params * tokens_per_example * examples (2N FLOPs per token forward, x3 for training)"
+COMPUTE_FROM_6ND = (
+    "C ~= 6 * params * examples (no compute, forward_flops or tokens_per_example column): "
+    "a per-token rule applied per example, so C is low by the tokens per example; "
+    "exponents are unaffected, compute prefactors are not comparable with FLOPs"
+)
+
+
+@dataclass(frozen=True)
+class RunsTable:
+    """A table of runs as read from ``path``: raw cell values per column, in file order."""
+
+    path: str
+    raw: dict[str, list]
+
+    def __len__(self) -> int:
+        return len(next(iter(self.raw.values()))) if self.raw else 0
+
+    @property
+    def columns(self) -> list[str]:
+        """Column names in file order."""
+        return list(self.raw)
+
+    def has(self, name: str) -> bool:
+        """Whether the table has a column ``name``."""
+        return name in self.raw
+
+    def _cells(self, name: str) -> list:
+        if name not in self.raw:
+            raise SchemaError(
+                f"missing column {name!r} (columns: {', '.join(self.raw) or 'none'})", path=self.path
+            )
+        if len(self) == 0:
+            raise SchemaError("the table has no rows", path=self.path)
+        return self.raw[name]
+
+    def _where(self, name: str, row: int) -> str:
+        line = f" (line {row + 1})" if self.path.lower().endswith(".csv") else ""
+        return f"column {name!r}, row {row}{line}"
+
+    def numeric(self, name: str, *, positive: bool = True) -> np.ndarray:
+        """Column ``name`` as float64; every cell must be a finite number (and > 0 if ``positive``)."""
+        out = np.empty(len(self), dtype=np.float64)
+        for i, cell in enumerate(self._cells(name)):
+            row = i + 1
+            if cell is None or (isinstance(cell, str) and not cell.strip()):
+                raise SchemaError(f"{self._where(name, row)}: empty cell", path=self.path)
+            try:
+                value = float(cell)
+            except (TypeError, ValueError):
+                raise SchemaError(
+                    f"{self._where(name, row)}: {cell!r} is not a number", path=self.path
+                ) from None
+            if not math.isfinite(value):
+                raise SchemaError(f"{self._where(name, row)}: {cell!r} is not finite", path=self.path)
+            if positive and value <= 0:
+                raise SchemaError(
+                    f"{self._where(name, row)}: {value!r} must be > 0", path=self.path
+                )
+            out[i] = value
+        return out
+
+    def labels(self, name: str) -> np.ndarray:
+        """Column ``name`` as strings (numbers are formatted as written); empty cells are refused."""
+        out = []
+        for i, cell in enumerate(self._cells(name)):
+            text = "" if cell is None else str(cell).strip()
+            if not text or text.lower() == "nan":
+                raise SchemaError(f"{self._where(name, i + 1)}: empty label", path=self.path)
+            out.append(text)
+        return np.asarray(out, dtype=object)
+
+
+def read_runs(path: str | os.PathLike) -> RunsTable:
+    """Read a runs table from a ``.csv`` (header row, comma separated) or ``.parquet`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise SchemaError("no such file", path=path)
+    suffix = path.suffix.lower()
+    if suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            table = pq.read_table(path)
+        except Exception as exc:  # pyarrow raises several unrelated types for a bad file
+            raise SchemaError(f"not a readable Parquet file: {exc}", path=path) from None
+        return RunsTable(str(path), table.to_pydict())
+    if suffix == ".csv":
+        with open(path, newline="", encoding="utf-8") as handle:
+            reader = csv.reader(handle)
+            header = next(reader, None)
+            if not header:
+                raise SchemaError("empty CSV file (no header row)", path=path)
+            header = [name.strip() for name in header]
+            if len(set(header)) != len(header):
+                raise SchemaError(f"duplicate column names in header {header}", path=path)
+            raw: dict[str, list] = {name: [] for name in header}
+            for line, cells in enumerate(reader, start=2):
+                if not cells:
+                    continue
+                if len(cells) != len(header):
+                    raise SchemaError(
+                        f"line {line} has {len(cells)} cells, the header has {len(header)}", path=path
+                    )
+                for name, cell in zip(header, cells):
+                    raw[name].append(cell)
+        return RunsTable(str(path), raw)
+    raise SchemaError(f"unsupported table format {suffix!r} (use .csv or .parquet)", path=path)
+
+
+def training_compute(table: RunsTable) -> tuple[np.ndarray, str]:
+    """Training FLOPs per run and the rule used to get them.
+
+    In order of preference: the ``compute`` column; ``3 * forward_flops * examples`` (the project
+    convention, SPEC §3, with ``forward_flops`` the report's Appendix A FLOPs per example);
+    ``6 * params * tokens_per_example * examples``; and, last, ``6 * params * examples``, which
+    treats an example as one token. The constant factor does not move any fitted exponent.
+    """
+    if table.has("compute"):
+        return table.numeric("compute"), COMPUTE_FROM_COLUMN
+    examples = table.numeric("examples")
+    if table.has("forward_flops"):
+        return 3.0 * table.numeric("forward_flops") * examples, COMPUTE_FROM_FORWARD
+    params = table.numeric("params")
+    if table.has("tokens_per_example"):
+        return 6.0 * params * table.numeric("tokens_per_example") * examples, COMPUTE_FROM_TOKENS
+    return 6.0 * params * examples, COMPUTE_FROM_6ND
+
+
+def write_runs_csv(path: str | os.PathLike, columns: dict[str, np.ndarray | list]) -> None:
+    """Write columns of equal length as a runs CSV (atomically); floats keep full precision."""
+    from motionscale.io import atomic_write
+
+    names = list(columns)
+    lengths = {len(columns[name]) for name in names}
+    if len(lengths) != 1:
+        raise ValueError(f"columns have different lengths: {sorted(lengths)}")
+    with atomic_write(path, "w") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(names)
+        for row in zip(*(columns[name] for name in names)):
+            writer.writerow([repr(float(v)) if isinstance(v, (float, np.floating)) else v for v in row])
