@@ -1,0 +1,167 @@
+"""Rollout aggregation: R sampled joint rollouts -> K modes with probabilities (SPEC §5).
+
+The scheme of MultiPath++ / Wayformer (App. C), as the report uses it (§5.1):
+
+1. **Greedy NMS.** Rollout ``r`` *covers* rollout ``s`` when every valid agent's trajectory
+   endpoint (the last step) in ``r`` lies within ``threshold`` metres of its endpoint in ``s``
+   (joint coverage; Wayformer compares endpoints, and the endpoint is what the miss rate and mAP
+   judge). K times, the not-yet-chosen rollout covering the most not-yet-covered rollouts is
+   chosen, and what it covers is marked covered. Ties go to the rollout covering most rollouts
+   overall for the first pick and to the one farthest from the chosen centres afterwards (so
+   that, once every rollout is covered, the remaining modes spread out instead of repeating a
+   centre); then to the lowest index.
+2. **k-means refinement.** ``iterations`` rounds, initialised at the NMS centres: every rollout
+   is assigned to the nearest centre (squared distance over all valid agents and steps), every
+   centre with rollouts becomes their mean.
+3. **Probabilities**: the share of rollouts assigned to each mode (in the last assignment).
+
+With fewer rollouts than modes (``R < K``) the first R modes are the rollouts (k-means cannot
+move them) and the remaining ``K - R`` are padding: copies of the most probable mode with
+probability 0, flagged in :attr:`AggregatedModes.valid`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from motionscale.errors import ConfigError, SchemaError
+
+DEFAULT_THRESHOLD = 2.3
+DEFAULT_ITERATIONS = 3
+
+
+@dataclass(frozen=True)
+class AggregatedModes:
+    """K joint modes per example: ``trajectories [B, K, M, T, 2]``, ``probabilities [B, K]``
+    (summing to 1 over K) and ``valid [B, K]`` (False for padding modes, whose probability is 0).
+    Modes are sorted by descending probability."""
+
+    trajectories: np.ndarray
+    probabilities: np.ndarray
+    valid: np.ndarray
+
+
+def _endpoint_distance(endpoints: np.ndarray) -> np.ndarray:
+    """``[B, R, R]``: the largest squared endpoint distance over the agents of two rollouts
+    (invalid agents must be zeroed in every rollout, so that they add nothing)."""
+    num_b, num_r, num_m, _ = endpoints.shape
+    x = np.ascontiguousarray(endpoints[..., 0].transpose(0, 2, 1))  # [B, M, R]
+    y = np.ascontiguousarray(endpoints[..., 1].transpose(0, 2, 1))
+    worst = np.zeros((num_b, num_r, num_r), dtype=endpoints.dtype)
+    dx, dy = np.empty((num_r, num_r), endpoints.dtype), np.empty((num_r, num_r), endpoints.dtype)
+    # One example at a time, in place: the R x R buffers stay in cache and no temporaries are made.
+    for b in range(num_b):
+        for m in range(num_m):
+            np.subtract(x[b, m, :, None], x[b, m, None, :], out=dx)
+            np.multiply(dx, dx, out=dx)
+            np.subtract(y[b, m, :, None], y[b, m, None, :], out=dy)
+            np.multiply(dy, dy, out=dy)
+            dx += dy
+            np.maximum(worst[b], dx, out=worst[b])
+    return worst
+
+
+def _greedy_nms(worst: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
+    """Indices ``[B, num_centres]`` of the rollouts chosen by greedy coverage (see module doc)."""
+    num_b, num_r, _ = worst.shape
+    cover = (worst <= threshold * threshold).astype(np.float32)
+    density = cover.sum(axis=2) / (num_r + 1)  # in [0, 1): breaks ties of the first pick
+    covered = np.zeros((num_b, num_r), np.float32)
+    nearest = np.full((num_b, num_r), np.inf, dtype=worst.dtype)
+    chosen = np.zeros((num_b, num_r), bool)
+    centres = np.zeros((num_b, num_centres), np.int64)
+    rows = np.arange(num_b)
+    for k in range(num_centres):
+        fresh = np.matmul(cover, (1.0 - covered)[..., None])[..., 0]
+        if k == 0:
+            tie_break = density
+        else:
+            # Once nothing new can be covered, spread out: prefer the rollout farthest from the centres.
+            tie_break = nearest / (nearest.max(axis=1, keepdims=True) + 1.0)
+        key = np.where(chosen, -1.0, fresh + 0.5 * tie_break)
+        pick = np.argmax(key, axis=1)
+        centres[:, k] = pick
+        chosen[rows, pick] = True
+        np.maximum(covered, cover[rows, pick], out=covered)
+        np.minimum(nearest, worst[rows, pick], out=nearest)
+    return centres
+
+
+def aggregate_rollouts(
+    rollouts: np.ndarray,
+    agent_valid: np.ndarray | None = None,
+    num_modes: int = 6,
+    threshold: float = DEFAULT_THRESHOLD,
+    iterations: int = DEFAULT_ITERATIONS,
+) -> AggregatedModes:
+    """Aggregate ``rollouts [B, R, M, T, 2]`` (R joint samples of M agents over T steps) into
+    ``num_modes`` joint modes per example (see the module doc for the algorithm).
+
+    ``agent_valid [B, M]`` (default: all valid) masks agents that are padding or absent: they
+    neither count in the distances nor need to be finite. ``threshold`` (m) is the NMS coverage
+    radius of the endpoints, ``iterations`` the number of k-means rounds (0: the NMS centres).
+    Invalid agents come back as zeros in the modes.
+    """
+    rollouts = np.asarray(rollouts)
+    if rollouts.ndim != 5 or rollouts.shape[-1] != 2:
+        raise SchemaError(f"expected [B, R, M, T, 2], got shape {rollouts.shape}", field="rollouts")
+    if not np.issubdtype(rollouts.dtype, np.floating):
+        rollouts = rollouts.astype(np.float64)
+    num_b, num_r, num_m, num_t, _ = rollouts.shape
+    if agent_valid is None:
+        agent_valid = np.ones((num_b, num_m), bool)
+    agent_valid = np.asarray(agent_valid, bool)
+    if agent_valid.shape != (num_b, num_m):
+        raise SchemaError(f"shape {agent_valid.shape}, expected {(num_b, num_m)}", field="agent_valid")
+    if num_modes < 1:
+        raise ConfigError(f"num_modes must be at least 1, got {num_modes}")
+    if not threshold > 0:
+        raise ConfigError(f"threshold must be positive, got {threshold}")
+    if iterations < 0:
+        raise ConfigError(f"iterations must be >= 0, got {iterations}")
+    if num_r < 1:
+        raise SchemaError("at least one rollout is needed", field="rollouts")
+
+    mask = agent_valid[:, None, :, None, None]
+    # Invalid agents become zeros, so they add no distance. World coordinates (kilometres from
+    # the origin in WOMD) are taken relative to each agent's mean so that squared distances keep
+    # their precision; the modes get the offset back at the end.
+    samples = np.where(mask, rollouts, 0)
+    offset = samples.mean(axis=(1, 3), keepdims=True)  # [B, 1, M, 1, 2]
+    centred = np.subtract(samples, offset, dtype=np.float64)
+    num_centres = min(num_modes, num_r)
+    endpoints = centred[:, :, :, -1].astype(rollouts.dtype)
+    picks = _greedy_nms(_endpoint_distance(endpoints), threshold, num_centres)
+
+    flat = centred.reshape(num_b, num_r, -1)
+    flat_centres = flat[np.arange(num_b)[:, None], picks]  # [B, C, F]
+    sq_norm = np.einsum("brf,brf->br", flat, flat)
+    for round_ in range(iterations + 1):
+        dist = (
+            sq_norm[:, :, None]
+            - 2.0 * np.matmul(flat, flat_centres.transpose(0, 2, 1))
+            + np.einsum("bcf,bcf->bc", flat_centres, flat_centres)[:, None, :]
+        )
+        one_hot = (np.argmin(dist, axis=2)[..., None] == np.arange(num_centres)).astype(np.float64)
+        if round_ == iterations:
+            break
+        members = one_hot.sum(axis=1)  # [B, C]
+        means = np.matmul(one_hot.transpose(0, 2, 1), flat) / np.maximum(members, 1)[..., None]
+        # An empty cluster keeps its centre.
+        flat_centres = np.where(members[..., None] > 0, means, flat_centres)
+    centres = (flat_centres.reshape(num_b, num_centres, num_m, num_t, 2) + offset).astype(rollouts.dtype)
+
+    probabilities = one_hot.sum(axis=1) / num_r  # [B, C]
+    rows = np.arange(num_b)[:, None]
+    order = np.argsort(-probabilities, axis=1, kind="stable")
+    probabilities = np.take_along_axis(probabilities, order, axis=1)
+    centres = centres[rows, order]
+    valid = np.ones((num_b, num_centres), bool)
+    if num_centres < num_modes:
+        pad = num_modes - num_centres
+        centres = np.concatenate([centres, np.repeat(centres[:, :1], pad, axis=1)], axis=1)
+        probabilities = np.concatenate([probabilities, np.zeros((num_b, pad), probabilities.dtype)], axis=1)
+        valid = np.concatenate([valid, np.zeros((num_b, pad), bool)], axis=1)
+    return AggregatedModes(trajectories=centres, probabilities=probabilities, valid=valid)

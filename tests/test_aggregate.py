@@ -1,0 +1,121 @@
+"""Rollout aggregation: NMS + k-means to K weighted joint modes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from motionscale.aggregate import aggregate_rollouts
+from motionscale.errors import ConfigError, SchemaError
+
+T = 16
+
+
+def _line(end_x, end_y, agents=1):
+    """[M, T, 2] straight lines from the origin to (end_x, end_y)."""
+    s = np.linspace(1.0 / T, 1.0, T)[:, None]
+    return np.repeat((s * [end_x, end_y])[None], agents, axis=0)
+
+
+def test_shapes_and_probabilities():
+    rng = np.random.default_rng(0)
+    rollouts = rng.normal(scale=5.0, size=(3, 64, 2, T, 2)).cumsum(axis=3)
+    modes = aggregate_rollouts(rollouts, num_modes=6)
+    assert modes.trajectories.shape == (3, 6, 2, T, 2) and modes.probabilities.shape == (3, 6)
+    np.testing.assert_allclose(modes.probabilities.sum(axis=1), 1.0)
+    assert np.all(np.diff(modes.probabilities, axis=1) <= 0) and modes.valid.all()
+
+
+def test_identical_rollouts_give_one_dominant_mode():
+    rollouts = np.broadcast_to(_line(30, 2, agents=3), (1, 50, 3, T, 2))
+    modes = aggregate_rollouts(rollouts, num_modes=6)
+    np.testing.assert_allclose(modes.probabilities[0], [1, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(modes.trajectories[0, 0], _line(30, 2, agents=3))
+
+
+def test_two_clusters_are_found_with_their_shares():
+    rng = np.random.default_rng(1)
+    straight = _line(40, 0) + rng.normal(scale=0.2, size=(70, 1, T, 2))
+    left = _line(25, 25) + rng.normal(scale=0.2, size=(30, 1, T, 2))
+    rollouts = np.concatenate([left, straight])[None]
+    modes = aggregate_rollouts(rollouts, num_modes=2)
+    np.testing.assert_allclose(modes.probabilities[0], [0.7, 0.3])
+    np.testing.assert_allclose(modes.trajectories[0, 0], straight.mean(axis=0), atol=1e-9)
+    np.testing.assert_allclose(modes.trajectories[0, 1], left.mean(axis=0), atol=1e-9)
+
+
+def test_nms_picks_the_densest_rollout_first():
+    # Endpoints at x = 0, 2, 4, 10: with a 2.3 m threshold only the rollout at 2 covers three.
+    rollouts = np.stack([_line(x, 0) for x in (0.0, 2.0, 4.0, 10.0)])[None]
+    modes = aggregate_rollouts(rollouts, num_modes=2, iterations=0)
+    np.testing.assert_allclose(modes.trajectories[0, :, 0, -1], [[2.0, 0.0], [10.0, 0.0]])
+    np.testing.assert_allclose(modes.probabilities[0], [0.75, 0.25])
+
+
+def test_joint_coverage_needs_every_agent_within_the_threshold():
+    # Agent 0 agrees in all rollouts; agent 1 splits 5 m apart: two joint modes, not one.
+    a = np.concatenate([_line(20, 0), _line(0, 20)])
+    b = np.concatenate([_line(20, 0), _line(5, 20)])
+    rollouts = np.stack([a] * 6 + [b] * 4)[None]
+    modes = aggregate_rollouts(rollouts, num_modes=3)
+    np.testing.assert_allclose(modes.probabilities[0], [0.6, 0.4, 0.0])
+    wide = aggregate_rollouts(rollouts, num_modes=3, threshold=6.0, iterations=0)
+    # One centre covers all; the next one goes to the farthest rollout, so the split survives.
+    np.testing.assert_allclose(wide.probabilities[0], [0.6, 0.4, 0.0])
+    np.testing.assert_allclose(wide.trajectories[0, 0], a)
+
+
+def test_fewer_rollouts_than_modes_are_padded():
+    rollouts = np.stack([_line(10, 0), _line(0, 10), _line(10, 0)])[None]
+    modes = aggregate_rollouts(rollouts, num_modes=6)
+    np.testing.assert_array_equal(modes.valid[0], [True, True, True, False, False, False])
+    np.testing.assert_allclose(modes.probabilities[0], [2 / 3, 1 / 3, 0, 0, 0, 0])
+    np.testing.assert_allclose(modes.trajectories[0, 3:], np.repeat(modes.trajectories[0, :1], 3, axis=0))
+
+
+def test_invalid_agents_are_ignored():
+    rng = np.random.default_rng(2)
+    rollouts = np.concatenate([np.stack([_line(30, 0)] * 8), np.stack([_line(0, 30)] * 2)])[None]
+    rollouts = np.concatenate([rollouts, rng.normal(scale=100, size=(1, 10, 1, T, 2))], axis=2)
+    rollouts[0, 3, 1] = np.nan
+    modes = aggregate_rollouts(rollouts, agent_valid=np.array([[True, False]]), num_modes=2)
+    np.testing.assert_allclose(modes.probabilities[0], [0.8, 0.2])
+    assert np.all(modes.trajectories[0, :, 1] == 0.0)
+
+
+def test_bad_arguments():
+    with pytest.raises(SchemaError, match="rollouts"):
+        aggregate_rollouts(np.zeros((2, 3, T, 2)))
+    with pytest.raises(SchemaError, match="agent_valid"):
+        aggregate_rollouts(np.zeros((1, 3, 2, T, 2)), agent_valid=np.ones((1, 3), bool))
+    with pytest.raises(ConfigError, match="threshold"):
+        aggregate_rollouts(np.zeros((1, 3, 2, T, 2)), threshold=0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 8), st.integers(0, 3), st.integers(0, 2**31 - 1))
+def test_probabilities_are_shares_of_the_rollouts(num_rollouts, num_modes, iterations, seed):
+    rng = np.random.default_rng(seed)
+    rollouts = rng.normal(scale=3.0, size=(2, num_rollouts, 2, T, 2)).cumsum(axis=3)
+    modes = aggregate_rollouts(rollouts, num_modes=num_modes, iterations=iterations)
+    assert modes.trajectories.shape == (2, num_modes, 2, T, 2)
+    np.testing.assert_allclose(modes.probabilities.sum(axis=1), 1.0)
+    counts = modes.probabilities * num_rollouts
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
+    assert modes.valid.sum(axis=1).tolist() == [min(num_modes, num_rollouts)] * 2
+    assert np.all(modes.probabilities[~modes.valid] == 0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(-2e4, 2e4), st.floats(-2e4, 2e4), st.integers(0, 2**31 - 1))
+def test_world_position_does_not_matter(ox, oy, seed):
+    """WOMD coordinates are kilometres from the origin; float32 rollouts there aggregate as at 0."""
+    rng = np.random.default_rng(seed)
+    local = np.concatenate([_line(30, 0) + rng.normal(scale=0.3, size=(40, 1, T, 2)),
+                            _line(20, 15) + rng.normal(scale=0.3, size=(24, 1, T, 2))])[None]
+    at_origin = aggregate_rollouts(local.astype(np.float32), num_modes=3)
+    far = aggregate_rollouts((local + [ox, oy]).astype(np.float32), num_modes=3)
+    np.testing.assert_allclose(far.probabilities, at_origin.probabilities)
+    np.testing.assert_allclose(far.trajectories - [ox, oy], at_origin.trajectories, atol=0.05)
