@@ -111,11 +111,14 @@ def test_probabilities_are_shares_of_the_rollouts(num_rollouts, num_modes, itera
 @settings(max_examples=20, deadline=None)
 @given(st.floats(-2e4, 2e4), st.floats(-2e4, 2e4), st.integers(0, 2**31 - 1))
 def test_world_position_does_not_matter(ox, oy, seed):
-    """WOMD coordinates are kilometres from the origin; float32 rollouts there aggregate as at 0."""
+    """WOMD coordinates are kilometres from the origin; float32 rollouts there aggregate as at 0.
+
+    Two well-separated clusters and two modes: asking for a third mode would split one cluster
+    at an arbitrary point, which float32 rounding of the input may legitimately move."""
     rng = np.random.default_rng(seed)
     local = np.concatenate([_line(30, 0) + rng.normal(scale=0.3, size=(40, 1, T, 2)),
                             _line(20, 15) + rng.normal(scale=0.3, size=(24, 1, T, 2))])[None]
-    at_origin = aggregate_rollouts(local.astype(np.float32), num_modes=3)
-    far = aggregate_rollouts((local + [ox, oy]).astype(np.float32), num_modes=3)
+    at_origin = aggregate_rollouts(local.astype(np.float32), num_modes=2)
+    far = aggregate_rollouts((local + [ox, oy]).astype(np.float32), num_modes=2)
     np.testing.assert_allclose(far.probabilities, at_origin.probabilities)
     np.testing.assert_allclose(far.trajectories - [ox, oy], at_origin.trajectories, atol=0.05)
