@@ -1,4 +1,5 @@
-"""``motionscale data ...``: look at driving logs (inspect, show) in any supported format."""
+"""``motionscale data ...``: look at driving logs (inspect, show), generate them (synth, stats) and
+turn them into training shards (prepare)."""
 
 from __future__ import annotations
 
@@ -96,3 +97,9 @@ def register(subparsers) -> None:
     show.add_argument("--radius", type=float, metavar="M", help="half-width of the view in metres (default: fit)")
     show.add_argument("--current-index", type=int, metavar="T", help="draw at this step instead of the scene's current step")
     show.set_defaults(func=cmd_show)
+
+    from motionscale.shards.commands import register_data_commands as register_shard_commands
+    from motionscale.synth.commands import register_data_commands as register_synth_commands
+
+    register_synth_commands(group)
+    register_shard_commands(group)

@@ -19,8 +19,9 @@ from motionscale.errors import DataError
 _AV2_SUFFIX = ".parquet"
 
 
-def _split_sources(paths: Iterable[str | os.PathLike]) -> tuple[list[str], list[Path]]:
-    """Separate TFRecord specs (kept as given, expanded later) from AV2 scenario parquet files."""
+def split_sources(paths: Iterable[str | os.PathLike]) -> tuple[list[str], list[Path]]:
+    """Separate TFRecord path specs (kept as given; expand with :func:`expand_paths`) from the
+    Argoverse 2 scenario parquet files the paths name or hold."""
     from motionscale.data.av2 import find_av2_scenarios
 
     tfrecords: list[str] = []
@@ -60,7 +61,7 @@ def read_scenes(
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     stats = stats if stats is not None else ReadStats()
-    tfrecords, av2 = _split_sources(paths)
+    tfrecords, av2 = split_sources(paths)
     converters = {"scenario": scene_from_scenario_bytes, "tf_example": scenes_from_tf_example_bytes}
     if tfrecords:
         for record in iter_records(tfrecords, skip_corrupt=skip_corrupt, stats=stats):
@@ -91,4 +92,4 @@ def write_scenes(path: str | os.PathLike, scenes: Iterable[Scene], *, compressio
     return write_records(path, (scene_to_scenario_bytes(s) for s in scenes), compression=compression)
 
 
-__all__ = ["ReadStats", "expand_paths", "read_scenes", "write_scenes"]
+__all__ = ["ReadStats", "expand_paths", "read_scenes", "split_sources", "write_scenes"]

@@ -1,0 +1,58 @@
+"""``motionscale data prepare``: scenario files -> a prepared shard directory of training examples."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def cmd_prepare(args: argparse.Namespace) -> int:
+    """Build the examples of every scene in the sources into shards, then print the counts."""
+    from motionscale.examples import preset
+    from motionscale.shards.prepare import prepare_shards
+
+    manifest = prepare_shards(args.sources, preset(args.preset), args.out, workers=args.workers,
+                              val_fraction=args.val_fraction, examples_per_shard=args.examples_per_shard,
+                              skip_corrupt=args.skip_corrupt, progress=not args.no_progress)
+    counts = manifest["counts"]
+    summary = {"out": args.out, "config_hash": manifest["config_hash"], "examples": counts["examples"],
+               "train": counts["train"], "validation": counts["validation"], "scenes_read": counts["scenes_read"],
+               "shards": len(manifest["shards"]), "skipped": manifest["skipped"]}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        skipped = ", ".join(f"{k} {v}" for k, v in manifest["skipped"].items()) or "none"
+        print(f"wrote {counts['examples']} examples ({counts['train']} train, {counts['validation']} validation) "
+              f"from {counts['scenes_read']} scenes in {len(manifest['shards'])} shards to {args.out} "
+              f"(config {manifest['config_hash']}); skipped: {skipped}")
+    if manifest["skipped"].get("corrupt_record"):
+        print(f"motionscale: skipped {manifest['skipped']['corrupt_record']} corrupt record(s); "
+              f"details in {args.out}/manifest.json", file=sys.stderr)
+    return 0
+
+
+def register_data_commands(data_subparsers) -> None:
+    """Add ``prepare`` to the ``motionscale data`` group (``data_subparsers``: its add_subparsers object)."""
+    prepare = data_subparsers.add_parser(
+        "prepare", help="build training examples into memory-mapped shards",
+        description="Build training examples (scene context + target motion tokens) from scenario files of "
+                    "any source into a sharded, memory-mappable directory with an index and a manifest. "
+                    "Re-running with the same arguments completes an interrupted run.")
+    prepare.add_argument("sources", nargs="+", metavar="SRC",
+                         help="scenario files: WOMD Scenario or tf.Example TFRecords (globs, folders, sharded "
+                              "names), Argoverse 2 scenario parquet files or folders")
+    prepare.add_argument("--preset", required=True, metavar="NAME",
+                         help="example config preset: womd (1.1 s history, 8 s future) or paper (5 s, 11 s, sliding windows)")
+    prepare.add_argument("--out", required=True, metavar="DIR", help="output directory (created; resumed if present)")
+    prepare.add_argument("--workers", type=int, default=1, metavar="W",
+                         help="worker processes, each taking whole source files (default 1; output does not depend on it)")
+    prepare.add_argument("--val-fraction", type=float, default=0.1, metavar="F",
+                         help="share of scenarios (by hash of scenario id) put in the validation split (default 0.1)")
+    prepare.add_argument("--examples-per-shard", type=int, default=1000, metavar="N",
+                         help="largest number of examples per shard file (default 1000)")
+    prepare.add_argument("--skip-corrupt", action="store_true",
+                         help="skip damaged or unparsable records and count them instead of stopping")
+    prepare.add_argument("--json", action="store_true", help="print the summary as JSON")
+    prepare.add_argument("--no-progress", action="store_true", help="no progress bar")
+    prepare.set_defaults(func=cmd_prepare)

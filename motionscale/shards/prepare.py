@@ -1,0 +1,309 @@
+"""Scenario files -> a prepared shard directory (:mod:`motionscale.shards.store`), in parallel, resumably.
+
+The work is cut into *units*: every TFRecord file is one unit; Argoverse 2 scenario parquet
+files (one scenario each) are grouped, in sorted order, ``examples_per_shard`` files to a unit.
+A unit's examples fill shards ``uUUUUU-0000.npy``, ``uUUUUU-0001.npy``, ... of at most
+``examples_per_shard`` records in source order, so the output depends only on the sources and the
+settings, never on the number of worker processes or the order they finish in.
+
+Each shard is written atomically; a unit's record ``units/uUUUUU.json`` is written after its
+shards, and the manifest is marked complete last. A re-run with the same settings skips every
+unit whose record and shards all exist, re-runs the others, and writes only the shards that are
+missing (an existing shard is never rewritten: it holds exactly what a rebuild would produce).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import os
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from motionscale import __version__
+from motionscale.errors import ConfigError, DataError
+from motionscale.examples import ExampleConfig, Skipped, build_examples
+from motionscale.shards.store import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    INDEX,
+    MANIFEST,
+    SHARDS_DIR,
+    SPLITS,
+    UNITS_DIR,
+    config_hash,
+    config_to_dict,
+    read_json,
+    record_dtype,
+    split_of,
+    write_json,
+    write_shard,
+)
+from motionscale.io import atomic_write
+
+MAX_SKIP_DETAILS = 20
+"""Skip detail lines kept per unit and in the manifest (the counts are always complete)."""
+CORRUPT_RECORD = "corrupt_record"
+"""Skip reason for a source record that could not be read (only with ``skip_corrupt``)."""
+PLAN_KEYS = ("format", "format_version", "config_hash", "val_fraction", "examples_per_shard", "sources")
+"""Manifest entries a resumed run must agree with."""
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One piece of work: source files read in order into shards ``u{index:05d}-*.npy``."""
+
+    index: int
+    files: tuple[str, ...]
+
+    @property
+    def record_name(self) -> str:
+        """File name of the unit's record under ``units/``."""
+        return f"u{self.index:05d}.json"
+
+    def shard_name(self, part: int) -> str:
+        """File name of the unit's ``part``-th shard under ``shards/``."""
+        return f"u{self.index:05d}-{part:04d}.npy"
+
+
+def plan_units(sources: Iterable[str | os.PathLike], examples_per_shard: int) -> list[Unit]:
+    """The units of ``sources`` (files, folders, globs, sharded names of any supported format)."""
+    from motionscale.data.sources import split_sources
+    from motionscale.data.tfrecord import expand_paths
+
+    tfrecords, av2 = split_sources(sources)
+    files = [os.path.abspath(p) for p in (expand_paths(tfrecords) if tfrecords else [])]
+    groups = [(f,) for f in files]
+    av2_files = sorted(dict.fromkeys(os.path.abspath(p) for p in av2))
+    groups += [tuple(av2_files[i:i + examples_per_shard]) for i in range(0, len(av2_files), examples_per_shard)]
+    return [Unit(i, g) for i, g in enumerate(groups)]
+
+
+def run_unit(unit: Unit, config: ExampleConfig, out: Path, examples_per_shard: int, val_fraction: float,
+             skip_corrupt: bool) -> dict:
+    """Build the examples of ``unit``, write its missing shards and its record; return the record."""
+    from motionscale.data.sources import ReadStats, read_scenes
+
+    shard_dir = out / SHARDS_DIR
+    stats = ReadStats()
+    skipped: Counter[str] = Counter()
+    details: list[str] = []
+    shards: list[dict] = []
+    buffer: list[dict[str, np.ndarray]] = []
+    traces: list[tuple[str, int]] = []
+    dtype: np.dtype | None = None
+    scenes = 0
+
+    def flush() -> None:
+        name = unit.shard_name(len(shards))
+        if not (shard_dir / name).is_file():
+            write_shard(shard_dir / name, buffer, dtype)
+        ids = [s for s, _ in traces]
+        shards.append({
+            "file": name,
+            "count": len(buffer),
+            "scenario_id": ids,
+            "current_index": [c for _, c in traces],
+            "split": split_of(ids, val_fraction).tolist(),
+            "future_distance_m": [round(float(e["modeled/future_distance"].sum()), 3) for e in buffer],
+        })
+        buffer.clear()
+        traces.clear()
+
+    for scene in read_scenes(list(unit.files), skip_corrupt=skip_corrupt, stats=stats):
+        scenes += 1
+        for result in build_examples(scene, config):
+            if isinstance(result, Skipped):
+                skipped[result.reason.value] += 1
+                if len(details) < MAX_SKIP_DETAILS:
+                    details.append(f"{result.scenario_id} step {result.current_index}: {result.reason.value}: "
+                                   f"{result.detail}")
+                continue
+            arrays = result.arrays()
+            this = record_dtype(arrays)
+            if dtype is None:
+                dtype = this
+            elif this != dtype:
+                raise DataError(f"the example of scenario {result.scenario_id} step {result.current_index} has "
+                                f"fields {this}, unlike the first example's {dtype}", path=unit.files[0])
+            buffer.append(arrays)
+            traces.append((result.scenario_id, result.current_index))
+            if len(buffer) == examples_per_shard:
+                flush()
+    if buffer:
+        flush()
+    if stats.skipped:
+        skipped[CORRUPT_RECORD] += stats.skipped
+        details.extend(stats.skipped_reasons[: max(MAX_SKIP_DETAILS - len(details), 0)])
+    record = {
+        "unit": unit.index,
+        "sources": list(unit.files),
+        "scenes": scenes,
+        "examples": sum(s["count"] for s in shards),
+        "skipped": dict(sorted(skipped.items())),
+        "skip_details": details,
+        "fields": {} if dtype is None else {n: [dtype[n].base.str, list(dtype[n].shape)] for n in dtype.names},
+        "shards": shards,
+    }
+    write_json(out / UNITS_DIR / unit.record_name, record)
+    return record
+
+
+def _finished(unit: Unit, out: Path) -> dict | None:
+    path = out / UNITS_DIR / unit.record_name
+    if not path.is_file():
+        return None
+    record = read_json(path)
+    if record.get("sources") != list(unit.files):
+        return None
+    if not all((out / SHARDS_DIR / s["file"]).is_file() for s in record["shards"]):
+        return None
+    return record
+
+
+def _check_plan(out: Path, plan: dict) -> dict | None:
+    """The existing manifest of ``out`` (None if there is none); refuse one with another plan."""
+    path = out / MANIFEST
+    if not path.is_file():
+        return None
+    old = read_json(path)
+    differs = [k for k in PLAN_KEYS if old.get(k) != plan[k]]
+    if differs:
+        shown = "; ".join(
+            f"{k}: {len(old.get(k) or [])} -> {len(plan[k])} files" if k == "sources" else f"{k}: {old.get(k)!r} -> {plan[k]!r}"
+            for k in differs
+        )
+        raise ConfigError(f"{out} already holds shards prepared with other settings ({shown}); "
+                          f"use another --out or remove it")
+    return old
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    # atomic_write's temporaries of a killed run (".NAME.XXXX.tmp"); nothing else starts with ".".
+    for folder in (out / SHARDS_DIR, out / UNITS_DIR, out):
+        for entry in folder.iterdir():
+            if entry.name.startswith(".") and entry.name.endswith(".tmp"):
+                entry.unlink()
+
+
+def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[dict]) -> dict:
+    fields: dict = {}
+    for record in records:
+        if record["fields"] and not fields:
+            fields = record["fields"]
+        elif record["fields"] and record["fields"] != fields:
+            raise DataError(f"unit {record['unit']} has example fields unlike unit 0's; the example builder "
+                            f"changed between runs: prepare into a new directory", path=out / UNITS_DIR)
+    shards = [s for r in records for s in r["shards"]]
+    counts = np.array([s["count"] for s in shards], np.int64)
+    split = np.array([c for s in shards for c in s["split"]], np.int8)
+    index = {
+        "shard": np.repeat(np.arange(len(shards), dtype=np.int32), counts),
+        "row": np.concatenate([np.arange(c, dtype=np.int32) for c in counts]) if shards else np.zeros(0, np.int32),
+        "split": split,
+        "scenario_id": np.array([i for s in shards for i in s["scenario_id"]], dtype=str),
+        "current_index": np.array([c for s in shards for c in s["current_index"]], np.int32),
+        "future_distance": np.array([d for s in shards for d in s["future_distance_m"]], np.float64),
+    }
+    with atomic_write(out / INDEX, "wb") as handle:
+        np.savez(handle, **index)
+    skipped: Counter[str] = Counter()
+    for r in records:
+        skipped.update(r["skipped"])
+    scenario_split = dict(zip(index["scenario_id"].tolist(), split.tolist()))
+    manifest = {
+        **plan,
+        "complete": True,
+        "created_by": f"motionscale {__version__}",
+        "preset": config.name,
+        "config": config_to_dict(config),
+        "split_rule": "validation iff int(sha256(scenario_id)[:8], big-endian) / 2**64 < val_fraction",
+        "counts": {
+            "examples": int(counts.sum()),
+            **{name: int((split == code).sum()) for code, name in enumerate(SPLITS)},
+            "scenes_read": sum(r["scenes"] for r in records),
+            "scenarios": {name: sum(1 for v in scenario_split.values() if v == code)
+                          for code, name in enumerate(SPLITS)},
+            "future_distance_m": {name: round(float(index["future_distance"][split == code].sum()), 3)
+                                  for code, name in enumerate(SPLITS)},
+        },
+        "skipped": dict(sorted(skipped.items())),
+        "skip_details": [d for r in records for d in r["skip_details"]][:MAX_SKIP_DETAILS],
+        "fields": {n: {"dtype": d, "shape": s} for n, (d, s) in fields.items()},
+        "shards": [{"file": s["file"], "count": s["count"]} for s in shards],
+    }
+    write_json(out / MANIFEST, manifest)
+    return manifest
+
+
+def prepare_shards(
+    sources: Sequence[str | os.PathLike],
+    config: ExampleConfig,
+    out: str | os.PathLike,
+    *,
+    workers: int = 1,
+    val_fraction: float = 0.1,
+    examples_per_shard: int = 1000,
+    skip_corrupt: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Build the examples of every scene in ``sources`` into shards under ``out``; return the manifest.
+
+    ``workers`` processes share the units; scenes without an example are counted by skip reason;
+    damaged records raise a :class:`DataError` naming the file unless ``skip_corrupt``, which
+    counts them as ``corrupt_record``. Re-running with the same arguments resumes (see the module
+    docstring); other settings on an existing ``out`` raise :class:`ConfigError`.
+    """
+    from tqdm import tqdm
+
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"--workers must be a positive integer, got {workers!r}")
+    if isinstance(examples_per_shard, bool) or not isinstance(examples_per_shard, int) or examples_per_shard < 1:
+        raise ConfigError(f"--examples-per-shard must be a positive integer, got {examples_per_shard!r}")
+    if not 0.0 <= val_fraction <= 1.0:
+        raise ConfigError(f"--val-fraction must be within 0..1, got {val_fraction!r}")
+    out = Path(out)
+    units = plan_units(sources, examples_per_shard)
+    plan = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config_hash": config_hash(config),
+            "val_fraction": float(val_fraction), "examples_per_shard": examples_per_shard,
+            "sources": [f for u in units for f in u.files]}
+    for folder in (out / SHARDS_DIR, out / UNITS_DIR):
+        folder.mkdir(parents=True, exist_ok=True)
+    previous = _check_plan(out, plan)
+    _remove_stale_temporaries(out)
+
+    records: dict[int, dict] = {}
+    todo: list[Unit] = []
+    for unit in units:
+        done = _finished(unit, out)
+        if done is None:
+            todo.append(unit)
+        else:
+            records[unit.index] = done
+    if previous is not None and previous.get("complete") and not todo and (out / INDEX).is_file():
+        return previous
+    # Readers must not take a directory with shards about to be (re)written for a finished one.
+    write_json(out / MANIFEST, {**plan, "complete": False})
+    args = (config, out, examples_per_shard, float(val_fraction), skip_corrupt)
+    with tqdm(total=len(units), initial=len(records), unit="unit", desc="prepare", disable=not progress) as bar:
+        def finished(record: dict) -> None:
+            records[record["unit"]] = record
+            bar.update(1)
+            bar.set_postfix(examples=sum(r["examples"] for r in records.values()), refresh=False)
+
+        if workers == 1 or len(todo) <= 1:
+            for unit in todo:
+                finished(run_unit(unit, *args))
+        else:
+            with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+                futures = [pool.submit(run_unit, unit, *args) for unit in todo]
+                try:
+                    for future in concurrent.futures.as_completed(futures):
+                        finished(future.result())
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
+    return _finalise(out, plan, config, [records[u.index] for u in units])
