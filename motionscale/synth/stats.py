@@ -1,0 +1,126 @@
+"""Dataset statistics: agent-type mix, speed distribution, and future-behaviour buckets.
+
+The behaviour buckets are the WOMD mAP trajectory types of each ``tracks_to_predict`` entry
+(current step vs its last valid future step, :func:`motionscale.metrics.trajectory_types.classify_tracks`):
+a dataset whose futures are all "straight" or "stationary" cannot teach a multimodal model.
+Speeds are accumulated in a fine histogram, so any number of scenes streams in constant memory.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+from motionscale.data.scene import ObjectType, Scene
+from motionscale.metrics.trajectory_types import TRAJECTORY_TYPE_NAMES, classify_tracks
+
+SPEED_BIN = 0.05  # m/s
+SPEED_MAX = 80.0  # m/s; faster samples land in the last bin
+PERCENTILES = (10, 25, 50, 75, 90, 99)
+_TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST, ObjectType.OTHER)
+
+
+def _percentiles(histogram: np.ndarray) -> dict[str, float]:
+    total = histogram.sum()
+    if total == 0:
+        return {}
+    cumulative = np.cumsum(histogram) / total
+    # The upper edge of the bin in which the share is reached (resolution SPEED_BIN).
+    return {f"p{q}": round(float((np.searchsorted(cumulative, q / 100.0) + 1) * SPEED_BIN), 2) for q in PERCENTILES}
+
+
+def dataset_stats(scenes: Iterable[Scene], *, future_steps: int | None = 80) -> dict:
+    """Statistics of ``scenes`` as a JSON-ready dict (see the module docstring).
+
+    Behaviour buckets look ``future_steps`` steps past the current step (80 = WOMD's 8 s at
+    10 Hz, so long synthetic segments are bucketed like WOMD scenarios); ``None`` uses the whole
+    remaining segment.
+    """
+    n_bins = int(SPEED_MAX / SPEED_BIN)
+    speed_hist = np.zeros((len(_TYPES), n_bins), np.int64)
+    track_counts = np.zeros(len(ObjectType), np.int64)
+    bucket_counts = np.zeros((len(_TYPES), len(TRAJECTORY_TYPE_NAMES)), np.int64)
+    agents_per_scene, predicted, unclassifiable = [], 0, 0
+    duration = 0.0
+    for scene in scenes:
+        tracks = scene.tracks
+        agents_per_scene.append(tracks.num_tracks)
+        if scene.num_steps > 1:
+            duration += float(scene.timestamps[-1] - scene.timestamps[0])
+        track_counts += np.bincount(tracks.object_type.astype(np.int64), minlength=len(ObjectType))
+        speed = np.hypot(tracks.state[..., 7], tracks.state[..., 8])
+        bins = np.minimum((speed / SPEED_BIN).astype(np.int64), n_bins - 1)
+        for row, kind in enumerate(_TYPES):
+            mask = tracks.valid & (tracks.object_type == kind)[:, None]
+            speed_hist[row] += np.bincount(bins[mask], minlength=n_bins)
+        rows = scene.tracks_to_predict
+        if rows.size == 0 or scene.current_index + 1 >= scene.num_steps:
+            continue
+        chosen = tracks.select(rows)
+        if future_steps is not None:
+            chosen = chosen.slice_time(0, min(scene.num_steps, scene.current_index + 1 + future_steps))
+        codes, ok = classify_tracks(chosen.xy, chosen.field("heading"), chosen.velocity, chosen.valid,
+                                    scene.current_index)
+        predicted += rows.size
+        unclassifiable += int((~ok).sum())
+        kinds = chosen.object_type[ok]
+        for row, kind in enumerate(_TYPES):
+            bucket_counts[row] += np.bincount(codes[ok][kinds == kind].astype(np.int64),
+                                              minlength=len(TRAJECTORY_TYPE_NAMES))
+    n_scenes = len(agents_per_scene)
+    n_tracks = int(track_counts.sum())
+    agents = np.asarray(agents_per_scene, np.float64)
+
+    def shares(counts: np.ndarray) -> dict[str, float]:
+        total = float(counts.sum())
+        return {name: round(float(c) / total, 4) if total else 0.0 for name, c in zip(TRAJECTORY_TYPE_NAMES, counts)}
+
+    return {
+        "scenarios": n_scenes,
+        "hours": round(duration / 3600.0, 4),
+        "agents_per_scenario": {
+            "mean": round(float(agents.mean()), 2) if n_scenes else 0.0,
+            "min": int(agents.min()) if n_scenes else 0,
+            "max": int(agents.max()) if n_scenes else 0,
+        },
+        "agent_types": {
+            t.name.lower(): {"tracks": int(track_counts[t]),
+                             "share": round(float(track_counts[t]) / n_tracks, 4) if n_tracks else 0.0}
+            for t in ObjectType if track_counts[t]
+        },
+        "speed_mps": {
+            "all": _percentiles(speed_hist.sum(axis=0)),
+            **{t.name.lower(): _percentiles(speed_hist[i]) for i, t in enumerate(_TYPES) if speed_hist[i].any()},
+        },
+        "tracks_to_predict": {
+            "tracks": predicted,
+            "future_steps": future_steps,
+            "unclassifiable": unclassifiable,
+            "buckets": shares(bucket_counts.sum(axis=0)),
+            "buckets_by_type": {t.name.lower(): shares(bucket_counts[i])
+                                for i, t in enumerate(_TYPES) if bucket_counts[i].any()},
+        },
+    }
+
+
+def format_stats(stats: dict) -> str:
+    """A plain-text rendering of :func:`dataset_stats` (Markdown tables)."""
+    agents = stats["agents_per_scenario"]
+    lines = [f"scenarios: {stats['scenarios']} ({stats['hours']:.2f} h); agents per scenario: "
+             f"mean {agents['mean']}, min {agents['min']}, max {agents['max']}", "",
+             "| agent type | tracks | share |", "|---|---:|---:|"]
+    lines += [f"| {name} | {v['tracks']} | {100 * v['share']:.1f}% |" for name, v in stats["agent_types"].items()]
+    columns = [f"p{q}" for q in PERCENTILES]
+    lines += ["", "| speed (m/s) | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
+    lines += [f"| {name} | " + " | ".join(f"{p.get(c, float('nan')):.2f}" for c in columns) + " |"
+              for name, p in stats["speed_mps"].items()]
+    ttp = stats["tracks_to_predict"]
+    kinds = list(ttp["buckets_by_type"])
+    lines += ["", f"future behaviour of tracks_to_predict ({ttp['tracks']} tracks, "
+                  f"{ttp['unclassifiable']} unclassifiable):", "",
+              "| bucket | all | " + " | ".join(kinds) + " |", "|---|---:|" + "---:|" * len(kinds)]
+    for name in TRAJECTORY_TYPE_NAMES:
+        row = [ttp["buckets"][name]] + [ttp["buckets_by_type"][k][name] for k in kinds]
+        lines.append(f"| {name} | " + " | ".join(f"{100 * v:.1f}%" for v in row) + " |")
+    return "\n".join(lines)
