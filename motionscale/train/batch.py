@@ -70,10 +70,13 @@ def to_model_batch(batch: Mapping[str, Tensor], modalities: list[str], device: t
         if features.dim() == 3:  # a time-less modality stored as [B, N, F]
             features, valid = features[:, :, None], valid[:, :, None]
         scene[name] = (features, valid)
+    agent_valid = get("modeled/valid").bool()
+    if "example_index" in batch:  # padding examples of a padded last batch (index -1) carry no loss
+        agent_valid = agent_valid & (get("example_index") >= 0)[:, None]
     return ModelBatch(
         scene=scene,
         agent_types=get("modeled/object_type").long().clamp(0, len(ObjectType) - 1),
-        agent_valid=get("modeled/valid").bool(),
+        agent_valid=agent_valid,
         tokens=get("modeled/tokens").long(),
         token_valid=get("modeled/token_valid").bool(),
         is_av=get("modeled/is_av").bool(),

@@ -18,6 +18,7 @@ summed over valid tokens and all-reduced before dividing, so K ranks compute wha
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -35,7 +36,7 @@ import torch.distributed as dist
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import atomic_write
 from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER, count_parameters, forward_flops_formula, params_formula
-from motionscale.model.config import ModelConfig
+from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.model.motionlm import MotionLM
 from motionscale.train.batch import LOSS_GROUPS, loss_sums, model_config_for, modality_names, to_model_batch
 from motionscale.train.config import TrainConfig, from_dict, warmup_for
@@ -224,7 +225,8 @@ def evaluate(model: torch.nn.Module, loader, modalities: list[str], config: Trai
 
 def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Run (or resume) one training run; returns the summary written to ``summary.json``."""
-    from motionscale.shards import ShardLoader, open_shards
+    from motionscale.shards import open_shards
+    from motionscale.shards.loader import ShardLoader
 
     started = time.perf_counter()
     dist_info = setup_distributed(config)
@@ -247,11 +249,12 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     random.seed(config.seed)
     model = MotionLM(model_config).to(dist_info.device)
     optimizer = _optimizer(model, config)
-    train_loader = ShardLoader(shards, split="train", batch_size=local_batch, seed=config.seed,
-                               rank=dist_info.rank, world_size=dist_info.world_size, num_workers=config.num_workers)
-    val_loader = ShardLoader(shards, split="validation", batch_size=local_batch, seed=config.seed, shuffle=False,
-                             rank=dist_info.rank, world_size=dist_info.world_size, num_workers=config.num_workers,
-                             drop_last=False, repeat=False)
+    train_loader = ShardLoader(shards, split="train", batch_size=local_batch, seed=config.seed, rank=dist_info.rank,
+                               world_size=dist_info.world_size, num_workers=config.num_workers, infinite=True)
+    # Validation sees every example once: the last global batch is padded, the padding weighted out.
+    val_loader = ShardLoader(shards, split="validation", batch_size=local_batch, seed=config.seed, rank=dist_info.rank,
+                             world_size=dist_info.world_size, num_workers=config.num_workers, shuffle=False,
+                             remainder="pad")
 
     step = 0
     wall_before = 0.0  # wall time of earlier (interrupted) attempts of this run
@@ -271,11 +274,9 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
         if run.checkpoint.exists():
             raise MotionscaleError(f"{run.root} already holds a run; use --resume to continue it or pick another --out")
         run.root.mkdir(parents=True, exist_ok=True)
-        run.write_json(run.config, {"train": config.to_dict(), "examples": shards.manifest.get("config"),
-                                    "model": {"layers": model_config.layers, "width": model_config.width,
-                                              "heads": model_config.num_heads, "scene_tokens": model_config.scene_tokens,
-                                              "decoder_tokens": model_config.decoder_tokens},
-                                    "plan": plan.__dict__})
+        run.write_json(run.config, {"train": config.to_dict(), "examples": shards.manifest["config"],
+                                    "examples_config_hash": shards.config_hash,
+                                    "model": dataclasses.asdict(model_config), "plan": plan.__dict__})
     if dist_info.world_size > 1:
         dist.barrier()
 
@@ -377,11 +378,30 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     return summary
 
 
-def load_run_config(run_dir: str | os.PathLike) -> TrainConfig:
-    """The TrainConfig saved in a run directory."""
+def _saved_config(run_dir: str | os.PathLike) -> dict[str, Any]:
     path = RunDirectory(run_dir).config
     try:
-        saved = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise MotionscaleError(f"{path}: cannot read the run's config: {exc}") from None
-    return from_dict(saved["train"], source=str(path))
+
+
+def load_run_config(run_dir: str | os.PathLike) -> TrainConfig:
+    """The TrainConfig saved in a run directory."""
+    return from_dict(_saved_config(run_dir)["train"], source=str(RunDirectory(run_dir).config))
+
+
+def load_trained_model(run_dir: str | os.PathLike, device: str | torch.device = "cpu"):
+    """``(model, example_config)`` of a run's last checkpoint, the model in eval mode."""
+    from motionscale.shards.store import config_from_dict
+
+    run = RunDirectory(run_dir)
+    saved = _saved_config(run_dir)
+    model_fields = dict(saved["model"])
+    model_fields["modalities"] = {name: ModalitySpec(**spec) for name, spec in model_fields["modalities"].items()}
+    model = MotionLM(ModelConfig(**model_fields))
+    if not run.checkpoint.exists():
+        raise MotionscaleError(f"{run.root}: no checkpoint")
+    state = torch.load(run.checkpoint, map_location=device, weights_only=False)
+    model.load_state_dict(state["model"])
+    return model.to(device).eval(), config_from_dict(saved["examples"])
