@@ -12,7 +12,9 @@ def cmd_prepare(args: argparse.Namespace) -> int:
     from motionscale.examples import preset
     from motionscale.shards.prepare import prepare_shards
 
-    manifest = prepare_shards(args.sources, preset(args.preset), args.out, workers=args.workers,
+    overrides = {name: getattr(args, name) for name in ("window_stride_s", "max_agents", "max_roadgraph_segments",
+                                                        "max_traffic_lights") if getattr(args, name) is not None}
+    manifest = prepare_shards(args.sources, preset(args.preset, **overrides), args.out, workers=args.workers,
                               val_fraction=args.val_fraction, examples_per_shard=args.examples_per_shard,
                               skip_corrupt=args.skip_corrupt, progress=not args.no_progress)
     counts = manifest["counts"]
@@ -45,6 +47,14 @@ def register_data_commands(data_subparsers) -> None:
     prepare.add_argument("--preset", required=True, metavar="NAME",
                          help="example config preset: womd (1.1 s history, 8 s future) or paper (5 s, 11 s, sliding windows)")
     prepare.add_argument("--out", required=True, metavar="DIR", help="output directory (created; resumed if present)")
+    prepare.add_argument("--window-stride", dest="window_stride_s", type=float, metavar="S",
+                         help="slide the current step over each scene every S seconds (default: the preset's; "
+                              "womd takes one example at each scene's current step)")
+    prepare.add_argument("--max-agents", type=int, metavar="N", help="context agents S_a (default: the preset's, 64)")
+    prepare.add_argument("--max-roadgraph-segments", type=int, metavar="N",
+                         help="roadgraph segments S_r nearest the AV (default: the preset's, 512)")
+    prepare.add_argument("--max-traffic-lights", type=int, metavar="N",
+                         help="signal-controlled lanes S_tls (default: the preset's, 16)")
     prepare.add_argument("--workers", type=int, default=1, metavar="W",
                          help="worker processes, each taking whole source files (default 1; output does not depend on it)")
     prepare.add_argument("--val-fraction", type=float, default=0.1, metavar="F",

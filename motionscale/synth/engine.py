@@ -51,7 +51,7 @@ class SynthConfig:
     segments_per_run: int = 8
     avs_per_segment: int = 4
     min_agents: int = 8
-    radius: float = 80.0
+    radius: float = 100.0
     max_failed_runs: int = 20
 
     def __post_init__(self) -> None:

@@ -13,7 +13,7 @@ Mapping from SUMO:
   abruptly between sidewalk, walking area and crossing);
 - tracks: an agent's rows become one track per stretch of consecutive steps without a jump (a
   SUMO teleport of a jammed vehicle, or a pedestrian's jam jump, starts a new track), so a track
-  is valid exactly while the agent is seen moving continuously;
+  is valid exactly while the agent is in the simulation and moves without jumps;
 - the AV: a passenger car valid over the whole segment, drawn weighted by how many agents are
   around it; several AVs per segment are kept apart so their scenes show different places;
   tracks_to_predict: up to ``max_predict`` tracks valid over the whole segment, nearest the AV
@@ -42,7 +42,7 @@ class SceneConfig:
 
     num_steps: int
     current_index: int = CURRENT_INDEX
-    radius: float = 80.0  # m around the AV within which agents are kept
+    radius: float = 100.0  # m around the AV within which agents are kept
     map_margin: float = 30.0  # m added to ``radius`` for map features
     max_predict: int = 8
     min_agents: int = 8
