@@ -1,0 +1,71 @@
+"""``motionscale demo``: the whole pipeline on freshly simulated data, small enough for a laptop.
+
+SUMO scenarios -> data stats and a picture -> training shards -> a compute-budgeted training run.
+Each stage is the ordinary CLI command, so the demo doubles as a worked example of them; a re-run
+with the same --out picks up where an interrupted one stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+DEMO_INPUTS = ["--max-agents", "32", "--max-roadgraph-segments", "128", "--max-traffic-lights", "8"]
+"""Smaller scene inputs than the womd preset (E = 568 tokens instead of 1392), for CPU training."""
+
+
+def _stage(title: str) -> None:
+    print(f"\n== {title} ==", flush=True)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Run every stage, printing each one's output; return the first non-zero status."""
+    from motionscale.cli import main
+
+    out = Path(args.out)
+    sumo, shards, run = out / "sumo", out / "shards", out / "run"
+    quiet = ["--quiet"] if args.quiet else []
+    stages = [
+        (f"simulate {args.scenarios} SUMO scenarios of {args.segment_seconds:g} s",
+         ["data", "synth", "--out", str(sumo), "--scenarios", str(args.scenarios), "--seed", str(args.seed),
+          "--segment-seconds", str(args.segment_seconds), *quiet]),
+        ("what the data holds", ["data", "stats", str(sumo)]),
+        ("one scene", ["data", "show", str(sumo), "--out", str(out / "scene.png"), "--radius", "70"]),
+        ("training examples (womd preset, 1 s window stride, CPU-sized inputs)",
+         ["data", "prepare", str(sumo), "--preset", "womd", "--window-stride", "1", *DEMO_INPUTS,
+          "--val-fraction", "0.15", "--out", str(shards), *(["--no-progress"] if args.quiet else [])]),
+    ]
+    if (run / "summary.json").exists():
+        print(f"\n(training already finished: {run / 'summary.json'})")
+    elif (run / "checkpoint.pt").exists():
+        stages.append(("resume training", ["train", "--resume", str(run), *quiet]))
+    else:
+        stages.append((f"train L={args.layers} d={args.width} under {args.budget_flops:.1e} FLOPs",
+                       ["train", "--data", str(shards), "--layers", str(args.layers), "--width", str(args.width),
+                        "--batch", "16", "--budget-flops", str(args.budget_flops), "--seed", str(args.seed),
+                        "--out", str(run), *quiet]))
+    for title, argv in stages:
+        _stage(title)
+        status = main(argv)
+        if status:
+            return status
+    print(f"\ndone: {out}/scene.png, run directory {run} (summary.json, metrics.jsonl, tb/)")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add the ``demo`` command."""
+    demo = subparsers.add_parser(
+        "demo", help="simulate data, train a small model, show the results",
+        description="The whole pipeline on freshly simulated SUMO data: synth -> stats -> show -> prepare -> "
+                    "train under a small FLOP budget. A few minutes on 2 CPU cores; re-running with the same "
+                    "--out resumes.")
+    demo.add_argument("--out", default="demo", help="output folder (default ./demo)")
+    demo.add_argument("--scenarios", type=int, default=24, help="SUMO scenarios to simulate (default 24)")
+    demo.add_argument("--segment-seconds", type=float, default=20.0, help="scenario length (default 20 s)")
+    demo.add_argument("--layers", type=int, default=2, help="layers per stack (default 2)")
+    demo.add_argument("--width", type=int, default=64, help="model width (default 64)")
+    demo.add_argument("--budget-flops", type=float, default=2e12, help="training compute budget (default 2e12)")
+    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    demo.set_defaults(func=cmd_demo)
