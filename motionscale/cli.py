@@ -20,6 +20,7 @@ COMMAND_GROUPS = (
     "motionscale.train.commands",
     "motionscale.tokens.commands",
     "motionscale.scaling.commands",
+    "motionscale.evaluate.commands",
     "motionscale.demo",
 )
 

@@ -1,0 +1,193 @@
+"""``motionscale evaluate``: a trained run or a kinematic baseline on a validation split or on raw
+scenario files — minADE / minFDE / wADE per agent group and the WOMD motion metrics."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = {
+    "checkpoint": "run directory of `motionscale train` (its last checkpoint and example config)",
+    "baseline": "evaluate a kinematic baseline instead of a model (one mode, probability 1)",
+    "data": "a prepared shard directory (its validation split, scenes re-read from the manifest's "
+            "sources) or scenario files / folders of any source (every scene)",
+    "rollouts": "joint rollouts R sampled per example",
+    "modes": "modes K for minADE / minFDE / wADE",
+    "womd_modes": "modes K for the WOMD metrics (the op uses at most 6)",
+    "top_p": "nucleus sampling mass",
+    "temperature": "sampling temperature",
+    "batch": "examples per batch",
+    "memory_mb": "memory budget of one sampling call; rollouts are sampled in chunks that fit",
+    "seed": "seed of the sampling generator (same seed, batch and memory budget: same numbers)",
+    "max_examples": "stop after this many examples",
+    "agents": "evaluated agents: every modeled agent, or only those in the scene's tracks_to_predict",
+    "threshold": "NMS coverage radius of the endpoints (m)",
+    "iterations": "k-means refinement rounds after NMS",
+    "preset": "example preset for a baseline on scenario files (default womd; a model uses its run's config)",
+    "device": "auto, cpu or cuda",
+    "threads": "torch CPU threads (0: torch's default)",
+    "json": "print the result as JSON instead of the table",
+    "out": "also write the JSON result to this file (atomically)",
+    "plots": "write bird's-eye views with the predicted modes and the ground truth to this folder",
+    "plot_examples": "how many examples (the first ones) --plots draws",
+    "no_progress": "no progress bar",
+}
+
+
+def _device(name: str) -> str:
+    import torch
+
+    from motionscale.errors import ConfigError
+
+    if name not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"--device must be auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda but no CUDA device is available")
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def _load_model(args: argparse.Namespace):
+    """(ModelPredictor, its example config, description) of ``--checkpoint``."""
+    import torch
+
+    from motionscale.errors import ConfigError
+    from motionscale.evaluate.predictors import ModelPredictor
+    from motionscale.train.trainer import load_trained_model
+
+    if args.preset:
+        raise ConfigError("--preset is for baselines; a model is evaluated with its run's example config")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = _device(args.device)
+    model, config = load_trained_model(args.checkpoint, device)
+    predictor = ModelPredictor(model, config, rollouts=args.rollouts, top_p=args.top_p, temperature=args.temperature,
+                               seed=args.seed, device=device, memory_mb=args.memory_mb, threshold=args.threshold,
+                               iterations=args.iterations)
+    description = {"name": "model", "checkpoint": str(args.checkpoint), "layers": model.cfg.layers,
+                   "width": model.cfg.width, "device": device}
+    return predictor, config, description
+
+
+def _write_plots(folder: str, plotted, config) -> list[str]:
+    from pathlib import Path
+
+    import numpy as np
+
+    from motionscale.evaluate.frames import future_truth
+    from motionscale.viz.modes import save_modes_plot
+
+    written = []
+    for n, (item, modes, b, evaluated) in enumerate(plotted):
+        tracks = item.example.modeled.track_index[evaluated]
+        keep = modes.valid[b]
+        truth_xy, truth_valid = future_truth(item.scene, item.example.current_index, tracks, config.future_steps,
+                                             config.action_stride)
+        path = Path(folder) / f"{n:03d}_{item.scene.scenario_id}_{item.example.current_index}.png"
+        save_modes_plot(path, item.scene, item.example.current_index, tracks,
+                        modes.trajectories[b][keep][:, evaluated], modes.probabilities[b][keep], truth_xy, truth_valid,
+                        title=f"scenario {item.scene.scenario_id} · step {item.example.current_index} · "
+                              f"{int(keep.sum())} modes, {int(np.sum(evaluated))} agents")
+        written.append(str(path))
+    return written
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Run the evaluation and print / write the result."""
+    import json
+    import sys
+    import time
+
+    from tqdm import tqdm
+
+    from motionscale.errors import ConfigError, DataError
+    from motionscale.evaluate.evaluator import run_evaluation, summarize
+    from motionscale.evaluate.predictors import BaselinePredictor
+    from motionscale.evaluate.report import format_report
+    from motionscale.evaluate.sources import open_eval_data
+    from motionscale.examples import preset
+    from motionscale.io import atomic_write
+
+    if (args.checkpoint is None) == (args.baseline is None):
+        raise ConfigError("give exactly one of --checkpoint RUN and --baseline NAME")
+    if args.checkpoint is not None:
+        predictor, config, description = _load_model(args)
+        data = open_eval_data(args.data, config)
+    else:  # a baseline follows --preset, else the shards' config, else the womd preset
+        data = open_eval_data(args.data, preset(args.preset) if args.preset else None)
+        predictor, description = BaselinePredictor(args.baseline, data.config), {"name": args.baseline}
+    config = data.config
+    is_model = description["name"] == "model"
+    total = data.total if args.max_examples is None else min(data.total or args.max_examples, args.max_examples)
+    start = time.perf_counter()
+    with tqdm(total=total, unit="example", desc="evaluate", disable=args.no_progress, file=sys.stderr) as bar:
+        result = run_evaluation(data.items(), predictor, config=config, modes=args.modes, womd_modes=args.womd_modes,
+                                batch_size=args.batch, max_examples=args.max_examples, agents=args.agents,
+                                keep_for_plots=args.plot_examples if args.plots else 0, progress=bar)
+    if result.examples == 0:
+        skipped = ", ".join(f"{reason} {n}" for reason, n in sorted(data.skipped.items())) or "no scenes"
+        raise DataError(f"no example to evaluate with the {config.name!r} preset (skipped: {skipped})", path=data.path)
+    metrics = summarize(result, wall_s=time.perf_counter() - start)
+    report = {
+        "predictor": description,
+        "data": {"path": data.path, "kind": data.kind, "split": "validation" if data.kind == "shards" else None},
+        "settings": {
+            "preset": config.name, "horizon_s": config.future_steps / config.tokens.steps_per_second,
+            "agents": args.agents, "modes": args.modes if is_model else 1, "womd_modes": args.womd_modes if is_model else 1,
+            "rollouts": args.rollouts if is_model else None, "top_p": args.top_p if is_model else None,
+            "temperature": args.temperature if is_model else None, "seed": args.seed if is_model else None,
+            "threshold": args.threshold if is_model else None, "iterations": args.iterations if is_model else None,
+            "batch": args.batch, "memory_mb": args.memory_mb if is_model else None, "max_examples": args.max_examples,
+        },
+        "counts": {"skipped": dict(sorted(data.skipped.items()))},
+        "metrics": metrics,
+    }
+    if args.plots:
+        report["plots"] = _write_plots(args.plots, result.plotted, config)
+    text = json.dumps(report, indent=2)
+    if args.out:
+        with atomic_write(args.out, "w") as handle:
+            handle.write(text + "\n")
+    print(text if args.json else format_report(report))
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add the ``evaluate`` command."""
+    from motionscale.aggregate.nms import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
+    from motionscale.evaluate.evaluator import AGENT_SETS
+    from motionscale.evaluate.predictors import BASELINES
+
+    parser = subparsers.add_parser(
+        "evaluate", help="metrics of a trained model or a baseline (minADE/minFDE/wADE, WOMD metrics)",
+        description="Evaluate a trained run (--checkpoint) or a kinematic baseline (--baseline) on the validation "
+        "split of a shard directory or on scenario files: R sampled joint rollouts per example are decoded to the "
+        "world frame, aggregated (NMS + k-means) into K modes, and scored — minADE, minFDE, wADE per agent group "
+        "(K = --modes) and the WOMD motion metrics per type at 3/5/8 s (K = --womd-modes). See docs/evaluate.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    predictor = parser.add_argument_group("predictor (exactly one)")
+    predictor.add_argument("--checkpoint", metavar="RUN", help=HELP["checkpoint"])
+    predictor.add_argument("--baseline", choices=BASELINES, help=HELP["baseline"])
+    parser.add_argument("--data", nargs="+", required=True, metavar="PATH", help=HELP["data"])
+    parser.add_argument("--rollouts", type=int, default=64, help=HELP["rollouts"])
+    parser.add_argument("--modes", type=int, default=12, help=HELP["modes"])
+    parser.add_argument("--womd-modes", type=int, default=6, help=HELP["womd_modes"])
+    parser.add_argument("--top-p", type=float, default=0.95, help=HELP["top_p"])
+    parser.add_argument("--temperature", type=float, default=1.0, help=HELP["temperature"])
+    parser.add_argument("--batch", type=int, default=8, help=HELP["batch"])
+    parser.add_argument("--memory-mb", type=float, default=1024.0, help=HELP["memory_mb"])
+    parser.add_argument("--seed", type=int, default=0, help=HELP["seed"])
+    parser.add_argument("--max-examples", type=int, default=None, help=HELP["max_examples"])
+    parser.add_argument("--agents", choices=AGENT_SETS, default="modeled", help=HELP["agents"])
+    parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help=HELP["threshold"])
+    parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help=HELP["iterations"])
+    parser.add_argument("--preset", choices=("womd", "paper"), default=None, help=HELP["preset"])
+    parser.add_argument("--device", default="auto", help=HELP["device"])
+    parser.add_argument("--threads", type=int, default=0, help=HELP["threads"])
+    parser.add_argument("--json", action="store_true", help=HELP["json"])
+    parser.add_argument("--out", metavar="FILE.json", help=HELP["out"])
+    parser.add_argument("--plots", metavar="DIR", help=HELP["plots"])
+    parser.add_argument("--plot-examples", type=int, default=4, help=HELP["plot_examples"])
+    parser.add_argument("--no-progress", action="store_true", help=HELP["no_progress"])
+    parser.set_defaults(func=cmd_evaluate)

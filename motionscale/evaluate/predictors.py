@@ -1,0 +1,129 @@
+"""Predictors the evaluation runs: a trained model (sampled joint rollouts aggregated into modes)
+and the kinematic baselines (one mode of probability 1).
+
+Both map a batch of :class:`~motionscale.evaluate.sources.EvalItem` and its stacked example
+arrays to :class:`~motionscale.aggregate.AggregatedModes` in the **world** frame at the action
+rate, for each requested number of modes, so everything after prediction is shared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from motionscale.aggregate import AggregatedModes, aggregate_rollouts
+from motionscale.aggregate.nms import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
+from motionscale.errors import ConfigError
+from motionscale.evaluate.frames import decode_rollouts
+from motionscale.evaluate.sources import EvalItem
+from motionscale.examples import ExampleConfig
+from motionscale.tokens.tokenizer import VerletTokenizer
+
+BASELINES = ("constant-velocity", "ctrv")
+
+
+def rollout_bytes(model_cfg) -> int:
+    """Estimated memory of one rollout row while sampling: the per-layer self- and (repeated)
+    cross-attention K/V caches plus one step's attention scores, float32."""
+    tokens = model_cfg.scene_tokens + model_cfg.decoder_tokens
+    heads = model_cfg.num_heads
+    return 4 * (2 * model_cfg.layers * model_cfg.width * tokens + heads * model_cfg.num_agents * tokens)
+
+
+def rollout_chunks(examples: int, rollouts: int, row_bytes: int, memory_bytes: int) -> list[int]:
+    """Sizes of the rollout chunks sampled per call for ``examples`` examples so that ``examples
+    x chunk`` rows fit in ``memory_bytes`` (at least one rollout per call)."""
+    per_call = max(1, int(memory_bytes // max(row_bytes * examples, 1)))
+    full, rest = divmod(rollouts, min(per_call, rollouts))
+    return [min(per_call, rollouts)] * full + ([rest] if rest else [])
+
+
+class ModelPredictor:
+    """R joint rollouts per example from a :class:`~motionscale.model.motionlm.MotionLM`, decoded
+    to the world frame and aggregated (NMS + k-means) into modes.
+
+    One ``torch.Generator`` seeded with ``seed`` draws every sample in call order, so a run is
+    deterministic for a seed, the same batch size and the same memory budget (which fix the
+    chunking) on one device.
+    """
+
+    def __init__(self, model, config: ExampleConfig, *, rollouts: int = 64, top_p: float = 0.95,
+                 temperature: float = 1.0, seed: int = 0, device: str = "cpu", memory_mb: float = 1024.0,
+                 threshold: float = DEFAULT_THRESHOLD, iterations: int = DEFAULT_ITERATIONS) -> None:
+        import torch
+
+        from motionscale.sample import SamplingConfig
+
+        if rollouts < 1:
+            raise ConfigError(f"--rollouts must be >= 1, got {rollouts}")
+        if not memory_mb > 0:
+            raise ConfigError(f"--memory-mb must be positive, got {memory_mb}")
+        self.model = model.to(device).eval()
+        self.config = config
+        self.tokenizer = VerletTokenizer(config.tokens)
+        self.rollouts = rollouts
+        self.sampling = SamplingConfig(top_p=top_p, temperature=temperature)
+        self.device = torch.device(device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.memory_bytes = memory_mb * 2**20
+        self.threshold = threshold
+        self.iterations = iterations
+
+    def sample_tokens(self, arrays: dict[str, np.ndarray]):
+        """Rollout tokens ``[B, R, M, T]`` (torch, on the device) for stacked example arrays,
+        sampled in rollout chunks that fit the memory budget."""
+        import torch
+
+        from motionscale.sample import sample_rollouts
+        from motionscale.train.batch import modality_names, to_model_batch
+
+        batch = to_model_batch({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
+                               modality_names(arrays), self.device)
+        chunks = rollout_chunks(batch.size, self.rollouts, rollout_bytes(self.model.cfg), self.memory_bytes)
+        parts = [sample_rollouts(self.model, batch.scene, batch.agent_types, batch.agent_valid, n,
+                                 self.sampling, self.generator) for n in chunks]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+    def rollouts_world(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
+        """World positions ``[B, R, M, T, 2]`` of freshly sampled rollouts."""
+        return decode_rollouts(self.sample_tokens(arrays), arrays, self.tokenizer)
+
+    def predict(self, items: Sequence[EvalItem], arrays: dict[str, np.ndarray],
+                num_modes: Sequence[int]) -> list[AggregatedModes]:
+        """One :class:`AggregatedModes` per entry of ``num_modes``, all from the same rollouts."""
+        rollouts = self.rollouts_world(arrays)
+        valid = np.asarray(arrays["modeled/valid"], bool)
+        return [aggregate_rollouts(rollouts, valid, k, self.threshold, self.iterations) for k in num_modes]
+
+
+class BaselinePredictor:
+    """A kinematic baseline (:mod:`motionscale.baselines`) for the modeled agents: **one mode of
+    probability 1** per example, whatever number of modes is asked for (K identical modes would
+    add nothing to minADE/wADE and only tie scores in mAP)."""
+
+    def __init__(self, name: str, config: ExampleConfig) -> None:
+        if name not in BASELINES:
+            raise ConfigError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")
+        self.name = name
+        self.config = config
+
+    def predict(self, items: Sequence[EvalItem], arrays: dict[str, np.ndarray],
+                num_modes: Sequence[int]) -> list[AggregatedModes]:
+        """The baseline's single mode, world frame, ``[B, 1, M, T, 2]``, once per ``num_modes``."""
+        from motionscale.baselines import constant_turn_rate_velocity, constant_velocity
+
+        predictor = constant_velocity if self.name == "constant-velocity" else constant_turn_rate_velocity
+        tracks = np.asarray(arrays["modeled/track_index"], np.int64)
+        valid = np.asarray(arrays["modeled/valid"], bool)
+        num_b, num_m = tracks.shape
+        steps = self.config.future_steps
+        out = np.zeros((num_b, 1, num_m, steps, 2))
+        for b, item in enumerate(items):
+            scene = dataclasses.replace(item.scene, current_index=item.example.current_index)
+            rows = np.flatnonzero(valid[b])
+            prediction = predictor(scene, tracks[b, rows], num_steps=steps, rate=self.config.tokens.steps_per_second)
+            out[b, 0, rows] = prediction[:, 0]
+        modes = AggregatedModes(trajectories=out, probabilities=np.ones((num_b, 1)), valid=np.ones((num_b, 1), bool))
+        return [modes for _ in num_modes]

@@ -1,0 +1,246 @@
+"""`motionscale evaluate`: baselines against the golden fixture, a tiny trained model on SUMO
+shards (JSON layout, determinism, sane modes), decoding back to the world frame, CLI errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from motionscale import cli
+from motionscale.evaluate.evaluator import GROUPS, stack_arrays
+from motionscale.evaluate.frames import decode_rollouts, frame_to_world, future_truth
+from motionscale.evaluate.predictors import ModelPredictor, rollout_chunks
+from motionscale.evaluate.sources import open_eval_data
+from motionscale.metrics import womd_motion_metrics
+from motionscale.metrics.womd import METRIC_NAMES
+from motionscale.tokens.tokenizer import VerletTokenizer
+
+EVALUATE = "motionscale.evaluate.commands"
+GOLDEN_SCENES = {
+    "637f20cafde22ff8": "motion_data_one_scenario.tfrecord",
+    "ee519cf571686d19": "womd_scenario_input.tfrecord",
+}
+
+
+@pytest.fixture(autouse=True)
+def _evaluate_registered(monkeypatch):
+    """Run the real `motionscale` entry point with the evaluate command wired in."""
+    if EVALUATE not in cli.COMMAND_GROUPS:
+        monkeypatch.setattr(cli, "COMMAND_GROUPS", cli.COMMAND_GROUPS + (EVALUATE,))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """Sampling tiny models is latency-bound: extra intra-op threads only contend (tens of times
+    slower on a loaded 2-core machine)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _run(capsys, *args) -> tuple[int, str, str]:
+    code = cli.main(["evaluate", *map(str, args)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _evaluate_json(capsys, *args) -> dict:
+    code, out, err = _run(capsys, *args, "--json", "--no-progress")
+    assert code == 0, err
+    return json.loads(out)
+
+
+@pytest.fixture(scope="module")
+def sumo_run(tmp_path_factory):
+    """A 16-scenario SUMO set, its womd-preset shards (30 % validation) and a 5-step model."""
+    root = tmp_path_factory.mktemp("evaluate")
+    data, shards, run = root / "D", root / "S", root / "R"
+    commands = [
+        ["data", "synth", "--out", data, "--scenarios", 16, "--seed", 1, "--segment-seconds", 9.1],
+        ["data", "prepare", data, "--preset", "womd", "--out", shards, "--val-fraction", 0.3, "--no-progress"],
+        ["train", "--data", shards, "--layers", 1, "--width", 16, "--batch", 4, "--budget-flops", 1e15,
+         "--max-steps", 5, "--out", run, "--quiet"],
+    ]
+    for command in commands:
+        assert cli.main([str(c) for c in command]) == 0
+    return {"shards": shards, "run": run}
+
+
+@pytest.fixture(scope="module")
+def model_result(sumo_run):
+    """The tiny model evaluated twice with one seed and once with another (JSON reports)."""
+    mp = pytest.MonkeyPatch()
+    if EVALUATE not in cli.COMMAND_GROUPS:
+        mp.setattr(cli, "COMMAND_GROUPS", cli.COMMAND_GROUPS + (EVALUATE,))
+    out = sumo_run["run"] / "eval"
+    common = ["evaluate", "--checkpoint", sumo_run["run"], "--data", sumo_run["shards"], "--rollouts", 16,
+              "--batch", 3, "--threads", 1, "--no-progress", "--json"]
+    reports = []
+    try:
+        for n, seed in enumerate((3, 3, 4)):
+            path = out / f"{n}.json"
+            assert cli.main([str(c) for c in common + ["--seed", seed, "--out", path]]) == 0
+            reports.append(json.loads(path.read_text()))
+    finally:
+        mp.undo()
+    return reports
+
+
+@pytest.mark.parametrize("scenario", sorted(GOLDEN_SCENES))
+def test_constant_velocity_reproduces_the_golden_fixture_metrics(capsys, data_dir, scenario):
+    """CV through `evaluate` (tracks_to_predict, one mode) equals the official-op arrays of the
+    golden fixture's constant-velocity mode fed to womd_motion_metrics directly."""
+    report = _evaluate_json(capsys, "--baseline", "constant-velocity", "--data",
+                            data_dir / "womd" / GOLDEN_SCENES[scenario], "--agents", "tracks-to-predict")
+    with np.load(data_dir / "womd_metrics_golden" / f"scenario_{scenario}__A_const_velocity.npz") as npz:
+        golden = {key: npz[key] for key in npz.files if key not in ("object_id", "scenario_id")}
+    golden["prediction_trajectory"] = golden["prediction_trajectory"][:, :, 2:3]  # mode 2 is constant velocity
+    golden["prediction_score"] = np.ones_like(golden["prediction_score"][:, :, 2:3])
+    expected = womd_motion_metrics(**golden)
+    womd = report["metrics"]["womd"]
+    for name in METRIC_NAMES:
+        np.testing.assert_allclose(womd[name], expected[name], atol=1e-6, err_msg=name)
+    # One mode: minADE over the 16 steps of the AV and the other vehicles is the op's vehicle minADE at 8 s.
+    disp = report["metrics"]["displacement"]
+    n_veh = disp["av"]["agents"] + disp["vehicle"]["agents"]
+    pooled = sum((disp[g]["min_ade"] or 0.0) * disp[g]["agents"] for g in ("av", "vehicle")) / n_veh
+    assert pooled == pytest.approx(womd["by_type"]["vehicle"]["8s"]["min_ade"], abs=1e-6)
+    assert disp["all"]["wade"] == pytest.approx(disp["all"]["min_ade"])
+    assert disp["all"]["agents"] == len(golden["prediction_ground_truth_indices"][0])
+
+
+def test_baselines_on_every_real_sample_and_plots(capsys, data_dir, tmp_path):
+    plots = tmp_path / "plots"
+    cv = _evaluate_json(capsys, "--baseline", "constant-velocity", "--data", data_dir / "womd", "--plots", plots,
+                        "--plot-examples", 2)
+    ctrv = _evaluate_json(capsys, "--baseline", "ctrv", "--data", data_dir / "womd")
+    assert cv["metrics"]["examples"] == 3 and cv["settings"]["modes"] == 1
+    assert cv["metrics"]["displacement"]["all"]["agents"] == 24  # 8 modeled agents per scene
+    assert ctrv["metrics"]["displacement"]["all"]["min_ade"] != cv["metrics"]["displacement"]["all"]["min_ade"]
+    assert len(cv["plots"]) == 2
+    for path in cv["plots"]:
+        assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_model_report_layout(model_result, sumo_run):
+    report = model_result[0]
+    assert set(report) == {"predictor", "data", "settings", "counts", "metrics"}
+    assert report["data"] == {"path": str(sumo_run["shards"]), "kind": "shards", "split": "validation"}
+    metrics = report["metrics"]
+    manifest = json.loads((sumo_run["shards"] / "manifest.json").read_text())
+    assert metrics["examples"] == manifest["counts"]["validation"]
+    assert set(metrics["displacement"]) == set(GROUPS)
+    assert metrics["displacement"]["all"]["agents"] == sum(metrics["displacement"][g]["agents"] for g in GROUPS[1:])
+    assert metrics["displacement"]["all"]["agents"] > 0
+    for name in METRIC_NAMES:
+        assert len(metrics["womd"][name]) == 9
+    assert set(metrics["womd"]["by_type"]) == {"vehicle", "pedestrian", "cyclist"}
+    assert set(metrics["womd"]["by_type"]["vehicle"]) == {"3s", "5s", "8s"}
+    all_agents = metrics["displacement"]["all"]
+    # minADE over 12 modes can only beat the probability-weighted ADE.
+    assert 0 < all_agents["min_ade"] <= all_agents["wade"]
+    assert 0 <= min(metrics["womd"]["miss_rate"]) and max(metrics["womd"]["miss_rate"]) <= 1
+
+
+def test_model_evaluation_is_deterministic_for_a_seed(model_result):
+    first, again, other = (r["metrics"] for r in model_result)
+    for m in (first, again, other):
+        m.pop("timing")
+    assert first == again
+    assert first != other
+
+
+def test_modes_are_sane(sumo_run):
+    from motionscale.train.trainer import load_trained_model
+
+    model, config = load_trained_model(sumo_run["run"])
+    data = open_eval_data([str(sumo_run["shards"])], config)
+    items = list(data.items())[:3]
+    arrays = stack_arrays(items)
+    predictor = ModelPredictor(model, config, rollouts=16, seed=0)
+    twelve, six, many = predictor.predict(items, arrays, (12, 6, 20))
+    num_m = config.num_modeled_agents
+    assert twelve.trajectories.shape == (3, 12, num_m, config.future_steps, 2)
+    assert six.trajectories.shape == (3, 6, num_m, config.future_steps, 2)
+    for modes in (twelve, six, many):
+        np.testing.assert_allclose(modes.probabilities.sum(axis=1), 1.0)
+        assert np.all(np.diff(modes.probabilities, axis=1) <= 1e-12)  # sorted by probability
+        assert np.isfinite(modes.trajectories).all()
+    # 16 rollouts cannot fill 20 modes: the rest is padding of probability 0.
+    assert many.valid.sum(axis=1).max() <= 16 and np.all(many.probabilities[~many.valid] == 0)
+    # The modes start near each agent's current position (world frame), not near the origin.
+    current = np.stack([it.scene.tracks.xy[it.example.modeled.track_index, it.example.current_index] for it in items])
+    first_step = six.trajectories[:, 0, :, 0]
+    valid = arrays["modeled/valid"]
+    assert np.all(np.hypot(*(first_step - current)[valid].T) < 20.0)
+
+
+def test_sampling_in_memory_bounded_chunks_is_reproducible(sumo_run):
+    from motionscale.train.trainer import load_trained_model
+
+    assert rollout_chunks(4, 64, 1000, 40_000) == [10] * 6 + [4]
+    assert rollout_chunks(4, 8, 1000, 10**9) == [8]
+    assert rollout_chunks(100, 3, 10**6, 1) == [1, 1, 1]
+    model, config = load_trained_model(sumo_run["run"])
+    items = list(open_eval_data([str(sumo_run["shards"])], config).items())[:2]
+    arrays = stack_arrays(items)
+    tiny = ModelPredictor(model, config, rollouts=10, seed=5, memory_mb=1e-3)  # one rollout per call
+    tokens = tiny.sample_tokens(arrays)
+    assert tuple(tokens.shape) == (2, 10, config.num_modeled_agents, config.future_steps)
+    assert 0 <= int(tokens.min()) and int(tokens.max()) < config.tokens.offsets_per_axis ** 2
+    again = ModelPredictor(model, config, rollouts=10, seed=5, memory_mb=1e-3).sample_tokens(arrays)
+    assert np.array_equal(tokens.numpy(), again.numpy())
+
+
+@pytest.mark.parametrize("source", ["womd", "sumo"])
+def test_ground_truth_tokens_decode_to_the_ground_truth(source, data_dir, sumo_run):
+    """Target tokens -> decode -> world frame reproduce the scene's future within the tokenizer's error."""
+    from motionscale.examples import preset
+
+    path = [str(data_dir / "womd")] if source == "womd" else [str(sumo_run["shards"])]
+    data = open_eval_data(path, None if source == "sumo" else preset("womd"))
+    items = list(data.items())
+    arrays = stack_arrays(items)
+    config = data.config
+    world = decode_rollouts(arrays["modeled/tokens"][:, None], arrays, VerletTokenizer(config.tokens))[:, 0]
+    truth = [future_truth(it.scene, it.example.current_index, it.example.modeled.track_index, config.future_steps,
+                          config.action_stride) for it in items]
+    truth_xy, truth_valid = np.stack([t[0] for t in truth]), np.stack([t[1] for t in truth])
+    mask = truth_valid & arrays["modeled/token_valid"]
+    assert mask.sum() > 50
+    error = np.hypot(*(world - truth_xy)[mask].T)
+    assert error.max() < 0.3
+    # The torch decoder (used for sampled rollouts) agrees with the numpy one.
+    import torch
+
+    torch_world = decode_rollouts(torch.from_numpy(arrays["modeled/tokens"][:, None].astype(np.int64)), arrays,
+                                  VerletTokenizer(config.tokens))[:, 0]
+    np.testing.assert_allclose(torch_world[mask], world[mask], atol=1e-3)
+    # frame_to_world inverts the example frame: the decoding origins are the agents' current positions.
+    origin = frame_to_world(arrays["modeled/current_xy"], arrays["frame_pose"])
+    current = np.stack([it.scene.tracks.xy[it.example.modeled.track_index, it.example.current_index] for it in items])
+    valid = arrays["modeled/valid"]
+    np.testing.assert_allclose(origin[valid], current[valid], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--data", "x"], "exactly one of --checkpoint"),
+        (["--data", "x", "--baseline", "ctrv", "--checkpoint", "r"], "exactly one of --checkpoint"),
+        (["--data", "/nonexistent/file.tfrecord", "--baseline", "ctrv"], "/nonexistent/file.tfrecord"),
+        (["--baseline", "ctrv"], "no example to evaluate"),  # AV2: a 6 s future is too short for womd
+    ],
+)
+def test_cli_errors_exit_2_with_one_line(capsys, av2_scenario_dir, args, message):
+    if args == ["--baseline", "ctrv"]:
+        args = args + ["--data", av2_scenario_dir]
+    code, out, err = _run(capsys, *args, "--no-progress")
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and lines[0].startswith("motionscale: error:")
