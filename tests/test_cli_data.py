@@ -108,3 +108,20 @@ def test_skip_corrupt_reads_on(capsys, tmp_path, womd_scenario_path, womd_scenar
     summary = json.loads(out)
     assert summary["scenarios"] == 1 and summary["skipped_records"] == 2
     assert "skipped 2 corrupt record(s)" in err
+
+
+def test_parquet_without_expected_columns(capsys, tmp_path, av2_scenario_dir):
+    import pyarrow.parquet as pq
+
+    source = next(av2_scenario_dir.glob("scenario_*.parquet"))
+    folder = tmp_path / "av2"
+    folder.mkdir()
+    table = pq.read_table(source)
+    broken = folder / source.name
+    pq.write_table(table.drop(["position_x"]), broken)
+    for other in av2_scenario_dir.glob("log_map_archive_*.json"):
+        (folder / other.name).write_bytes(other.read_bytes())
+    code, _, err = run(capsys, "data", "inspect", str(broken))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1
+    assert str(broken) in lines[0] and "position_x" in lines[0]
