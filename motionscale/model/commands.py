@@ -65,7 +65,7 @@ def register(subparsers) -> None:
                     "(3 x forward) and sampling FLOPs per KV-cached rollout.")
     info.add_argument("--layers", type=int, required=True, metavar="L", help="layers per stack (n = m = L)")
     info.add_argument("--width", type=int, required=True, metavar="D", help="hidden width d")
-    info.add_argument("--heads", type=int, default=0, help="attention heads (default: width // 16)")
+    info.add_argument("--heads", type=int, default=0, help="attention heads (default: heads of size 64, see ModelConfig)")
     info.add_argument("--agents", type=int, default=8, metavar="M", help="modeled agents (default 8)")
     info.add_argument("--scene-tokens", type=int, metavar="E", help="scene tokens E (default: the womd preset's inputs)")
     info.add_argument("--decoder-tokens", type=int, metavar="D", help="decoder tokens M x T (default 8 x 16 = 128)")

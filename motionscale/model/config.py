@@ -37,7 +37,10 @@ def default_modalities() -> dict[str, ModalitySpec]:
 class ModelConfig:
     """Encoder-decoder sizes. ``layers`` is L, the depth of *each* stack (n = m = L).
 
-    ``heads = 0`` picks ``width // 16`` heads (head size 16, at least one head). ``latent_queries
+    ``heads = 0`` picks heads of size 64 where the width allows: the largest divisor of ``width``
+    not above ``width // 64`` (at least one head). Measured on CPU (bench/model_step.py, d = 256):
+    size-64 heads train 1.2x faster in fp32 and 2.4x faster in bf16 than size-16 heads, whose
+    SDPA backward dominates the step. ``latent_queries
     > 0`` compresses the scene tokens to that many learned queries before the encoder stack
     (Wayformer's latent query option; off by default, as in the report).
     """
@@ -70,7 +73,12 @@ class ModelConfig:
     @property
     def num_heads(self) -> int:
         """Attention heads actually used."""
-        return self.heads or max(1, self.width // 16)
+        if self.heads:
+            return self.heads
+        heads = max(1, self.width // 64)
+        while self.width % heads:
+            heads -= 1
+        return heads
 
     @property
     def scene_tokens(self) -> int:

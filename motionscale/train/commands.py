@@ -13,7 +13,7 @@ HELP = {
     "out": "run directory to create",
     "layers": "layers per stack L (n = m = L)",
     "width": "hidden width d",
-    "heads": "attention heads (0: width // 16)",
+    "heads": "attention heads (0: heads of size 64, see ModelConfig)",
     "latent_queries": "compress the scene to this many latent queries (0: off)",
     "budget_flops": "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)",
     "batch": "global batch size (split across ranks)",
