@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from motionscale.io import atomic_write
+from motionscale.viz.figures import save_figure
 from motionscale.scaling.isoflop import IsoflopResult
 from motionscale.scaling.isoloss import CrossoverResult, IsolossResult
 
@@ -36,10 +36,7 @@ def _label(name: str) -> str:
 
 
 def _save(fig, path: Path) -> Path:
-    with atomic_write(path, "wb") as handle:
-        fig.savefig(handle, format="png", dpi=130, bbox_inches="tight")
-    _pyplot().close(fig)
-    return path
+    return save_figure(fig, path, dpi=130, bbox_inches="tight")
 
 
 def _colors(n: int):

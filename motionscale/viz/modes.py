@@ -17,7 +17,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 
 from motionscale.data.scene import Scene
-from motionscale.io import atomic_write
+from motionscale.viz.figures import save_figure
 from motionscale.viz.scene_plot import plot_scene
 
 TRUTH_COLOR = "#e03131"
@@ -61,10 +61,4 @@ def plot_modes(scene: Scene, current_index: int, tracks: np.ndarray, trajectorie
 
 def save_modes_plot(path: str | os.PathLike, *args, **kwargs) -> None:
     """Render :func:`plot_modes` (same arguments) to an image file atomically (format from the suffix)."""
-    fig = plot_modes(*args, **kwargs)
-    fmt = os.path.splitext(os.fspath(path))[1].lstrip(".") or "png"
-    try:
-        with atomic_write(path, "wb") as handle:
-            fig.savefig(handle, format=fmt)
-    finally:
-        plt.close(fig)
+    save_figure(plot_modes(*args, **kwargs), path)

@@ -15,7 +15,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
 from motionscale.data.scene import LaneState, MapFeatureType, ObjectType, RoadLineType, Scene
-from motionscale.io import atomic_write
+from motionscale.viz.figures import save_figure
 
 TYPE_COLORS = {
     ObjectType.VEHICLE: "#1f6fb4",
@@ -191,10 +191,4 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
 
 def save_scene_plot(scene: Scene, path: str | os.PathLike, *, radius: float | None = None) -> None:
     """Render :func:`plot_scene` to an image file atomically (format from the suffix)."""
-    fig = plot_scene(scene, radius=radius)
-    fmt = os.path.splitext(os.fspath(path))[1].lstrip(".") or "png"
-    try:
-        with atomic_write(path, "wb") as handle:
-            fig.savefig(handle, format=fmt)
-    finally:
-        plt.close(fig)
+    save_figure(plot_scene(scene, radius=radius), path)
