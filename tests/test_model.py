@@ -164,3 +164,15 @@ def test_model_info_keys():
 def test_bad_configs_refused(kwargs):
     with pytest.raises(ConfigError):
         ModelConfig(**kwargs)
+
+
+def test_default_inputs_match_the_womd_example_preset(womd_scenario_path):
+    from motionscale.data.sources import read_scenes
+    from motionscale.examples import preset
+    from motionscale.examples.builder import build_examples
+    from motionscale.train.batch import model_config_for
+
+    example = next(build_examples(next(read_scenes(womd_scenario_path)), preset("womd"))).arrays()
+    built = model_config_for(example, vocab_size=169)
+    assert built.modalities == ModelConfig().modalities
+    assert (built.num_agents, built.num_steps) == (ModelConfig().num_agents, ModelConfig().num_steps)

@@ -25,11 +25,13 @@ class ModalitySpec:
 
 
 def default_modalities() -> dict[str, ModalitySpec]:
-    """The three inputs of the report's scene context S, sized for the ``womd`` preset."""
+    """The three inputs of the report's scene context S, shaped as the ``womd`` example preset
+    builds them (64 agents x 11 steps, 512 roadgraph segments, 16 signals x 11 steps: E = 1392;
+    ``tests/test_model.py`` checks them against a real example)."""
     return {
-        "agents": ModalitySpec(feature_dim=16, num_elements=32, num_steps=11),
-        "roadgraph": ModalitySpec(feature_dim=14, num_elements=256, num_steps=1),
-        "traffic_lights": ModalitySpec(feature_dim=14, num_elements=8, num_steps=11),
+        "agents": ModalitySpec(feature_dim=15, num_elements=64, num_steps=11),
+        "roadgraph": ModalitySpec(feature_dim=30, num_elements=512, num_steps=1),
+        "traffic_lights": ModalitySpec(feature_dim=14, num_elements=16, num_steps=11),
     }
 
 
