@@ -102,10 +102,21 @@ class DecoderBlock(nn.Module):
         self.ffn = FeedForward(cfg.width, cfg.dropout)
 
     def forward(self, x: Tensor, self_k: Tensor, self_v: Tensor, self_mask: Tensor,
-                cross_k: Tensor, cross_v: Tensor, cross_mask: Tensor) -> Tensor:
-        """One block given the self-attention keys/values (all positions visible to ``x``)."""
+                cross_k: Tensor, cross_v: Tensor, cross_mask: Tensor, rollouts: int = 1) -> Tensor:
+        """One block given the self-attention keys/values (all positions visible to ``x``).
+
+        With ``rollouts = R > 1``, ``x`` holds ``B * R`` sequences (R rollouts per example, in
+        order) and the cross-attention keys/values hold B: the R rollouts' queries attend to
+        their example's scene together, so the scene keys are stored and read once per example.
+        """
         x = x + self.self_attn.attend(self.norm_self(x), self_k, self_v, self_mask)
-        x = x + self.cross_attn.attend(self.norm_cross(x), cross_k, cross_v, cross_mask)
+        queries = self.norm_cross(x)
+        if rollouts > 1:
+            b_r, length, d = queries.shape
+            grouped = queries.reshape(b_r // rollouts, rollouts * length, d)
+            x = x + self.cross_attn.attend(grouped, cross_k, cross_v, cross_mask).reshape(b_r, length, d)
+        else:
+            x = x + self.cross_attn.attend(queries, cross_k, cross_v, cross_mask)
         return x + self.ffn(self.norm_ffn(x))
 
 
@@ -119,7 +130,8 @@ class SceneEncoding:
 
 @dataclass
 class DecodeState:
-    """KV cache of an incremental decode: per-layer self K/V buffers and cross K/V."""
+    """KV cache of an incremental decode: per-layer self K/V buffers ``[B * R, ...]`` and cross
+    K/V ``[B, ...]`` shared by the R rollouts of each example."""
 
     self_k: list[Tensor]
     self_v: list[Tensor]
@@ -128,6 +140,7 @@ class DecodeState:
     cross_mask: Tensor
     agent_types: Tensor
     agent_valid: Tensor
+    rollouts: int
     step: int = 0
 
 
@@ -249,9 +262,10 @@ class MotionLM(nn.Module):
 
     # -- incremental decoding --------------------------------------------------------------
     def start_decode(self, enc: SceneEncoding, agent_types: Tensor, agent_valid: Tensor, rollouts: int = 1) -> DecodeState:
-        """A KV cache for ``rollouts`` joint samples of each example (batch becomes B * rollouts).
+        """A KV cache for ``rollouts`` joint samples of each example (batch becomes B * rollouts,
+        the rollouts of an example adjacent).
 
-        Cross-attention keys/values are computed once per example and shared by its rollouts.
+        Cross-attention keys/values are computed and stored once per example, shared by its rollouts.
         """
         cfg = self.cfg
         b = enc.tokens.shape[0]
@@ -259,17 +273,18 @@ class MotionLM(nn.Module):
         cross_k, cross_v = [], []
         for block in self.decoder:
             k, v = block.cross_attn.project_key_value(enc.tokens)
-            cross_k.append(k.repeat_interleave(rollouts, dim=0))
-            cross_v.append(v.repeat_interleave(rollouts, dim=0))
+            cross_k.append(k)
+            cross_v.append(v)
         shape = (b * rollouts, heads, cfg.decoder_tokens, head_dim)
         dtype = cross_k[0].dtype
         return DecodeState(
             self_k=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
             self_v=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
             cross_k=cross_k, cross_v=cross_v,
-            cross_mask=enc.valid.repeat_interleave(rollouts, dim=0)[:, None, None, :],
+            cross_mask=enc.valid[:, None, None, :],
             agent_types=agent_types.repeat_interleave(rollouts, dim=0),
             agent_valid=agent_valid.bool().repeat_interleave(rollouts, dim=0),
+            rollouts=rollouts,
         )
 
     def decode_step(self, state: DecodeState, prev_tokens: Tensor | None) -> Tensor:
@@ -292,7 +307,7 @@ class MotionLM(nn.Module):
             state.self_k[i][:, :, t * m:end] = k
             state.self_v[i][:, :, t * m:end] = v
             x = block(x, state.self_k[i][:, :, :end], state.self_v[i][:, :, :end], self_mask,
-                      state.cross_k[i], state.cross_v[i], state.cross_mask)
+                      state.cross_k[i], state.cross_v[i], state.cross_mask, state.rollouts)
         state.step += 1
         return self.head(self.decoder_norm(x))
 

@@ -26,16 +26,22 @@ class SamplingConfig:
 
 
 def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator | None = None) -> Tensor:
-    """One token per row of ``logits [..., V]`` from the smallest set whose probability >= top_p."""
+    """One token per row of ``logits [..., V]`` from the smallest set whose probability >= top_p.
+
+    Sampled by inverting the cumulative distribution with one uniform number per row (cheaper on
+    CPU than ``torch.multinomial``, which draws an exponential per vocabulary entry).
+    """
     flat = logits.reshape(-1, logits.shape[-1]).float() / cfg.temperature
     probs = torch.softmax(flat, dim=-1)
+    order = None
     if cfg.top_p < 1.0:
-        sorted_probs, order = probs.sort(dim=-1, descending=True)
+        probs, order = probs.sort(dim=-1, descending=True)
         # Keep a token when the mass before it is below top_p (the most likely token always stays).
-        keep = (sorted_probs.cumsum(dim=-1) - sorted_probs) < cfg.top_p
-        sorted_probs = sorted_probs * keep
-        probs = torch.zeros_like(probs).scatter_(-1, order, sorted_probs)
-    tokens = torch.multinomial(probs, 1, generator=generator)
+        probs = probs * ((probs.cumsum(dim=-1) - probs) < cfg.top_p)
+    cdf = probs.cumsum(dim=-1)
+    u = torch.rand(cdf.shape[0], 1, generator=generator, device=cdf.device) * cdf[:, -1:]
+    index = torch.searchsorted(cdf, u, right=True).clamp_max(cdf.shape[-1] - 1)
+    tokens = index if order is None else order.gather(-1, index)
     return tokens.view(logits.shape[:-1])
 
 
