@@ -25,11 +25,13 @@ BASELINES = ("constant-velocity", "ctrv")
 
 
 def rollout_bytes(model_cfg) -> int:
-    """Estimated memory of one rollout row while sampling: the per-layer self- and (repeated)
-    cross-attention K/V caches plus one step's attention scores, float32."""
+    """Estimated memory of one rollout row while sampling: the per-layer self-attention K/V cache
+    plus one step's attention scores, float32. (The cross-attention K/V are stored once per
+    example and shared by its rollouts, so they do not grow with the rollouts.)"""
     tokens = model_cfg.scene_tokens + model_cfg.decoder_tokens
     heads = model_cfg.num_heads
-    return 4 * (2 * model_cfg.layers * model_cfg.width * tokens + heads * model_cfg.num_agents * tokens)
+    return 4 * (2 * model_cfg.layers * model_cfg.width * model_cfg.decoder_tokens
+                + heads * model_cfg.num_agents * tokens)
 
 
 def rollout_chunks(examples: int, rollouts: int, row_bytes: int, memory_bytes: int) -> list[int]:
