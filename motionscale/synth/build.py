@@ -14,7 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+import numpy as np
+
 from motionscale.errors import MotionscaleError
+from motionscale.synth.demand import add_parking_arrivals, parking_areas, write_parked_vehicles, write_parking
+from motionscale.synth.network import reshape_plain_network
 from motionscale.synth.presets import RunParams
 from motionscale.synth.runtime import sumo_binary, sumo_home, sumo_tool
 
@@ -25,11 +29,12 @@ class SimulationError(MotionscaleError):
 
 @dataclass(frozen=True)
 class RunFiles:
-    """The files a run's simulation loads."""
+    """The files a run's simulation loads (``additional`` beyond the vehicle types: parking areas)."""
 
     network: Path
     vehicle_types: Path
     routes: tuple[Path, ...]
+    additional: tuple[Path, ...] = ()
 
 
 def _start(command: list[str], workdir: Path) -> subprocess.Popen:
@@ -60,21 +65,47 @@ def write_vehicle_types(params: RunParams, path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
-def build_run_files(params: RunParams, workdir: Path, duration: float) -> RunFiles:
-    """Generate the network and ``duration`` seconds of demand for ``params`` into ``workdir``."""
+def _urban_network(params: RunParams, workdir: Path) -> Path:
+    """netgenerate's topology, reshaped (:mod:`~motionscale.synth.network`), built by netconvert."""
+    plan = params.urban.plan
+    prefix = workdir / "plain"
+    _finish(_start([str(sumo_binary("netgenerate")), *plan.netgenerate_args, "--seed", str(params.seed),
+                    "--no-warnings", "--plain-output-prefix", str(prefix)], workdir),
+            "netgenerate", Path(f"{prefix}.edg.xml"))
+    nodes, edges = reshape_plain_network(plan, prefix, params.seed)
+    network = workdir / "net.net.xml"
+    turnarounds = [] if params.urban.levers.uturns else ["--no-turnarounds.except-deadend"]
+    _finish(_start([str(sumo_binary("netconvert")), "--node-files", str(nodes), "--edge-files", str(edges),
+                    "--crossings.guess", "--roundabouts.guess", "--ramps.guess", "--junctions.corner-detail", "5",
+                    *plan.netconvert_args, *turnarounds, "--seed", str(params.seed), "--no-warnings",
+                    "--output-file", str(network)], workdir),
+            "netconvert", network)
+    return network
+
+
+def build_run_files(params: RunParams, workdir: Path, duration: float, record_start: float | None = None) -> RunFiles:
+    """Generate the network and ``duration`` seconds of demand for ``params`` into ``workdir``.
+
+    ``record_start`` (default: the warm-up's end) is when recording begins; urban runs time their
+    parking manoeuvres after it.
+    """
     workdir.mkdir(parents=True, exist_ok=True)
     network = workdir / "net.net.xml"
-    _finish(_start([str(sumo_binary("netgenerate")), *params.netgenerate_args, "--seed", str(params.seed),
-                    "--no-turnarounds.except-deadend", "--no-warnings", "--output-file", str(network)], workdir),
-            "netgenerate", network)
+    if params.urban is None:
+        _finish(_start([str(sumo_binary("netgenerate")), *params.netgenerate_args, "--seed", str(params.seed),
+                        "--no-turnarounds.except-deadend", "--no-warnings", "--output-file", str(network)], workdir),
+                "netgenerate", network)
+    else:
+        network = _urban_network(params, workdir)
     vtypes = workdir / "vtypes.add.xml"
     write_vehicle_types(params, vtypes)
     random_trips = str(sumo_tool("randomTrips.py"))
     end = f"{duration:.1f}"
+    via = ["--intermediate", str(params.urban.via_edges)] if params.urban and params.urban.via_edges > 0 else []
     commands = {
         workdir / "vehicles.trips.xml": [
             "--insertion-density", f"{params.vehicle_density:.1f}", "--prefix", "v", "--fringe-factor", "5",
-            "--min-distance", "150",
+            "--min-distance", "150", *via,
             "--trip-attributes", 'type="mix" departLane="best" departSpeed="max"',
         ],
     }
@@ -97,4 +128,21 @@ def build_run_files(params: RunParams, workdir: Path, duration: float) -> RunFil
             errors.append(exc)
     if errors:
         raise errors[0]
-    return RunFiles(network=network, vehicle_types=vtypes, routes=tuple(commands))
+    if params.urban is None:
+        return RunFiles(network=network, vehicle_types=vtypes, routes=tuple(commands))
+    return _add_parking(params, workdir, network, vtypes, tuple(commands),
+                        params.warmup_seconds if record_start is None else record_start, duration)
+
+
+def _add_parking(params: RunParams, workdir: Path, network: Path, vtypes: Path, routes: tuple[Path, ...],
+                 record_start: float, duration: float) -> RunFiles:
+    rng = np.random.default_rng(params.seed + 1)
+    areas = parking_areas(network, params.urban.levers.bay_share, rng)
+    if not areas:
+        return RunFiles(network=network, vehicle_types=vtypes, routes=routes)
+    parking = workdir / "parking.add.xml"
+    write_parking(areas, parking)
+    parked = workdir / "parked.rou.xml"
+    free = write_parked_vehicles(params, areas, record_start, duration, parked, rng)
+    add_parking_arrivals(routes[0], areas, free, params.urban.levers.parking_arrivals, record_start, rng)
+    return RunFiles(network=network, vehicle_types=vtypes, routes=(parked, *routes), additional=(parking,))

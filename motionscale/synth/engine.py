@@ -29,9 +29,10 @@ from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import atomic_write
 from motionscale.synth.build import SimulationError, build_run_files
-from motionscale.synth.presets import PRESETS, sample_run_params
+from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, sample_run_params, urban_levers
 from motionscale.synth.runtime import sumo_version
-from motionscale.synth.scenes import CURRENT_INDEX, SceneConfig, build_tracks, choose_avs, cut_segment, make_scene
+from motionscale.synth.scenes import (CURRENT_INDEX, SceneConfig, build_tracks, choose_avs, cut_segment, make_scene,
+                                     smooth_parking)
 from motionscale.synth.simulate import STEP_SECONDS, simulate
 
 SHARD_BASENAME = "synth.tfrecord"
@@ -45,7 +46,7 @@ class SynthConfig:
 
     scenarios: int
     seed: int = 0
-    preset: str = "city"
+    preset: str = DEFAULT_PRESET
     segment_seconds: float = 30.0
     shard_size: int = 32
     segments_per_run: int = 8
@@ -53,12 +54,17 @@ class SynthConfig:
     min_agents: int = 8
     radius: float = 100.0
     max_failed_runs: int = 20
+    levers: tuple[tuple[str, object], ...] = ()  # (name, value) overrides of the urban preset's levers
 
     def __post_init__(self) -> None:
         if self.scenarios < 1:
             raise ConfigError(f"scenarios must be >= 1, got {self.scenarios}")
         if self.preset not in PRESETS:
             raise ConfigError(f"unknown preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
+        if self.levers and self.preset != "urban":
+            raise ConfigError(f"levers ({', '.join(n for n, _ in self.levers)}) apply to the urban preset only, "
+                              f"not {self.preset!r}")
+        urban_levers(self.levers)  # unknown names fail here, before any simulation
         if self.num_steps < CURRENT_INDEX + 2:
             raise ConfigError(f"segment_seconds must be >= {(CURRENT_INDEX + 2) * STEP_SECONDS:.1f} "
                               f"(history of {CURRENT_INDEX + 1} steps plus a future), got {self.segment_seconds}")
@@ -83,7 +89,13 @@ class SynthConfig:
 
     def scene_config(self) -> SceneConfig:
         """How scenes are cut from a run's recording."""
-        return SceneConfig(num_steps=self.num_steps, min_agents=self.min_agents, radius=self.radius)
+        static = urban_levers(self.levers).predict_parked_max if self.preset == "urban" else None
+        return SceneConfig(num_steps=self.num_steps, min_agents=self.min_agents, radius=self.radius,
+                           max_static_predict=static)
+
+    def run_params(self, run_seed: int):
+        """The :class:`~motionscale.synth.presets.RunParams` of the run seeded ``run_seed``."""
+        return sample_run_params(self.preset, run_seed, urban_levers(self.levers) if self.preset == "urban" else None)
 
 
 @dataclass
@@ -124,7 +136,7 @@ def simulate_scenes(config: SynthConfig, run_seed: int, num_segments: int, id_of
     Returns ``(scenes, rejected, simulated_seconds)``; ``rejected`` counts AV choices that found
     no suitable vehicle or too few agents. Raises :class:`SimulationError` if SUMO fails.
     """
-    params = sample_run_params(config.preset, run_seed)
+    params = config.run_params(run_seed)
     scene_config = config.scene_config()
     steps = num_segments * config.num_steps
     with tempfile.TemporaryDirectory(prefix="motionscale-synth-") as tmp:
@@ -132,7 +144,7 @@ def simulate_scenes(config: SynthConfig, run_seed: int, num_segments: int, id_of
         duration = params.warmup_seconds + steps * STEP_SECONDS + 1.0
         files = build_run_files(params, workdir, duration)
         recording = simulate(files, params, steps, workdir)
-    table = build_tracks(recording, scene_config.max_jump)
+    table = build_tracks(smooth_parking(recording), scene_config.max_jump)
     signals = recording.road_map.lane_states(recording.signal_chars)
     rng = np.random.default_rng(run_seed)
     scenes: list[Scene] = []
@@ -198,8 +210,11 @@ def generate_shard(config: SynthConfig, shard: int, out_dir: Path,
 
 
 def _settings(config: SynthConfig) -> dict:
-    return {"format": MANIFEST_FORMAT, **asdict(config), "num_steps": config.num_steps,
-            "current_index": CURRENT_INDEX, "step_seconds": STEP_SECONDS, "num_shards": config.num_shards}
+    settings = {"format": MANIFEST_FORMAT, **asdict(config), "num_steps": config.num_steps,
+                "current_index": CURRENT_INDEX, "step_seconds": STEP_SECONDS, "num_shards": config.num_shards}
+    if not config.levers:
+        del settings["levers"]  # manifests of datasets without levers read as before they existed
+    return json.loads(json.dumps(settings))  # tuples as lists, as the manifest on disk has them
 
 
 def _load_manifest(out_dir: Path, config: SynthConfig) -> dict:

@@ -11,17 +11,24 @@ A :class:`RunParams` is everything one simulation run needs, drawn from a preset
   cars, trucks and buses only.
 - ``mixed``: per run one of city-grid, city-spider, a random planar network
   (``netgenerate --rand``) or highway.
+- ``urban`` (the default): streets shaped like real driving logs (WOMD): irregular grids, random
+  and spider networks with curved streets, roundabouts, fast arterials and a freeway with ramps;
+  cars parked along kerbs and in perpendicular bays (some pull out or in while recorded),
+  signal queues, routes with more turns and U-turns, few cyclists and pedestrians. Every knob
+  is a field of :class:`UrbanLevers` (``motionscale data synth --set NAME=VALUE``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
 from motionscale.errors import ConfigError
+from motionscale.synth.network import NetworkPlan
 
-PRESETS: tuple[str, ...] = ("city", "highway", "mixed")
+PRESETS: tuple[str, ...] = ("urban", "city", "highway", "mixed")
+DEFAULT_PRESET = "urban"
 
 # SUMO's default geometry per vehicle class (length, width, height in metres), jittered per run.
 _VCLASS_GEOMETRY = {
@@ -67,6 +74,112 @@ class RunParams:
     pedestrian_density: float  # pedestrian departures per hour per km of road; 0 = no pedestrians
     warmup_seconds: float
     lanechange_duration: float  # s; SUMO's continuous lane-change so positions never jump sideways
+    urban: UrbanRun | None = None  # the urban preset's network plan, parking and routing draws
+
+
+@dataclass(frozen=True)
+class UrbanLevers:
+    """The knobs of the ``urban`` preset; each one's measured effect is in docs/synth.md.
+
+    Ranges are ``(low, high)`` drawn uniformly per run; shares are probabilities.
+    """
+
+    # Network shape
+    grid_share: float = 0.6  # runs on an irregular grid (else random planar 70%, spider 30%)
+    block_length: tuple[float, float] = (80.0, 180.0)  # m between grid junctions
+    node_jitter: float = 8.0  # m, standard deviation of the junction offsets
+    curvature: float = 0.12  # largest sideways sag of a street as a share of its length
+    roundabout_share: float = 0.25  # of the interior 4-arm grid junctions (at most 2 per run)
+    street_speed: tuple[float, float] = (8.33, 13.89)  # m/s (30-50 km/h)
+    arterial_speed: tuple[float, float] = (16.7, 22.2)  # m/s (60-80 km/h), one row and column of a grid
+    freeway_share: float = 0.35  # grid runs with a freeway and ramps along one side
+    freeway_speed: tuple[float, float] = (25.0, 30.6)  # m/s (90-110 km/h)
+    # Junction control and signal phasing
+    signal_share: float = 0.55  # of junctions with 3+ arms; the rest: priority / stop / all-way stop
+    actuated_share: float = 0.5  # signalised runs with vehicle-actuated (gap-out) programs
+    cycle_seconds: tuple[float, float] = (60.0, 110.0)
+    left_green_seconds: tuple[float, float] = (0.0, 8.0)  # protected left-turn phase (0 = none)
+    # Parking
+    kerb_parking_share: float = 0.7  # of the slow streets (<= 14 m/s, >= 40 m) with a parking lane
+    bay_share: float = 0.25  # of those parking areas laid out as perpendicular bays (a lot)
+    parking_occupancy: tuple[float, float] = (0.55, 0.9)
+    parking_turnover: float = 0.06  # of parked cars that pull out during the recording
+    parking_arrivals: float = 0.04  # of moving cars whose trip ends in a free parking space
+    # Demand and route choice
+    vehicle_density: tuple[float, float] = (180.0, 420.0)  # departures per hour per km of road
+    via_edges: int = 2  # random intermediate edges per trip: routes with more turns
+    uturns: bool = True  # turnarounds allowed at junctions (route choice uses them)
+    route_random_factor: float = 2.0  # SUMO --weights.random-factor: less shortest-path routing
+    # Drivers and agent mix
+    lc_speed_gain: tuple[float, float] = (1.0, 5.0)  # LC2013 eagerness to change lanes for speed
+    passenger_share: float = 0.88
+    truck_share: float = 0.05
+    bus_share: float = 0.02
+    motorcycle_share: float = 0.02
+    bicycle_share: float = 0.03
+    pedestrian_density: tuple[float, float] = (15.0, 45.0)  # departures per hour per km of road
+    # Scene cutting
+    predict_parked_max: int = 1  # parked cars among the tracks_to_predict (WOMD picks moving ones)
+
+
+@dataclass(frozen=True)
+class UrbanRun:
+    """One urban run's draws beyond :class:`RunParams`: network plan, parking and routing."""
+
+    levers: UrbanLevers
+    plan: NetworkPlan
+    parking_occupancy: float
+    via_edges: int
+    route_random_factor: float
+
+
+def lever_names() -> tuple[str, ...]:
+    """Names of the :class:`UrbanLevers` fields."""
+    return tuple(f.name for f in fields(UrbanLevers))
+
+
+def parse_lever(text: str) -> tuple[str, object]:
+    """``"NAME=VALUE"`` (``VALUE`` a number, ``true``/``false`` or ``LOW,HIGH``) -> ``(name, value)``.
+
+    Raises :class:`ConfigError` naming the lever for an unknown name or a value of the wrong kind.
+    """
+    name, sep, raw = text.partition("=")
+    name = name.strip().replace("-", "_")
+    if not sep or name not in lever_names():
+        raise ConfigError(f"--set {text!r}: expected NAME=VALUE with NAME one of {', '.join(lever_names())}")
+    default = getattr(UrbanLevers(), name)
+    try:
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(raw)
+            value: object = raw.lower() in ("true", "1")
+        elif isinstance(default, tuple):
+            low, high = (float(v) for v in raw.split(","))
+            if low > high:
+                raise ValueError(raw)
+            value = (low, high)
+        elif isinstance(default, int):
+            value = int(raw)
+        else:
+            value = float(raw)
+    except ValueError:
+        kind = "LOW,HIGH" if isinstance(default, tuple) else type(default).__name__
+        raise ConfigError(f"--set {name}: {raw!r} is not a {kind} value") from None
+    if (isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0) or (
+            isinstance(value, tuple) and value[0] < 0):
+        raise ConfigError(f"--set {name}: {raw!r} must not be negative")
+    return name, value
+
+
+def urban_levers(overrides: tuple[tuple[str, object], ...] = ()) -> UrbanLevers:
+    """The urban preset's levers with ``overrides`` (``(name, value)`` pairs) applied."""
+    values = {}
+    for name, value in overrides:
+        if name not in lever_names():
+            raise ConfigError(f"unknown lever {name!r}; choose one of {', '.join(lever_names())}")
+        default = getattr(UrbanLevers(), name)
+        values[name] = tuple(value) if isinstance(default, tuple) else value
+    return replace(UrbanLevers(), **values)
 
 
 def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
@@ -131,11 +244,79 @@ def _vehicle_types(rng: np.random.Generator, vclasses: dict[str, float]) -> tupl
     return tuple(types)
 
 
-def sample_run_params(preset: str, seed: int) -> RunParams:
-    """Draw one run's parameters from ``preset`` (see the module docstring) with ``seed``."""
+def _vehicle_types_with(rng: np.random.Generator, vclasses: dict[str, float],
+                        lc_speed_gain: tuple[float, float]) -> tuple[VehicleType, ...]:
+    """:func:`_vehicle_types` with lane-change eagerness from ``lc_speed_gain``; zero-weight classes dropped."""
+    types = _vehicle_types(rng, {c: w for c, w in vclasses.items() if w > 0})
+    return tuple(replace(t, lc_speed_gain=_uniform(rng, *lc_speed_gain)) for t in types)
+
+
+def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> RunParams:
+    if rng.uniform() < levers.grid_share:
+        kind = "grid"
+    else:
+        kind = "rand" if rng.uniform() < 0.7 else "spider"
+    if kind == "grid":
+        shape = ("--grid", "--grid.x-number", str(int(rng.integers(3, 6))), "--grid.y-number",
+                 str(int(rng.integers(3, 6))), "--grid.x-length", f"{_uniform(rng, *levers.block_length):.1f}",
+                 "--grid.y-length", f"{_uniform(rng, *levers.block_length):.1f}",
+                 "--grid.attach-length", f"{_uniform(rng, 0, 120):.1f}")
+    elif kind == "spider":
+        shape = ("--spider", "--spider.arm-number", str(int(rng.integers(4, 7))), "--spider.circle-number",
+                 str(int(rng.integers(2, 4))), "--spider.space-radius", f"{_uniform(rng, *levers.block_length):.1f}",
+                 "--spider.omit-center")
+    else:
+        low = _uniform(rng, *levers.block_length)
+        shape = ("--rand", "--rand.iterations", str(int(rng.integers(25, 50))), "--rand.min-distance",
+                 f"{low:.1f}", "--rand.max-distance", f"{low + _uniform(rng, 50, 120):.1f}",
+                 "--rand.connectivity", f"{_uniform(rng, 0.8, 0.95):.2f}")
+    signal = levers.signal_share
+    rest = 1.0 - signal
+    plan = NetworkPlan(
+        kind=kind,
+        netgenerate_args=shape + ("--default.lanenumber", str(int(rng.integers(1, 3))), "--random-lanenumber",
+                                  "--default.speed", f"{_uniform(rng, *levers.street_speed):.2f}"),
+        node_jitter=levers.node_jitter,
+        curvature=levers.curvature,
+        junction_types=(("traffic_light", signal), ("priority", 0.45 * rest), ("priority_stop", 0.35 * rest),
+                        ("allway_stop", 0.2 * rest)),
+        roundabouts=int(rng.binomial(2, min(1.0, levers.roundabout_share * 2))) if levers.roundabout_share > 0 else 0,
+        roundabout_radius=_uniform(rng, 12.0, 20.0),
+        arterial_speed=_uniform(rng, *levers.arterial_speed) if levers.arterial_speed[1] > 0 else 0.0,
+        arterial_lanes=int(rng.integers(2, 4)),
+        freeway_speed=_uniform(rng, *levers.freeway_speed) if rng.uniform() < levers.freeway_share else 0.0,
+        kerb_parking_share=levers.kerb_parking_share,
+        netconvert_args=(
+            "--tls.default-type", "actuated" if rng.uniform() < levers.actuated_share else "static",
+            "--tls.cycle.time", str(int(_uniform(rng, *levers.cycle_seconds))),
+            "--tls.left-green.time", str(int(_uniform(rng, *levers.left_green_seconds))),
+        ),
+    )
+    mix = {"passenger": levers.passenger_share, "truck": levers.truck_share, "bus": levers.bus_share,
+           "motorcycle": levers.motorcycle_share, "bicycle": levers.bicycle_share}
+    if not any(w > 0 for w in mix.values()):
+        raise ConfigError("urban levers: every vehicle class share is 0")
+    vehicle_types = _vehicle_types_with(rng, mix, levers.lc_speed_gain)
+    urban = UrbanRun(levers=levers, plan=plan, parking_occupancy=_uniform(rng, *levers.parking_occupancy),
+                     via_edges=levers.via_edges, route_random_factor=levers.route_random_factor)
+    return RunParams(
+        seed=int(seed), network=kind, netgenerate_args=plan.netgenerate_args, vehicle_types=vehicle_types,
+        vehicle_density=_uniform(rng, *levers.vehicle_density),
+        pedestrian_density=_uniform(rng, *levers.pedestrian_density),
+        warmup_seconds=_uniform(rng, 60.0, 120.0), lanechange_duration=_uniform(rng, 2.0, 4.0), urban=urban,
+    )
+
+
+def sample_run_params(preset: str, seed: int, levers: UrbanLevers | None = None) -> RunParams:
+    """Draw one run's parameters from ``preset`` (see the module docstring) with ``seed``.
+
+    ``levers`` replaces the urban preset's defaults (other presets have none).
+    """
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     rng = np.random.default_rng(seed)
+    if preset == "urban":
+        return _urban_params(seed, levers or UrbanLevers(), rng)
     if preset == "city":
         network = str(rng.choice(["grid", "spider"], p=[0.65, 0.35]))
     elif preset == "highway":

@@ -24,6 +24,7 @@ Mapping from SUMO:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,8 @@ from motionscale.synth.simulate import STEP_SECONDS, Recording
 
 CURRENT_INDEX = 10  # WOMD: 1.1 s of history at 10 Hz, the current step included
 PEDESTRIAN_SMOOTHING = 9  # steps (0.9 s) of the pedestrian moving average
+PARKING_SWING = 8.0  # m of travel over which a car swings between its lane and a parking space
+STATIC_TRAVEL = 1.0  # m: a track that never gets farther than this from its start is static (parked)
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,7 @@ class SceneConfig:
     min_agents: int = 8
     max_jump: float = 6.0  # m in one step (60 m/s): more is a teleport, not motion
     av_min_travel: float = 10.0  # m: an AV that never moves is not an interesting ego
+    max_static_predict: int | None = None  # static (parked) tracks among tracks_to_predict; None = any
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,6 +101,56 @@ def _moving_average(points: np.ndarray, track: np.ndarray, window: int) -> np.nd
     hi = np.minimum(index + window // 2, last)
     total = np.concatenate([np.zeros((1, 2)), np.cumsum(points, axis=0)])
     return (total[hi + 1] - total[lo]) / (hi - lo + 1)[:, None]
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def smooth_parking(recording: Recording, swing: float = PARKING_SWING) -> Recording:
+    """Parking manoeuvres instead of SUMO's one-step moves between a lane and a parking space.
+
+    SUMO stops a car on its lane and moves it into the space (about 3 m sideways) in one step,
+    and back when it leaves. For each ``recording.parking_events`` entry the largest one-step
+    move of that car within 2 s is that switch, with vector ``J``: a car that parks swings ``J``
+    sideways over the last ``swing`` metres of its approach, finishing one car length before it
+    stops (so it stands parallel to the kerb); a car that pulls out starts in its space and
+    swings back onto the lane over its first ``swing`` metres. Rows are otherwise unchanged.
+    """
+    events = recording.parking_events
+    if events is None or events.size == 0:
+        return recording
+    x, y = recording.x.copy(), recording.y.copy()
+    order = np.lexsort((recording.step, recording.agent))
+    sorted_agent = recording.agent[order]
+    for agent in np.unique(events[:, 1]).tolist():
+        lo, hi = np.searchsorted(sorted_agent, [agent, agent + 1])
+        rows = order[lo:hi]
+        steps = recording.step[rows]
+        step_move = np.hypot(np.diff(x[rows]), np.diff(y[rows]))
+        length = float(recording.extent[agent, 0])
+        for event_step, kind in events[events[:, 1] == agent][:, [0, 2]].tolist():
+            near = np.flatnonzero(np.abs(steps[1:] - event_step) <= 20)
+            if near.size == 0:
+                continue
+            k = int(near[np.argmax(step_move[near])])
+            if step_move[k] < 1.0:
+                continue
+            jump = np.array([x[rows[k + 1]] - x[rows[k]], y[rows[k + 1]] - y[rows[k]]])
+            travel = np.where(np.arange(step_move.size) == k, 0.0, step_move)
+            arc = np.concatenate([[0.0], np.cumsum(travel)])
+            if kind > 0:  # parks: rows up to k approach the space
+                side = rows[: k + 1]
+                weight = _smoothstep((swing + length - (arc[k] - arc[: k + 1])) / swing)
+                x[side] += weight * jump[0]
+                y[side] += weight * jump[1]
+            else:  # pulls out: rows from k + 1 leave the space
+                side = rows[k + 1:]
+                weight = 1.0 - _smoothstep((arc[k + 1:] - arc[k + 1]) / swing)
+                x[side] -= weight * jump[0]
+                y[side] -= weight * jump[1]
+    return dataclasses.replace(recording, x=x, y=y)
 
 
 def build_tracks(recording: Recording, max_jump: float, smooth_steps: int = PEDESTRIAN_SMOOTHING) -> TrackTable:
@@ -219,7 +273,13 @@ def make_scene(segment: Segment, av_row: int, table: TrackTable, recording: Reco
     full = segment.valid[keep].all(axis=1)
     now = distance[keep, config.current_index]
     order = np.lexsort((now, ~(keep == av_row)))
-    predict = order[full[order]][: config.max_predict]
+    predict = order[full[order]]
+    if config.max_static_predict is not None:
+        # WOMD's tracks_to_predict are chosen among agents worth predicting, not parked cars.
+        xy = segment.state[keep[predict], :, :2]
+        static = np.hypot(*(xy - xy[:, :1]).transpose(2, 0, 1)).max(axis=1) < STATIC_TRAVEL
+        predict = predict[~static | (np.cumsum(static) <= config.max_static_predict)]
+    predict = predict[: config.max_predict]
     tracks = Tracks(segment.state[keep], segment.valid[keep], table.track_ids[rows],
                     recording.object_type[table.track_agent[rows]])
 

@@ -32,6 +32,9 @@ class Recording:
     north) and ``speed`` (m/s). Per agent: ``object_type`` (WOMD codes), ``vclass`` (SUMO vehicle
     class), ``extent [A, 3]`` (length, width, height). ``signal_chars [T, L]`` holds the SUMO
     signal character of every signalled connection per step (see :class:`RoadMap`).
+    ``parking_events`` lists the steps at which an agent entered or left a parking space (SUMO
+    moves it between lane and space in one step; :func:`~motionscale.synth.scenes.smooth_parking`
+    turns that into a manoeuvre).
     """
 
     num_steps: int
@@ -46,6 +49,7 @@ class Recording:
     extent: np.ndarray
     signal_chars: np.ndarray
     road_map: RoadMap
+    parking_events: np.ndarray | None = None  # [E, 3] (step, agent, +1 parked / -1 pulled out)
 
 
 def _object_type(vclass: str) -> int:
@@ -72,7 +76,7 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
     command = [
         str(sumo_binary("sumo")), "--net-file", str(files.network),
         "--route-files", ",".join(str(p) for p in files.routes),
-        "--additional-files", str(files.vehicle_types),
+        "--additional-files", ",".join(str(p) for p in (files.vehicle_types, *files.additional)),
         "--step-length", f"{STEP_SECONDS}", "--begin", "0", "--seed", str(params.seed),
         "--lanechange.duration", f"{params.lanechange_duration:.2f}",
         # A collision removes both parties (their tracks end) rather than teleporting them.
@@ -80,6 +84,9 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         "--ignore-route-errors", "--xml-validation", "never", "--no-step-log", "--no-warnings",
         "--duration-log.disable", "--error-log", str(error_log),
     ]
+    if params.urban is not None and params.urban.route_random_factor > 1.0:
+        # Disturbed edge weights: routes are not all shortest paths (more varied turns).
+        command += ["--weights.random-factor", f"{params.urban.route_random_factor:.2f}"]
     try:
         ls.start(command)
     except ls.TraCIException as exc:
@@ -96,10 +103,26 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         signal_ids = road_map.signal_ids
         get_signal = ls.trafficlight.getRedYellowGreenState
         signals = []
+        # A parked car does not move: its row is read once and repeated, so a street lined with
+        # parked cars costs no libsumo calls per step.
+        parked: dict[str, tuple[int, float, float, float, float]] = {}
+        to_cache = {name for name in ls.vehicle.getIDList() if ls.vehicle.isStoppedParking(name)}
+        events: list[tuple[int, int]] = []
         for step in range(num_steps):
             ls.simulationStep()
+            starting = ls.simulation.getParkingStartingVehiclesIDList()
+            for name in ls.simulation.getParkingEndingVehiclesIDList():
+                parked.pop(name, None)
+                to_cache.discard(name)
+                if name in index:
+                    events.append((step, index[name], -1))
+            to_cache.update(starting)
             for ids, position, angle, speed, type_of in domains:
                 for name in ids():
+                    cached = parked.get(name)
+                    if cached is not None:
+                        rows.append((step, *cached))
+                        continue
                     agent = index.get(name)
                     if agent is None:
                         type_id = type_of(name)
@@ -112,7 +135,12 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
                         vclasses.append(vclass)
                         extents.append(extent)
                     x, y = position(name)
-                    rows.append((step, agent, x, y, angle(name), speed(name)))
+                    row = (agent, x, y, angle(name), speed(name))
+                    rows.append((step, *row))
+                    if name in to_cache:
+                        parked[name] = row[:4] + (0.0,)
+                        to_cache.discard(name)
+            events += [(step, index[name], 1) for name in starting if name in index]
             signals.append("".join(get_signal(tls) for tls in signal_ids))
     except ls.TraCIException as exc:
         raise SimulationError(f"SUMO failed during the run: {_last_error(error_log) or exc}") from None
@@ -125,4 +153,5 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         x=table[:, 2], y=table[:, 3], angle=table[:, 4], speed=table[:, 5],
         object_type=np.array([_object_type(v) for v in vclasses], np.int8), vclass=tuple(vclasses),
         extent=np.asarray(extents, np.float64).reshape(-1, 3), signal_chars=chars, road_map=road_map,
+        parking_events=np.asarray(events, np.int64).reshape(-1, 3),
     )
