@@ -2,17 +2,25 @@
 
 Each group lives beside the code it drives (``motionscale/<stage>/commands.py``) and exposes
 ``register(subparsers)``; heavy imports happen inside the command functions so ``--help`` is fast.
-Any :class:`~motionscale.errors.MotionscaleError` is printed as one line and exits with status 2.
+Any :class:`~motionscale.errors.MotionscaleError`, and any :class:`OSError` (a full disk, a
+missing permission, an output path that is a file), is printed as one line and exits with status
+2. SIGTERM ends a command like Ctrl-C does, through the ``finally`` blocks, so temporary files
+and folders are removed (exit status 143).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import math
+import os
+import signal
 import sys
+import threading
 
 from motionscale import __version__
-from motionscale.errors import MotionscaleError
+from motionscale.errors import MotionscaleError, describe_os_error
 
 COMMAND_GROUPS = (
     "motionscale.data.commands",
@@ -23,6 +31,28 @@ COMMAND_GROUPS = (
     "motionscale.evaluate.commands",
     "motionscale.demo",
 )
+
+
+def positive_float(text: str) -> float:
+    """argparse ``type``: a finite number > 0 (argparse reports anything else as a usage error)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """argparse ``type``: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,13 +74,48 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with _sigterm_unwinds():
+            return int(args.func(args) or 0)
     except MotionscaleError as exc:
         print(f"motionscale: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        # The reader of stdout went away (`| head`): not an error of the command. Point stdout at
+        # /dev/null so the interpreter's final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+    except OSError as exc:
+        print(f"motionscale: error: {describe_os_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("motionscale: interrupted", file=sys.stderr)
         return 130
+
+
+class _Terminated(BaseException):
+    """Raised by the SIGTERM handler; a BaseException so ``except Exception`` does not swallow it."""
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    # Python's default SIGTERM ends the process at once, skipping the cleanup of temporary
+    # folders and files; raising instead runs it. A command may install its own handler.
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    except _Terminated:
+        print("motionscale: terminated", file=sys.stderr)
+        raise SystemExit(128 + signal.SIGTERM) from None
+    finally:
+        if previous is not None:  # None: a handler installed outside Python, which cannot be restored
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
-"""Typed exceptions. The CLI prints any :class:`MotionscaleError` as one line and exits with 2."""
+"""Typed exceptions, and the checks of output paths that raise them. The CLI prints any
+:class:`MotionscaleError` as one line and exits with 2."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 
 class MotionscaleError(Exception):
@@ -55,3 +57,68 @@ class SchemaError(DataError):
 
 class ConfigError(MotionscaleError):
     """An unknown or out-of-range configuration setting; the message names the field."""
+
+
+class OutputError(MotionscaleError):
+    """An output path that cannot be written: a file where a folder is needed or the reverse, a
+    path below a file, or a folder without write permission. Names the option and the path."""
+
+    def __init__(self, message: str, *, path: str | os.PathLike, option: str | None = None) -> None:
+        self.message = message
+        self.path = os.fspath(path)
+        self.option = option
+        super().__init__(f"{option} {self.path}: {message}" if option else f"{self.path}: {message}")
+
+
+def _check_writable_folder(folder: Path, target: Path, option: str | None) -> None:
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write in {folder} (no permission)", path=target, option=option)
+
+
+def _check_creatable(target: Path, option: str | None) -> None:
+    """``target`` does not exist: its first existing ancestor must be a folder we may write in."""
+    probe = target.absolute().parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"{probe} is a file, not a folder", path=target, option=option)
+    _check_writable_folder(probe, target, option)
+
+
+def check_output_file(path: str | os.PathLike, option: str | None = None) -> Path:
+    """Refuse (:class:`OutputError`) an output file path that cannot be written, before any work
+    is done: an existing folder, a path below a file, an unwritable file or folder. Creates
+    nothing; returns the path."""
+    target = Path(path)
+    if target.is_dir():
+        raise OutputError("is a folder; give a file name", path=target, option=option)
+    if target.exists():
+        if not os.access(target, os.W_OK) or not os.access(target.absolute().parent, os.W_OK | os.X_OK):
+            raise OutputError("cannot be replaced (no permission)", path=target, option=option)
+    else:
+        _check_creatable(target, option)
+    return target
+
+
+def check_output_dir(path: str | os.PathLike, option: str | None = None) -> Path:
+    """Refuse (:class:`OutputError`) an output folder path that cannot be written, before any
+    work is done: an existing file, a path below a file, an unwritable folder. Creates nothing;
+    returns the path."""
+    target = Path(path)
+    if target.exists():
+        if not target.is_dir():
+            raise OutputError("is a file, not a folder", path=target, option=option)
+        _check_writable_folder(target, target, option)
+    else:
+        _check_creatable(target, option)
+    return target
+
+
+def describe_os_error(exc: OSError) -> str:
+    """One line for an :class:`OSError` (full disk, permissions, a path that is a file ...),
+    naming the file(s) when the error knows them."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if isinstance(exc, (FileExistsError, NotADirectoryError)):
+        reason += " (a file is where a folder is needed)"
+    names = [os.fspath(n) for n in (exc.filename, exc.filename2) if n is not None]
+    return f"{' -> '.join(map(str, names))}: {reason}" if names else reason

@@ -7,6 +7,8 @@ import argparse
 import json
 import sys
 
+from motionscale.cli import positive_float
+
 
 def _add_read_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("paths", nargs="+", metavar="PATH",
@@ -39,6 +41,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     else:
         print(format_summary(total, summaries if args.per_scenario else None))
     _report_skipped(stats)
+    if not summaries and not stats.skipped:
+        print(f"motionscale: note: no scenario in {' '.join(args.paths)} (the files hold no records)", file=sys.stderr)
     return 0
 
 
@@ -46,8 +50,10 @@ def cmd_show(args: argparse.Namespace) -> int:
     """Draw one scenario's bird's-eye view to an image file."""
     from motionscale.data.sources import ReadStats, read_scenes
     from motionscale.errors import DataError
+    from motionscale.errors import check_output_file
     from motionscale.viz.scene_plot import save_scene_plot
 
+    check_output_file(args.out, "--out")
     stats = ReadStats()
     chosen = None
     seen = []
@@ -94,7 +100,7 @@ def register(subparsers) -> None:
     _add_read_options(show)
     show.add_argument("--scenario", metavar="ID", help="scenario id to draw (default: the first)")
     show.add_argument("--out", required=True, metavar="FILE", help="image file to write (.png, .pdf, .svg)")
-    show.add_argument("--radius", type=float, metavar="M", help="half-width of the view in metres (default: fit)")
+    show.add_argument("--radius", type=positive_float, metavar="M", help="half-width of the view in metres, > 0 (default: fit)")
     show.add_argument("--current-index", type=int, metavar="T", help="draw at this step instead of the scene's current step")
     show.set_defaults(func=cmd_show)
 

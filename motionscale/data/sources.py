@@ -2,21 +2,69 @@
 
 :func:`read_scenes` takes any mix of WOMD Scenario TFRecords, WOMD tf.Example TFRecords (told
 apart per record), Argoverse 2 scenario parquet files and folders of either, and yields
-:class:`~motionscale.data.scene.Scene` objects. :func:`write_scenes` writes scenes as WOMD
+:class:`~motionscale.data.scene.Scene` objects. A ``data synth`` output folder is read only when
+its manifest says it is complete and every shard it lists is there (a killed run leaves it
+incomplete); its shard files named one by one, or by a glob, are read as given. :func:`write_scenes` writes scenes as WOMD
 Scenario TFRecords, the toolkit's interchange format.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Iterable, Iterator
+
+import numpy as np
 
 from motionscale.data.scene import Scene
 from motionscale.data.tfrecord import ReadStats, expand_paths, iter_records, write_records
 from motionscale.errors import DataError
 
 _AV2_SUFFIX = ".parquet"
+MAX_ABS_VALUE = 1e9
+"""Largest magnitude read as a track state or map point value; beyond it a value is read as NaN
+and so treated like any non-finite value (the example builder skips windows that hold one, with
+``non_finite_state``). 1e9 m is far beyond any map frame (UTM northings stay below 1e7 m) yet small
+enough that no difference, distance or sum of such values overflows the float32 of the shards."""
+
+
+def synth_manifest(folder: str | os.PathLike) -> dict | None:
+    """The manifest of a ``motionscale data synth`` output folder, or None when ``folder`` has no
+    synth manifest (no ``manifest.json``, another kind, or one that does not parse)."""
+    from motionscale.synth.engine import MANIFEST_FORMAT, MANIFEST_NAME
+
+    path = Path(folder) / MANIFEST_NAME
+    if not path.is_file():
+        return None
+    try:
+        content = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    settings = content.get("settings") if isinstance(content, dict) else None
+    return content if isinstance(settings, dict) and settings.get("format") == MANIFEST_FORMAT else None
+
+
+def check_synth_folder(folder: str | os.PathLike) -> None:
+    """Refuse (:class:`DataError`) a ``data synth`` output folder that a killed or failed run
+    left incomplete: its manifest not marked complete, or a shard it lists missing. A folder
+    without a synth manifest passes."""
+    from motionscale.synth.engine import MANIFEST_NAME, shard_path
+
+    manifest = synth_manifest(folder)
+    if manifest is None:
+        return
+    num_shards = manifest["settings"].get("num_shards")
+    if not isinstance(num_shards, int) or num_shards < 1:
+        raise DataError("synth manifest without a valid settings.num_shards", path=Path(folder) / MANIFEST_NAME,
+                        field="settings.num_shards")
+    missing = [p for p in (shard_path(Path(folder), k, num_shards) for k in range(num_shards)) if not p.is_file()]
+    if manifest.get("complete") is not True or missing:
+        what = f"{len(missing)} of {num_shards} shards missing, first {missing[0].name}" if missing else \
+            "its manifest is not marked complete"
+        raise DataError(f"incomplete `data synth` output ({what}); re-run `motionscale data synth` with the same "
+                        f"settings to complete it, or name the shard files to read only those present "
+                        f"({Path(folder) / 'synth.tfrecord-*'})", path=folder)
 
 
 def split_sources(paths: Iterable[str | os.PathLike]) -> tuple[list[str], list[Path]]:
@@ -38,6 +86,8 @@ def split_sources(paths: Iterable[str | os.PathLike]) -> tuple[list[str], list[P
                 raise DataError("directory holds neither *.tfrecord* files nor AV2 scenario parquet files", path=path)
             av2.extend(found)
         else:
+            if path.is_dir():
+                check_synth_folder(path)
             tfrecords.append(os.fspath(raw))
     return tfrecords, av2
 
@@ -67,12 +117,14 @@ def read_scenes(
         for record in iter_records(tfrecords, skip_corrupt=skip_corrupt, stats=stats):
             try:
                 convert = converters[detect_layout(record.data, path=record.path, record=record.index)]
-                yield convert(record.data, path=record.path, record=record.index)
+                scene = mark_unrepresentable(convert(record.data, path=record.path, record=record.index))
             except DataError as error:
                 if not skip_corrupt:
                     raise
                 stats.records -= 1
                 stats.skip(error)
+            else:
+                yield scene
     for parquet in av2:
         try:
             scene = read_av2_scenario(parquet)
@@ -82,7 +134,25 @@ def read_scenes(
             stats.skip(error)
             continue
         stats.records += 1
-        yield scene
+        yield mark_unrepresentable(scene)
+
+
+def mark_unrepresentable(scene: Scene) -> Scene:
+    """``scene``, or a copy of it with every track state and map point value beyond
+    :data:`MAX_ABS_VALUE` set to NaN."""
+    import dataclasses
+
+    def cleaned(array: np.ndarray) -> np.ndarray | None:
+        with np.errstate(invalid="ignore"):
+            huge = np.abs(array) > MAX_ABS_VALUE
+        return np.where(huge, np.nan, array) if huge.any() else None
+
+    state, points = cleaned(scene.tracks.state), cleaned(scene.map_features.points)
+    if state is not None:
+        scene = dataclasses.replace(scene, tracks=dataclasses.replace(scene.tracks, state=state))
+    if points is not None:
+        scene = dataclasses.replace(scene, map_features=dataclasses.replace(scene.map_features, points=points))
+    return scene
 
 
 def write_scenes(path: str | os.PathLike, scenes: Iterable[Scene], *, compression: str | None = None) -> int:
@@ -92,4 +162,5 @@ def write_scenes(path: str | os.PathLike, scenes: Iterable[Scene], *, compressio
     return write_records(path, (scene_to_scenario_bytes(s) for s in scenes), compression=compression)
 
 
-__all__ = ["ReadStats", "expand_paths", "read_scenes", "split_sources", "write_scenes"]
+__all__ = ["ReadStats", "check_synth_folder", "expand_paths", "read_scenes", "split_sources", "synth_manifest",
+           "mark_unrepresentable", "write_scenes"]

@@ -12,7 +12,7 @@ HELP = {
             "sources) or scenario files / folders of any source (every scene)",
     "rollouts": "joint rollouts R sampled per example",
     "modes": "modes K for minADE / minFDE / wADE",
-    "womd_modes": "modes K for the WOMD metrics (the op uses at most 6)",
+    "womd_modes": "modes K for the WOMD metrics (at most 6: the official config scores 6 predictions)",
     "top_p": "nucleus sampling mass",
     "temperature": "sampling temperature",
     "batch": "examples per batch",
@@ -92,6 +92,20 @@ def _write_plots(folder: str, plotted, config) -> list[str]:
     return written
 
 
+def _check_womd_modes(womd_modes: int) -> None:
+    """Refuse a K the WOMD metrics would not use: the official config scores at most
+    ``max_predictions`` (6) trajectories per agent and drops the rest, so K = 8 would be reported
+    while 6 were scored."""
+    from motionscale.errors import ConfigError
+    from motionscale.metrics import MotionMetricsConfig
+
+    limit = MotionMetricsConfig().max_predictions
+    if womd_modes > limit:
+        raise ConfigError(f"--womd-modes {womd_modes}: the WOMD motion metrics score at most {limit} modes per agent "
+                          f"(the official config's max_predictions); use --modes for K = {womd_modes} in "
+                          "minADE / minFDE / wADE")
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Run the evaluation and print / write the result."""
     import json
@@ -100,7 +114,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from motionscale.errors import ConfigError, DataError
+    from motionscale.errors import ConfigError, DataError, check_output_dir, check_output_file
     from motionscale.evaluate.evaluator import run_evaluation, summarize
     from motionscale.evaluate.predictors import BaselinePredictor
     from motionscale.evaluate.report import format_report
@@ -110,6 +124,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     if (args.checkpoint is None) == (args.baseline is None):
         raise ConfigError("give exactly one of --checkpoint RUN and --baseline NAME")
+    _check_womd_modes(args.womd_modes)
+    # Checked before the work, so a finished evaluation is not lost to an unwritable path.
+    if args.out:
+        check_output_file(args.out, "--out")
+    if args.plots:
+        check_output_dir(args.plots, "--plots")
     if args.checkpoint is not None:
         predictor, config, description = _load_model(args)
         data = open_eval_data(args.data, config)

@@ -65,10 +65,12 @@ class EvalData:
 
 
 def is_shard_directory(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a prepared shard directory (it has a manifest)."""
+    """Whether ``path`` is a prepared shard directory (it has a manifest that is not the one
+    ``data synth`` writes beside its scenario files)."""
+    from motionscale.data.sources import synth_manifest
     from motionscale.shards.store import MANIFEST
 
-    return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
+    return Path(path).is_dir() and (Path(path) / MANIFEST).is_file() and synth_manifest(path) is None
 
 
 def open_eval_data(paths: list[str], config: ExampleConfig | None) -> EvalData:

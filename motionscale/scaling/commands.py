@@ -6,6 +6,8 @@ import argparse
 import json
 import math
 
+from motionscale.cli import non_negative_int
+
 
 def register(subparsers) -> None:
     """Add the ``fit`` command group (isoflop, parametric, isoloss, crossover)."""
@@ -45,7 +47,7 @@ def register(subparsers) -> None:
     )
     par.add_argument("runs", help="runs table (.csv or .parquet) with params, examples, loss")
     par.add_argument("--y", default="loss", help="loss column (default: loss)")
-    par.add_argument("--bootstrap", type=int, default=0, metavar="N",
+    par.add_argument("--bootstrap", type=non_negative_int, default=0, metavar="N",
                      help="bootstrap resamples for intervals (default 0: delta method)")
     par.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     par.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -101,10 +103,19 @@ def _num(value, fmt: str = ".4g") -> str:
     return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) else format(value, fmt)
 
 
+def _check_plots(args: argparse.Namespace) -> None:
+    """Refuse an unwritable ``--plots`` folder before the fit (one line, exit 2)."""
+    if getattr(args, "plots", None):
+        from motionscale.errors import check_output_dir
+
+        check_output_dir(args.plots, "--plots")
+
+
 def _isoflop(args: argparse.Namespace) -> int:
     from motionscale.scaling.isoflop import isoflop_from_table
     from motionscale.scaling.table import read_runs, training_compute
 
+    _check_plots(args)
     table = read_runs(args.runs)
     result = isoflop_from_table(
         table, x=args.x, y=args.y, y_sigma=args.y_sigma, rtol=args.rtol,
@@ -159,7 +170,7 @@ def _isoflop(args: argparse.Namespace) -> int:
 
 
 def _parametric(args: argparse.Namespace) -> int:
-    from motionscale.scaling.parametric import parametric_from_table
+    from motionscale.scaling.parametric import MAX_CONDITION, parametric_from_table
     from motionscale.scaling.table import read_runs
 
     fit = parametric_from_table(read_runs(args.runs), y=args.y, bootstrap=args.bootstrap,
@@ -172,8 +183,14 @@ def _parametric(args: argparse.Namespace) -> int:
           f"Huber delta {payload['huber_delta']:g}; errors: {payload['errors']})")
     for name in ("E", "A", "B", "alpha", "beta", "n_opt_exponent", "d_opt_exponent"):
         print(f"{name:>15} = {payload[name]:.5g} ± {_num(payload[name + '_sigma'], '.2g')}")
+    design = payload["design"]
     print(f"converged: {payload['converged']} (gradient norm {payload['gradient_norm']:.2e}, "
           f"objective {payload['objective']:.4g})")
+    print(f"design: {design['distinct_points']} distinct (N, D) points, {design['distinct_params']} N values, "
+          f"{design['distinct_examples']} D values; Jacobian condition number {payload['condition_number']:.3g}")
+    if not payload["identified"]:
+        print(f"warning: the fit is ill-conditioned (condition number above {MAX_CONDITION:g}): alpha and beta are "
+              "not identified by these runs and their errors are not meaningful")
     return 0
 
 
@@ -181,6 +198,7 @@ def _isoloss(args: argparse.Namespace) -> int:
     from motionscale.scaling.isoloss import isoloss_from_tables
     from motionscale.scaling.table import read_runs
 
+    _check_plots(args)
     a, b = read_runs(args.a), read_runs(args.b)
     result = isoloss_from_tables(a, b, x=args.x, y=args.y, y_sigma=args.y_sigma, levels=args.levels)
     payload = result.to_dict()
@@ -209,6 +227,7 @@ def _crossover(args: argparse.Namespace) -> int:
     from motionscale.scaling.isoloss import crossovers_from_table
     from motionscale.scaling.table import read_runs
 
+    _check_plots(args)
     table = read_runs(args.table)
     result = crossovers_from_table(table, metric=args.metric, x=args.x, model=args.model,
                                    y_sigma=args.y_sigma, higher_is_better=args.higher_is_better)

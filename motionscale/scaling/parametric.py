@@ -11,6 +11,15 @@ therefore divided by ``delta^2`` (so a residual of ``delta`` costs 1/2), ``ftol`
 near machine precision, and the final gradient norm of the *unscaled* objective is reported and
 checked against ``1e-6 * delta * n`` (each run contributes at most ``delta`` to a component).
 
+Identifiability: the design must pin down all five parameters. With fewer than three distinct
+values of N, ``A``, ``alpha`` and ``E`` trade off exactly (two values of ``A/N^alpha`` fit any
+alpha), likewise ``B``, ``beta`` and D; with ``ln D`` an affine function of ``ln N`` the two terms
+cannot be told apart; duplicated rows add no point. Such designs are refused before the fit
+(:func:`check_design`), so the optimiser's ``converged`` and the tiny sigmas of a flat direction
+are never reported as a result. Past those counts, ``condition_number`` (of the Jacobian of
+``ln L_hat`` at the optimum, columns scaled to unit norm) is reported; above
+:data:`MAX_CONDITION` the fit is flagged ``identified: false``.
+
 Starts: the objective is evaluated, vectorised, on a grid of initialisations; L-BFGS-B runs from the
 best few; the lowest end point wins.
 
@@ -38,6 +47,14 @@ from motionscale.errors import SchemaError
 from motionscale.scaling.table import RunsTable
 
 HUBER_DELTA = 1e-3
+MIN_POINTS = 6
+"""Distinct (N, D) points the fit needs: five parameters and one residual degree of freedom."""
+MIN_DISTINCT = 3
+"""Distinct values of N (and of D) that identify ``alpha`` (``beta``) next to ``A`` and ``E``."""
+MAX_CONDITION = 1e6
+"""Largest Jacobian condition number of an identified fit. Well-spread designs of 9-100 runs give
+~1e2; designs whose exponents are not identified give ~1e8 (N and D nearly collinear) to ~1e16
+(one or two distinct N)."""
 PARAM_NAMES = ("a", "b", "e", "alpha", "beta")
 # Chinchilla's grid, thinned: it is only used to pick the starts of the local searches.
 DEFAULT_GRID = {
@@ -121,6 +138,65 @@ def _minimise(starts, ln_n, ln_d, ln_l, delta):
     return best
 
 
+def _distinct(values: np.ndarray) -> np.ndarray:
+    # ln values rounded to 1e-9: the same N written with a few more digits is the same point.
+    return np.round(np.log(np.asarray(values, np.float64)), 9)
+
+
+def design_summary(n: np.ndarray, d: np.ndarray) -> dict:
+    """``{"runs", "distinct_params", "distinct_examples", "distinct_points", "collinear"}`` of a
+    design; ``collinear``: ``ln D`` is an affine function of ``ln N`` over the distinct points."""
+    ln_n, ln_d = _distinct(n), _distinct(d)
+    points = np.unique(np.stack([ln_n, ln_d], axis=1), axis=0)
+    centred = points - points.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False) if len(points) > 1 else np.zeros(2)
+    collinear = bool(len(points) > 1 and sv[-1] <= 1e-9 * max(sv[0], 1e-300))
+    return {"runs": int(len(ln_n)), "distinct_params": int(np.unique(ln_n).size),
+            "distinct_examples": int(np.unique(ln_d).size), "distinct_points": int(len(points)),
+            "collinear": collinear}
+
+
+def design_problems(design: dict) -> list[str]:
+    """Why a :func:`design_summary` cannot identify the five parameters (empty when it can)."""
+    problems = []
+    if design["distinct_points"] < MIN_POINTS:
+        problems.append(f"{design['distinct_points']} distinct (params, examples) points in {design['runs']} runs; "
+                        f"the fit needs at least {MIN_POINTS} (repeated rows add none)")
+    for key, name, symbol, term in (("distinct_params", "params", "alpha", "A/N^alpha"),
+                                    ("distinct_examples", "examples", "beta", "B/D^beta")):
+        if design[key] < MIN_DISTINCT:
+            problems.append(f"{design[key]} distinct {name} value(s): {symbol} is not identified (needs at least "
+                            f"{MIN_DISTINCT}; on fewer, {term} + E fits any exponent)")
+    # A line with one coordinate fixed is already reported by the counts above.
+    if design["collinear"] and min(design["distinct_params"], design["distinct_examples"]) >= MIN_DISTINCT:
+        problems.append("examples is a power of params over every run (ln D affine in ln N): the N and D "
+                        "terms cannot be told apart; vary them independently")
+    return problems
+
+
+def check_design(n: np.ndarray, d: np.ndarray, *, path: str | None = None) -> dict:
+    """The :func:`design_summary` of runs ``(n, d)``; raises :class:`SchemaError` listing every
+    reason the design cannot identify ``alpha`` or ``beta``."""
+    design = design_summary(n, d)
+    problems = design_problems(design)
+    if problems:
+        raise SchemaError("the parametric fit cannot be made: " + "; ".join(problems), path=path)
+    return design
+
+
+def condition_number(theta: np.ndarray, n: np.ndarray, d: np.ndarray) -> float:
+    """Condition number of the Jacobian of ``ln L_hat`` in ``(a, b, e, alpha, beta)`` at the
+    runs, columns scaled to unit norm (so it measures near-dependence, not units)."""
+    ln_n, ln_d = np.log(n), np.log(d)
+    w = softmax(_terms(np.asarray(theta, float), ln_n, ln_d), axis=-1)
+    jac = np.stack([w[:, 0], w[:, 1], w[:, 2], -w[:, 0] * ln_n, -w[:, 1] * ln_d], axis=1)
+    norms = np.linalg.norm(jac, axis=0)
+    if np.any(norms == 0):
+        return float("inf")
+    sv = np.linalg.svd(jac / norms, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+
+
 @dataclass(frozen=True)
 class ParametricFit:
     """Fitted ``L = E + A/N^alpha + B/D^beta`` with convergence diagnostics and errors."""
@@ -132,6 +208,13 @@ class ParametricFit:
     n_runs: int
     cov: np.ndarray
     bootstrap: np.ndarray | None
+    design: dict
+    condition_number: float
+
+    @property
+    def identified(self) -> bool:
+        """Whether the Jacobian at the optimum is well conditioned (:data:`MAX_CONDITION`)."""
+        return self.condition_number <= MAX_CONDITION
 
     @property
     def E(self) -> float:
@@ -197,7 +280,8 @@ class ParametricFit:
         out = {name: float(v) for name, v in zip(names, values)}
         out.update(
             n_runs=self.n_runs, objective=self.objective, gradient_norm=self.gradient_norm,
-            converged=self.converged, huber_delta=HUBER_DELTA,
+            converged=self.converged, huber_delta=HUBER_DELTA, design=dict(self.design),
+            condition_number=self.condition_number, identified=self.identified,
         )
         if self.bootstrap is not None:
             draws = self._derived(self.bootstrap)
@@ -239,10 +323,15 @@ def fit_parametric(
     starts: int = 8,
     delta: float = HUBER_DELTA,
 ) -> ParametricFit:
-    """Fit the parametric law to runs ``(n, d, loss)``; ``bootstrap`` resamples for intervals."""
+    """Fit the parametric law to runs ``(n, d, loss)``; ``bootstrap`` resamples for intervals.
+
+    Raises :class:`SchemaError` for a design that cannot identify the parameters
+    (:func:`check_design`) and :class:`ValueError` for a negative ``bootstrap``.
+    """
+    if bootstrap < 0:
+        raise ValueError(f"bootstrap must be >= 0, got {bootstrap}")
     ln_n, ln_d, ln_l = (np.log(np.asarray(v, dtype=np.float64)) for v in (n, d, loss))
-    if len(ln_l) < 6:
-        raise ValueError("the parametric fit needs at least 6 runs (5 parameters)")
+    design = check_design(n, d)
     grid = DEFAULT_GRID if grid is None else grid
     start_points = _grid_starts(ln_n, ln_d, ln_l, grid, starts, delta)
     best = _minimise(start_points, ln_n, ln_d, ln_l, delta)
@@ -263,12 +352,14 @@ def fit_parametric(
             idx = rng.integers(0, len(ln_l), len(ln_l))
             draws[i] = _minimise(boot_starts, ln_n[idx], ln_d[idx], ln_l[idx], delta).x
     cov = _gauss_newton_cov(best.x, ln_n, ln_d, ln_l)
-    return ParametricFit(best.x.copy(), value, grad_norm, converged, len(ln_l), cov, draws)
+    return ParametricFit(best.x.copy(), value, grad_norm, converged, len(ln_l), cov, draws, design,
+                         condition_number(best.x, np.asarray(n, np.float64), np.asarray(d, np.float64)))
 
 
 def parametric_from_table(table: RunsTable, *, y: str = "loss", **kwargs) -> ParametricFit:
     """:func:`fit_parametric` on a runs table's ``params``, ``examples`` and ``y`` columns."""
     n, d, loss = table.numeric("params"), table.numeric("examples"), table.numeric(y)
-    if len(loss) < 6:
-        raise SchemaError(f"{len(loss)} runs; the parametric fit needs at least 6", path=table.path)
+    if len(loss) < MIN_POINTS:
+        raise SchemaError(f"{len(loss)} runs; the parametric fit needs at least {MIN_POINTS}", path=table.path)
+    check_design(n, d, path=table.path)
     return fit_parametric(n, d, loss, **kwargs)

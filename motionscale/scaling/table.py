@@ -116,26 +116,46 @@ def read_runs(path: str | os.PathLike) -> RunsTable:
             raise SchemaError(f"not a readable Parquet file: {exc}", path=path) from None
         return RunsTable(str(path), table.to_pydict())
     if suffix == ".csv":
-        with open(path, newline="", encoding="utf-8") as handle:
-            reader = csv.reader(handle)
-            header = next(reader, None)
-            if not header:
-                raise SchemaError("empty CSV file (no header row)", path=path)
-            header = [name.strip() for name in header]
-            if len(set(header)) != len(header):
-                raise SchemaError(f"duplicate column names in header {header}", path=path)
-            raw: dict[str, list] = {name: [] for name in header}
-            for line, cells in enumerate(reader, start=2):
-                if not cells:
-                    continue
-                if len(cells) != len(header):
-                    raise SchemaError(
-                        f"line {line} has {len(cells)} cells, the header has {len(header)}", path=path
-                    )
-                for name, cell in zip(header, cells):
-                    raw[name].append(cell)
-        return RunsTable(str(path), raw)
+        try:
+            return _read_csv(path)
+        except UnicodeDecodeError:
+            raise SchemaError(_decode_problem(path.read_bytes()), path=path) from None
+        except csv.Error as exc:
+            raise SchemaError(f"not a readable CSV file: {exc}", path=path) from None
     raise SchemaError(f"unsupported table format {suffix!r} (use .csv or .parquet)", path=path)
+
+
+def _decode_problem(data: bytes) -> str:
+    """Where ``data`` stops being UTF-8 (the decoder of a text file only knows its chunk)."""
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        return (f"line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at byte offset {exc.start}); "
+                "save the table as UTF-8")
+    return "not UTF-8 text; save the table as UTF-8"
+
+
+def _read_csv(path: Path) -> RunsTable:
+    with open(path, newline="", encoding="utf-8") as handle:
+        reader = csv.reader(handle)
+        header = next(reader, None)
+        if not header:
+            raise SchemaError("empty CSV file (no header row)", path=path)
+        header = [name.strip() for name in header]
+        if len(set(header)) != len(header):
+            raise SchemaError(f"duplicate column names in header {header}", path=path)
+        raw: dict[str, list] = {name: [] for name in header}
+        for line, cells in enumerate(reader, start=2):
+            if not cells:
+                continue
+            if len(cells) != len(header):
+                raise SchemaError(
+                    f"line {line} has {len(cells)} cells, the header has {len(header)}", path=path
+                )
+            for name, cell in zip(header, cells):
+                raw[name].append(cell)
+    return RunsTable(str(path), raw)
 
 
 def training_compute(table: RunsTable) -> tuple[np.ndarray, str]:

@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from motionscale import __version__
-from motionscale.errors import ConfigError, DataError
+from motionscale.errors import ConfigError, DataError, check_output_dir
 from motionscale.examples import ExampleConfig, Skipped, build_examples
 from motionscale.shards.store import (
     FORMAT_NAME,
@@ -255,7 +255,8 @@ def prepare_shards(
     ``workers`` processes share the units; scenes without an example are counted by skip reason;
     damaged records raise a :class:`DataError` naming the file unless ``skip_corrupt``, which
     counts them as ``corrupt_record``. Re-running with the same arguments resumes (see the module
-    docstring); other settings on an existing ``out`` raise :class:`ConfigError`.
+    docstring); other settings on an existing ``out`` raise :class:`ConfigError`; an ``out`` that
+    cannot be a writable folder raises :class:`~motionscale.errors.OutputError` before any work.
     """
     from tqdm import tqdm
 
@@ -265,7 +266,7 @@ def prepare_shards(
         raise ConfigError(f"--examples-per-shard must be a positive integer, got {examples_per_shard!r}")
     if not 0.0 <= val_fraction <= 1.0:
         raise ConfigError(f"--val-fraction must be within 0..1, got {val_fraction!r}")
-    out = Path(out)
+    out = check_output_dir(out, "--out")
     units = plan_units(sources, examples_per_shard)
     plan = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config_hash": config_hash(config),
             "val_fraction": float(val_fraction), "examples_per_shard": examples_per_shard,

@@ -27,20 +27,37 @@ HORIZONS_S: dict[str, float] = {"3s": 3.0, "5s": 5.0, "8s": 8.0}
 is added by the report."""
 
 
-def scene_reconstruction(
-    scene: Scene, tokenizer: VerletTokenizer, num_future: int, scene_steps_per_second: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Encode the checked agents of ``scene``; returns ``error [A', T]`` metres, ``valid
-    [A', T]`` and ``clipped [A', T]`` for the A' agents valid now with a valid future target."""
+def _scene_targets(scene: Scene, tokenizer: VerletTokenizer, num_future: int, scene_steps_per_second: float):
     tracks = scene.tracks
     stride = action_stride(tokenizer.config, scene_steps_per_second)
-    targets = motion_targets(tracks.xy, tracks.field("heading"), tracks.velocity, tracks.valid,
-                             scene.current_index, num_future, stride, 1.0 / scene_steps_per_second)
+    return motion_targets(tracks.xy, tracks.field("heading"), tracks.velocity, tracks.valid,
+                          scene.current_index, num_future, stride, 1.0 / scene_steps_per_second)
+
+
+def _reconstruction(targets, tokenizer: VerletTokenizer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     encoded = tokenizer.encode(targets.future_xy, targets.future_valid, targets.current_xy,
                                targets.current_heading, targets.previous_delta, targets.current_valid)
     keep = encoded.valid.any(axis=1)
     error = np.linalg.norm(encoded.reconstruction - np.where(encoded.valid[..., None], targets.future_xy, 0.0), axis=-1)
     return error[keep], encoded.valid[keep], encoded.clipped[keep]
+
+
+def _count_non_finite(scene: Scene, targets) -> int:
+    """Agents flagged valid now, with a valid future target, whose current pose or a valid
+    target is NaN / infinite (the tokenizer cannot encode those states)."""
+    checked = scene.tracks.valid[:, scene.current_index] & targets.future_valid.any(axis=1)
+    bad_now = ~targets.current_valid  # motion_targets clears the flag of a non-finite pose
+    bad_future = (targets.future_valid & ~np.isfinite(targets.future_xy).all(axis=-1)).any(axis=1)
+    return int((checked & (bad_now | bad_future)).sum())
+
+
+def scene_reconstruction(
+    scene: Scene, tokenizer: VerletTokenizer, num_future: int, scene_steps_per_second: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Encode the checked agents of ``scene``; returns ``error [A', T]`` metres, ``valid
+    [A', T]`` and ``clipped [A', T]`` for the A' agents valid now with a valid future target
+    (agents whose current pose is not finite cannot be encoded and are not among them)."""
+    return _reconstruction(_scene_targets(scene, tokenizer, num_future, scene_steps_per_second), tokenizer)
 
 
 @dataclass
@@ -51,6 +68,7 @@ class ReconstructionReport:
     steps_per_second: float
     scenes: int = 0
     skipped_scenes: int = 0
+    non_finite_agents: int = 0
     agents: int = 0
     valid_steps: int = 0
     clipped_steps: int = 0
@@ -74,8 +92,11 @@ class ReconstructionReport:
         return {name: i for name, i in steps.items() if 0 <= i < self.num_future}
 
     def summary(self) -> dict:
-        """``{"agents", "scenes", "skipped_scenes", "horizons": {name: {"mean", "p99", "max", "n"}},
-        "clipped_fraction"}`` (statistics None where no agent reaches a horizon)."""
+        """``{"agents", "scenes", "skipped_scenes", "non_finite_agents", "horizons": {name: {"mean",
+        "p99", "max", "n"}}, "clipped_fraction"}`` (statistics None where no agent reaches a
+        horizon). ``non_finite_agents`` counts the agents valid now with a valid future target
+        whose current pose or some valid target is NaN / infinite: those states are left out of
+        the errors (the whole agent when its current pose is), and counted here."""
         horizons = {}
         for name in [*HORIZONS_S, "last"]:
             parts = self.errors.get(name, [])
@@ -89,6 +110,7 @@ class ReconstructionReport:
             "agents": self.agents,
             "scenes": self.scenes,
             "skipped_scenes": self.skipped_scenes,
+            "non_finite_agents": self.non_finite_agents,
             "horizons": horizons,
             "clipped_fraction": self.clipped_steps / self.valid_steps if self.valid_steps else 0.0,
         }
@@ -98,13 +120,15 @@ def check_scenes(
     scenes: Iterable[Scene], config: TokenizerConfig, num_future: int, scene_steps_per_second: float = 10.0
 ) -> dict:
     """Reconstruction error and clipping of ``num_future`` tokens over all ``scenes``
-    (:meth:`ReconstructionReport.summary`); scenes at another step rate are counted in
-    ``skipped_scenes``."""
+    (:meth:`ReconstructionReport.summary`); scenes without steps or at another step rate are
+    counted in ``skipped_scenes``."""
     tokenizer = VerletTokenizer(config)
     report = ReconstructionReport(num_future=num_future, steps_per_second=config.steps_per_second)
     for scene in scenes:
-        if step_rate_problem(scene.timestamps, scene_steps_per_second) is not None:
+        if scene.num_steps == 0 or step_rate_problem(scene.timestamps, scene_steps_per_second) is not None:
             report.skipped_scenes += 1
             continue
-        report.add(*scene_reconstruction(scene, tokenizer, num_future, scene_steps_per_second))
+        targets = _scene_targets(scene, tokenizer, num_future, scene_steps_per_second)
+        report.non_finite_agents += _count_non_finite(scene, targets)
+        report.add(*_reconstruction(targets, tokenizer))
     return report.summary()

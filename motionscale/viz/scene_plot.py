@@ -15,6 +15,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
 from motionscale.data.scene import LaneState, MapFeatureType, ObjectType, RoadLineType, Scene
+from motionscale.errors import ConfigError, DataError
 from motionscale.viz.figures import save_figure
 
 TYPE_COLORS = {
@@ -44,19 +45,25 @@ def _box_corners(x, y, heading, length, width) -> np.ndarray:
                      y[:, None] + s[:, None] * dx + c[:, None] * dy], -1)
 
 
-def _view_window(scene: Scene, radius: float | None) -> tuple[float, float, float]:
+def _drawable(scene: Scene) -> np.ndarray:
+    """``[A, T]``: valid states whose position is finite (a NaN state is left out of the drawing,
+    not allowed to break the axis limits)."""
+    return scene.tracks.valid & np.isfinite(scene.tracks.xy).all(axis=-1)
+
+
+def _view_window(scene: Scene, radius: float | None, drawable: np.ndarray) -> tuple[float, float, float]:
     """Centre and half-width of the view: on the AV, wide enough for the predicted agents."""
     tracks, t = scene.tracks, scene.current_index
-    valid_now = tracks.valid[:, t]
+    valid_now = drawable[:, t]
     if 0 <= scene.sdc_index and valid_now[scene.sdc_index]:
         cx, cy = tracks.xy[scene.sdc_index, t]
     elif valid_now.any():
         cx, cy = tracks.xy[valid_now, t].mean(0)
     else:
-        cx, cy = tracks.xy[tracks.valid].mean(0) if tracks.valid.any() else (0.0, 0.0)
+        cx, cy = tracks.xy[drawable].mean(0) if drawable.any() else (0.0, 0.0)
     if radius is None:
         focus = np.unique(np.concatenate([scene.tracks_to_predict, [max(scene.sdc_index, 0)]]))
-        pts = tracks.xy[focus][tracks.valid[focus]] if tracks.num_tracks else np.zeros((0, 2))
+        pts = tracks.xy[focus][drawable[focus]] if tracks.num_tracks else np.zeros((0, 2))
         extent = np.abs(pts - [cx, cy]).max() if pts.size else 0.0
         radius = float(np.clip(extent + 15.0, 40.0, 150.0))
     return float(cx), float(cy), radius
@@ -126,8 +133,15 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
 
     Agents are boxes coloured by type (the AV in orange, predicted agents outlined in black);
     history is a solid line, the future a dashed one; the view is centred on the AV and sized to
-    the predicted agents unless ``radius`` (metres) is given.
+    the predicted agents unless ``radius`` (metres, > 0) is given. States with a non-finite
+    position are not drawn (the title counts those at the current step). A scene without time
+    steps is refused (:class:`DataError`).
     """
+    if radius is not None and not (np.isfinite(radius) and radius > 0):
+        raise ConfigError(f"the view radius must be a finite number of metres > 0, got {radius!r}")
+    if scene.num_steps == 0:
+        raise DataError("the scene has no time steps; there is nothing to draw", path=scene.scenario_id,
+                        field="tracks.state")
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
@@ -135,7 +149,8 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
         fig = ax.figure
     t = scene.current_index
     tracks = scene.tracks
-    cx, cy, r = _view_window(scene, radius)
+    drawable = _drawable(scene)
+    cx, cy, r = _view_window(scene, radius, drawable)
     handles = _draw_map(ax, scene, t)
 
     types = tracks.object_type.astype(int)
@@ -143,8 +158,8 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
     predicted[scene.tracks_to_predict] = True
     for a in range(tracks.num_tracks):
         color = SDC_COLOR if a == scene.sdc_index else TYPE_COLORS.get(ObjectType(types[a]), "#868e96")
-        past = tracks.valid[a, : t + 1]
-        future = tracks.valid[a, t:]
+        past = drawable[a, : t + 1]
+        future = drawable[a, t:]
         if past.any():
             xy = tracks.xy[a, : t + 1][past]
             ax.plot(xy[:, 0], xy[:, 1], color=color, lw=1.6, alpha=0.8, zorder=6, solid_capstyle="round")
@@ -152,7 +167,8 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
             xy = tracks.xy[a, t:][future]
             ax.plot(xy[:, 0], xy[:, 1], color=color, lw=1.2 if predicted[a] else 0.8, ls="--",
                     alpha=0.9 if predicted[a] else 0.45, zorder=6)
-    now = tracks.valid[:, t]
+    now = drawable[:, t] & np.isfinite(tracks.state[:, t, [3, 4, 6]]).all(axis=-1)
+    not_drawn = int((tracks.valid[:, t] & ~now).sum())
     idx = np.flatnonzero(now)
     if idx.size:
         st = tracks.state[idx, t]
@@ -184,7 +200,8 @@ def plot_scene(scene: Scene, *, radius: float | None = None, ax=None, title: str
     ax.grid(True, color="#f1f3f5", lw=0.5, zorder=0)
     step_time = scene.timestamps[t] - scene.timestamps[0] if scene.timestamps.size else 0.0
     ax.set_title(title or f"scenario {scene.scenario_id}  ·  step {t} (t = {step_time:.1f} s)"
-                 + (f"  ·  {scene.source}" if scene.source else ""), fontsize=10)
+                 + (f"  ·  {scene.source}" if scene.source else "")
+                 + (f"  ·  {not_drawn} non-finite state(s) not drawn" if not_drawn else ""), fontsize=10)
     fig.tight_layout()
     return fig
 
