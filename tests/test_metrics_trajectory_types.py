@@ -35,6 +35,12 @@ CASES = [
     ((15.0, -15.0), -1.5, 8.0, 8.0, "right_turn"),
     ((-3.0, -12.0), -2.9, 6.0, 6.0, "right_turn"),  # right U-turns are folded into right
     ((15.0, 3.0), -1.5, 8.0, 8.0, "left_turn"),  # turned right but ended left of the start line
+    # Issue 19 (seed 7, scenario 888 of the shared generator's 2000): the heading turns left by
+    # 2.0 rad while the track ends 3.7 m right of and just behind its start. The side comes from
+    # the lateral displacement alone, so it is a right U-turn, folded into right turns.
+    ((-0.3, -3.7), 2.0, 8.0, 8.0, "right_turn"),
+    ((-0.3, 3.7), -2.0, 8.0, 8.0, "left_u_turn"),  # its mirror image
+    ((20.0, -6.0), 0.9, 8.0, 8.0, "right_turn"),  # turned left, ended right: right
 ]
 
 
@@ -110,14 +116,19 @@ def test_invariant_to_the_world_frame(dx, dy, dh, v0, v1, rotation, ox, oy):
     end = np.array([ox + c * dx - s * dy, oy + s * dx + c * dy])
     world = classify_trajectories(np.array([ox, oy]), rotation, v0, end, rotation + dh + 2 * np.pi, v1)
     assert local == world
-    # Mirroring left and right swaps the left and right buckets (U-turns fold into right turns)
-    # where the turn and the lateral offset agree (the rule tests them asymmetrically otherwise).
-    assume(abs(wrap_angle(dh)) < MAX_ABS_HEADING_DIFF_FOR_STRAIGHT or dy * wrap_angle(dh) > 0)
-    mirrored = classify_trajectories(np.zeros(2), 0.0, v0, np.array([dx, -dy]), -dh, v1)
-    swap = {"straight_left": "straight_right", "straight_right": "straight_left", "left_turn": "right_turn",
-            "left_u_turn": "right_turn"}
+    # Mirroring left and right swaps the left and right buckets exactly (U-turns unfolded): after
+    # the straight test only the sign of the lateral offset decides the side.
+    local = classify_trajectories(np.zeros(2), 0.0, v0, np.array([dx, dy]), dh, v1, fold_right_u_turns=False)
+    mirrored = classify_trajectories(np.zeros(2), 0.0, v0, np.array([dx, -dy]), -dh, v1, fold_right_u_turns=False)
+    pairs = [("straight_left", "straight_right"), ("left_turn", "right_turn"), ("left_u_turn", "right_u_turn")]
+    swap = {a: b for pair in pairs for a, b in (pair, pair[::-1])}
     name = TRAJECTORY_TYPE_NAMES[int(local)]
-    if name == "right_turn":
-        assert TRAJECTORY_TYPE_NAMES[int(mirrored)] in ("left_turn", "left_u_turn")
-    else:
-        assert TRAJECTORY_TYPE_NAMES[int(mirrored)] == swap.get(name, name)
+    assert TRAJECTORY_TYPE_NAMES[int(mirrored)] == swap.get(name, name)
+
+
+def test_right_u_turns_are_kept_apart_on_request():
+    """The op ranks a joint prediction's objects with right U-turn highest and only then folds it
+    into right turns, so the unfolded code is needed too."""
+    args = (np.zeros(2), 0.0, 8.0, np.array([-0.3, -3.7]), 2.0, 8.0)
+    assert TRAJECTORY_TYPE_NAMES[int(classify_trajectories(*args, fold_right_u_turns=False))] == "right_u_turn"
+    assert TRAJECTORY_TYPE_NAMES[int(classify_trajectories(*args))] == "right_turn"

@@ -1,18 +1,23 @@
 """WOMD trajectory-type buckets (the classes mAP is averaged over), vectorised.
 
-The rule is the one of the official ``ClassifyTrack`` (waymo-open-dataset 1.6.x,
-``motion_metrics_utils.cc``; SPEC §5): a track is compared between its state at the current step
-(the *start*) and its last valid future state (the *end*), with the displacement expressed in the
-start heading frame (x forward, y left):
+The rule is the one of the official ``ClassifyTrack`` (waymo-open-dataset 1.6.7,
+``metrics/motion_metrics_utils.cc``; SPEC §5): a track is compared between its state at the
+current step (the *start*) and its last valid future state (the *end*), with the displacement
+``(dx, dy)`` expressed in the start heading frame (x forward, y left):
 
 1. **stationary** if ``max(start_speed, end_speed) < 2 m/s`` and the displacement is ``< 3 m``;
 2. else, if ``|wrap(end_heading - start_heading)| < pi/6``: **straight** if ``|dy| < 2.5 m``,
    otherwise **straight-right** (``dy < 0``) or **straight-left**;
-3. else, if the heading change is ``< -pi/6`` and ``dy < 0``: **right** (the official rule folds
-   right U-turns into right turns, so code ``RIGHT_U_TURN`` never occurs);
-4. else **left U-turn** if ``dx < 0``, otherwise **left**.
+3. else the sign of the lateral displacement alone decides the side, whatever the sign of the
+   heading change: ``dy < 0`` is **right U-turn** if ``dx < 0`` and **right turn** otherwise;
+   ``dy >= 0`` is **left U-turn** if ``dx < 0`` and **left turn** otherwise. So a track whose
+   heading turns left by 2 rad while it ends 3.7 m to the right of (and just behind) its start
+   is a right U-turn, not a left one.
 
-The lateral threshold is confirmed by the golden outputs of the official op
+The official metrics fold right U-turns into right turns for mAP, *after* a joint prediction's
+objects have been ranked (right U-turn ranks highest); ``fold_right_u_turns`` does that fold.
+As in the op, the speeds and the heading change are compared in float32 (the proto's type).
+The lateral threshold is also confirmed by the golden outputs of the official op
 (tests/data/womd_metrics_golden: a vehicle with ``dy = -4.7 m`` must be straight-right for the
 mAP to match). Codes are the official ``TrajectoryType`` enum values, so they index the official
 per-bucket arrays directly; :data:`TRAJECTORY_TYPE_NAMES` names them.
@@ -33,7 +38,7 @@ TRAJECTORY_TYPE_NAMES: tuple[str, ...] = (
     "right_turn",
 )
 """Bucket names; ``TRAJECTORY_TYPE_NAMES[code]`` names the code :func:`classify_trajectories` returns
-(``right_u_turn`` is kept for the official enum's numbering but never returned)."""
+(``right_u_turn`` only with ``fold_right_u_turns=False``: mAP has no such bucket)."""
 
 STATIONARY, STRAIGHT, STRAIGHT_LEFT, STRAIGHT_RIGHT, LEFT_U_TURN, LEFT_TURN, RIGHT_U_TURN, RIGHT_TURN = range(8)
 NUM_TRAJECTORY_TYPES = len(TRAJECTORY_TYPE_NAMES)
@@ -44,6 +49,11 @@ MAX_DISPLACEMENT_FOR_STATIONARY = 3.0  # m
 MAX_LATERAL_DISPLACEMENT_FOR_STRAIGHT = 2.5  # m
 MIN_LONGITUDINAL_DISPLACEMENT_FOR_U_TURN = 0.0  # m
 MAX_ABS_HEADING_DIFF_FOR_STRAIGHT = np.pi / 6.0  # rad
+
+# How the official metrics rank the types of a joint prediction's objects (the highest wins),
+# indexed by code: stationary < straight < straight-right < straight-left < right < left
+# < left U-turn < right U-turn.
+TYPE_PRIORITY = np.array([0, 1, 3, 2, 6, 5, 7, 4], dtype=np.int8)
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -58,6 +68,7 @@ def classify_trajectories(
     end_xy: np.ndarray,
     end_heading: np.ndarray,
     end_speed: np.ndarray,
+    fold_right_u_turns: bool = True,
 ) -> np.ndarray:
     """Classify trajectories into the WOMD buckets; returns int8 codes (see :data:`TRAJECTORY_TYPE_NAMES`).
 
@@ -69,32 +80,40 @@ def classify_trajectories(
       wrapped);
     - ``start_speed``, ``end_speed``: ``[*S]`` speed magnitudes (m/s, ``hypot(vx, vy)``).
 
-    The result has shape ``S``. Inputs must be finite where the caller wants a meaningful code;
-    validity masking is the caller's business (see :func:`classify_tracks`).
+    With ``fold_right_u_turns`` (the default) right U-turns come back as right turns, the buckets
+    mAP uses. The result has shape ``S``. Inputs must be finite where the caller wants a
+    meaningful code; validity masking is the caller's business (see :func:`classify_tracks`).
     """
     start_xy = np.asarray(start_xy, dtype=np.float64)
     end_xy = np.asarray(end_xy, dtype=np.float64)
-    start_heading = np.asarray(start_heading, dtype=np.float64)
+    start_heading = np.asarray(start_heading, dtype=np.float32)
     delta = end_xy - start_xy
-    cos, sin = np.cos(start_heading), np.sin(start_heading)
+    cos, sin = np.cos(start_heading.astype(np.float64)), np.sin(start_heading.astype(np.float64))
     dx = cos * delta[..., 0] + sin * delta[..., 1]
     dy = -sin * delta[..., 0] + cos * delta[..., 1]
     displacement = np.hypot(delta[..., 0], delta[..., 1])
-    heading_diff = wrap_angle(np.asarray(end_heading, dtype=np.float64) - start_heading)
-    max_speed = np.maximum(np.asarray(start_speed, dtype=np.float64), np.asarray(end_speed, dtype=np.float64))
+    heading_diff = _wrap_angle_float32(np.asarray(end_heading, dtype=np.float32) - start_heading)
+    max_speed = np.maximum(np.asarray(start_speed, dtype=np.float32), np.asarray(end_speed, dtype=np.float32))
 
-    stationary = (max_speed < MAX_SPEED_FOR_STATIONARY) & (displacement < MAX_DISPLACEMENT_FOR_STATIONARY)
-    straightish = np.abs(heading_diff) < MAX_ABS_HEADING_DIFF_FOR_STRAIGHT
-    rightish = (heading_diff < -MAX_ABS_HEADING_DIFF_FOR_STRAIGHT) & (dy < 0)
+    stationary = (max_speed < np.float32(MAX_SPEED_FOR_STATIONARY)) & (displacement < MAX_DISPLACEMENT_FOR_STATIONARY)
+    straightish = np.abs(heading_diff) < np.float32(MAX_ABS_HEADING_DIFF_FOR_STRAIGHT)
     u_turn = dx < MIN_LONGITUDINAL_DISPLACEMENT_FOR_U_TURN
     straight_code = np.where(
         np.abs(dy) < MAX_LATERAL_DISPLACEMENT_FOR_STRAIGHT,
         STRAIGHT,
         np.where(dy < 0, STRAIGHT_RIGHT, STRAIGHT_LEFT),
     )
-    turn_code = np.where(rightish, RIGHT_TURN, np.where(u_turn, LEFT_U_TURN, LEFT_TURN))
+    right_u_turn = RIGHT_TURN if fold_right_u_turns else RIGHT_U_TURN
+    turn_code = np.where(dy < 0, np.where(u_turn, right_u_turn, RIGHT_TURN), np.where(u_turn, LEFT_U_TURN, LEFT_TURN))
     codes = np.where(stationary, STATIONARY, np.where(straightish, straight_code, turn_code))
     return codes.astype(np.int8)
+
+
+def _wrap_angle_float32(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped into ``[-pi, pi)`` in float32 arithmetic, as the op's ``NormalizeAngle<float>``."""
+    angle = np.asarray(angle, dtype=np.float32)
+    low, span = np.float32(-np.pi), np.float32(2.0 * np.pi)
+    return np.mod(angle - low, span) + low
 
 
 def last_valid_index(valid: np.ndarray, start: int) -> np.ndarray:
@@ -108,18 +127,25 @@ def last_valid_index(valid: np.ndarray, start: int) -> np.ndarray:
 
 
 def classify_tracks(
-    xy: np.ndarray, heading: np.ndarray, velocity: np.ndarray, valid: np.ndarray, current_index: int
+    xy: np.ndarray,
+    heading: np.ndarray,
+    velocity: np.ndarray,
+    valid: np.ndarray,
+    current_index: int,
+    fold_right_u_turns: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Classify whole tracks as the official metrics do: current step vs the last valid step after it.
 
     ``xy [..., T, 2]``, ``heading [..., T]``, ``velocity [..., T, 2]``, ``valid [..., T]``.
     Returns ``(codes [...] int8, classifiable [...] bool)``; a track is classifiable when it is
     valid at ``current_index`` and at some later step (codes of the others are meaningless).
+    ``fold_right_u_turns`` as in :func:`classify_trajectories`.
     """
     valid = np.asarray(valid, dtype=bool)
     xy = np.asarray(xy, dtype=np.float64)
-    velocity = np.asarray(velocity, dtype=np.float64)
-    heading = np.asarray(heading, dtype=np.float64)
+    # Speeds are float32 in the op (hypot of the proto's float velocities).
+    velocity = np.asarray(velocity, dtype=np.float32)
+    heading = np.asarray(heading, dtype=np.float32)
     end = last_valid_index(valid, current_index + 1)
     end = np.where(end >= 0, end, current_index)[..., None]
     end_xy = np.take_along_axis(xy, end[..., None], axis=-2)[..., 0, :]
@@ -133,6 +159,7 @@ def classify_tracks(
         end_xy,
         end_heading,
         np.hypot(end_velocity[..., 0], end_velocity[..., 1]),
+        fold_right_u_turns,
     )
     classifiable = valid[..., current_index] & valid[..., current_index + 1:].any(axis=-1)
     return codes, classifiable
