@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from motionscale.errors import ConfigError, SchemaError
 from motionscale.metrics import MotionMetricsAccumulator, MotionMetricsConfig, StepConfig, womd_motion_metrics
-from motionscale.metrics.womd import average_precision, speed_scale, trajectory_headings
+from motionscale.metrics.womd import average_precision, prediction_headings, speed_scale, top_trajectory_index
 
 GOLDEN = "womd_metrics_golden"
 INPUT_KEYS = (
@@ -177,10 +177,23 @@ def test_overlap_ignores_objects_not_visible_at_the_current_step_and_uses_the_to
     assert (low["overlap_rate"][0], high["overlap_rate"][0]) == (0.0, 1.0)
 
 
-def test_trajectory_headings_follow_the_motion_and_hold_when_still():
+def test_prediction_headings_come_from_the_predicted_points_alone():
+    """End steps take their one segment; interior steps the circular mean of both (1.6.7's
+    AverageAngle: segments at +170 and -170 degrees average to 180, not to 0); a zero-length
+    segment has angle 0."""
     trajectory = np.array([[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [0.0, 1.0]])
-    np.testing.assert_allclose(trajectory_headings(np.zeros(2), 0.3, trajectory), [0.0, np.pi / 2, np.pi / 2, np.pi])
-    np.testing.assert_allclose(trajectory_headings(np.zeros(2), 0.3, np.zeros((3, 2))), [0.3] * 3)
+    np.testing.assert_allclose(prediction_headings(trajectory), [np.pi / 2, np.pi / 4, np.pi / 2, np.pi])
+    back = np.array([[0.0, 0.0], [-np.cos(0.17), np.sin(0.17)], [-2 * np.cos(0.17), 0.0]])
+    heading = prediction_headings(back)[1]
+    assert abs(np.cos(heading) + 1.0) < 1e-12
+    np.testing.assert_allclose(prediction_headings(np.zeros((3, 2))), [0.0] * 3)
+
+
+def test_top_trajectory_is_chosen_on_normalised_scores():
+    """First maximum of score / sum over all K, among the first max_predictions: the highest score
+    for a positive sum, the lowest for a negative one (log probabilities), index 0 for a zero sum."""
+    scores = np.array([[0.1, 0.5, 0.5, 0.2], [-1.0, -0.2, -3.0, -0.5], [0.0, 0.0, 0.0, 0.0], [0.1, 0.2, 0.3, 0.9]])
+    np.testing.assert_array_equal(top_trajectory_index(scores, 3), [1, 2, 0, 2])
 
 
 def test_average_precision_of_a_hand_made_list():

@@ -46,7 +46,13 @@ import numpy as np
 
 from motionscale.errors import ConfigError, SchemaError
 from motionscale.metrics.boxes import boxes_overlap
-from motionscale.metrics.trajectory_types import NUM_TRAJECTORY_TYPES, classify_tracks
+from motionscale.metrics.trajectory_types import (
+    NUM_TRAJECTORY_TYPES,
+    RIGHT_TURN,
+    RIGHT_U_TURN,
+    TYPE_PRIORITY,
+    classify_tracks,
+)
 
 # Columns of ground_truth_trajectory.
 GT_X, GT_Y, GT_LENGTH, GT_WIDTH, GT_HEADING, GT_VX, GT_VY = range(7)
@@ -128,13 +134,18 @@ class MotionMetricsConfig:
         return [f"{name}_{s.measurement_step}" for _, name in REPORTED_OBJECT_TYPES for s in self.step_configurations]
 
 
+def _f32(value: float) -> float:
+    """A config value as the op sees it: the proto stores it as float32."""
+    return float(np.float32(value))
+
+
 def speed_scale(speed: np.ndarray, config: MotionMetricsConfig) -> np.ndarray:
-    """The miss-threshold scale for a current speed (m/s): clamped linear ramp between the bounds."""
-    fraction = (np.asarray(speed, np.float64) - config.speed_lower_bound) / (
-        config.speed_upper_bound - config.speed_lower_bound
-    )
-    fraction = np.clip(fraction, 0.0, 1.0)
-    return config.speed_scale_lower + (config.speed_scale_upper - config.speed_scale_lower) * fraction
+    """The miss-threshold scale for a current speed (m/s): clamped linear ramp between the bounds
+    (the bounds and scales rounded to float32, as the op's config proto holds them)."""
+    lower, upper = _f32(config.speed_lower_bound), _f32(config.speed_upper_bound)
+    scale_lower, scale_upper = _f32(config.speed_scale_lower), _f32(config.speed_scale_upper)
+    fraction = np.clip((np.asarray(speed, np.float64) - lower) / (upper - lower), 0.0, 1.0)
+    return scale_lower + (scale_upper - scale_lower) * fraction
 
 
 def average_precision(scores: np.ndarray, true_positive: np.ndarray, num_ground_truth: int) -> float:
@@ -159,23 +170,35 @@ def average_precision(scores: np.ndarray, true_positive: np.ndarray, num_ground_
     return float(np.sum(envelope * recall_gain))
 
 
-# Below this step length (m) a predicted step says nothing about the heading; the previous one is kept.
-_MIN_HEADING_STEP = 1e-2
+def prediction_headings(trajectory: np.ndarray) -> np.ndarray:
+    """Heading of the predicted box at every step of ``trajectory [..., T, 2]``, as the official
+    ``PredictionToPolygon`` (1.6.7) takes it from the prediction's own positions: the first step
+    along the segment to the second point, the last along the segment from the one before, an
+    interior step the circular mean ``atan2(sin a + sin b, cos a + cos b)`` of the angles of its
+    incoming and outgoing segments. A zero-length segment has angle 0 (``atan2(0, 0)``), so a
+    standing prediction's box points along world x, not along the object. Returns ``[..., T]``.
+    """
+    step = np.diff(np.asarray(trajectory, np.float64), axis=-2)
+    angle = np.arctan2(step[..., 1], step[..., 0])  # [..., T-1]
+    incoming, outgoing = angle[..., :-1], angle[..., 1:]
+    interior = np.arctan2(np.sin(incoming) + np.sin(outgoing), np.cos(incoming) + np.cos(outgoing))
+    return np.concatenate([angle[..., :1], interior, angle[..., -1:]], axis=-1)
 
 
-def trajectory_headings(start_xy: np.ndarray, start_heading: np.ndarray, trajectory: np.ndarray) -> np.ndarray:
-    """Heading of every step of ``trajectory [..., T, 2]``: the direction from the previous point
-    (the first step from ``start_xy [..., 2]``); a step shorter than 1 cm keeps the previous
-    heading, starting from ``start_heading [...]``. Returns ``[..., T]``."""
-    points = np.concatenate([np.asarray(start_xy, np.float64)[..., None, :], trajectory], axis=-2)
-    step = np.diff(points, axis=-2)
-    moved = np.hypot(step[..., 0], step[..., 1]) >= _MIN_HEADING_STEP
-    direction = np.arctan2(step[..., 1], step[..., 0])
-    # Forward-fill the heading of the last step that moved (the start heading before any).
-    steps = trajectory.shape[-2]
-    last_moved = np.maximum.accumulate(np.where(moved, np.arange(1, steps + 1), 0), axis=-1)
-    filled = np.concatenate([np.asarray(start_heading, np.float64)[..., None], direction], axis=-1)
-    return np.take_along_axis(filled, last_moved, axis=-1)
+def top_trajectory_index(score: np.ndarray, max_predictions: int) -> np.ndarray:
+    """Index of the trajectory the op's overlap rate evaluates, ``score [..., K] -> [...]``.
+
+    The op normalises the scores of all K trajectories by their float32 sum (equal shares when the
+    sum is 0) and takes the first maximum among the first ``max_predictions``. With a negative sum
+    (log-probability scores, say) that is the *lowest*-scoring trajectory; reproduced on purpose.
+    """
+    score = np.asarray(score, np.float32)
+    total = np.zeros(score.shape[:-1], np.float32)
+    for k in range(score.shape[-1]):  # in order, in float32, as the op sums
+        total = total + score[..., k]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normalised = np.where(total[..., None] == 0, np.float32(1.0 / score.shape[-1]), score / total[..., None])
+    return np.argmax(normalised[..., :max_predictions], axis=-1)
 
 
 def _require(name: str, array: np.ndarray, ndim: int) -> np.ndarray:
@@ -255,14 +278,24 @@ class MotionMetricsAccumulator:
         num_b, num_m, _, num_n, _, _ = pred.shape
         k = min(pred.shape[2], cfg.max_predictions)
         steps = cfg.num_prediction_steps
-        pred = pred[:, :, :k, :, :steps].reshape(num_b * num_m, k, num_n, steps, 2)
+        # The overlap rate's trajectory: chosen on all K scores (the op normalises them first).
+        top = top_trajectory_index(score, cfg.max_predictions)  # [B, M]
+        pred = pred[:, :, :, :, :steps]
+        top_pred = np.take_along_axis(pred, top[:, :, None, None, None, None], axis=2)[:, :, 0]  # [B, M, N, T, 2]
+        pred = pred[:, :, :k].reshape(num_b * num_m, k, num_n, steps, 2)
         score = score[:, :, :k].reshape(num_b * num_m, k)
         batch_of = np.repeat(np.arange(num_b), num_m)
-        indices = indices.reshape(num_b * num_m, num_n).astype(np.int64)
         object_mask = index_mask.reshape(num_b * num_m, num_n)
         if not object_mask.any():
             return
-        indices = np.where(object_mask, indices, 0)  # masked-off slots may hold anything
+        # The op only makes tracks of objects valid at some step, and maps an index to an object
+        # without one onto the first such track of the scene (a default-constructed map entry).
+        has_track = gt_valid.any(axis=2)  # [B, A]
+        indices = np.where(index_mask, indices, 0).astype(np.int64)  # masked-off slots may hold anything
+        fallback = np.argmax(has_track, axis=1)[:, None, None]
+        indices = np.where(np.take_along_axis(has_track, indices.reshape(num_b, -1), axis=1).reshape(indices.shape),
+                           indices, fallback)
+        indices = indices.reshape(num_b * num_m, num_n)
 
         # Joint predictions of a reported type only; the joint type is the rarest type present.
         rank = np.where(object_mask, _TYPE_RANK[np.clip(types[batch_of[:, None], indices], 0, 4)], 0)
@@ -280,21 +313,25 @@ class MotionMetricsAccumulator:
         delta = pred - truth[:, None, ..., GT_X:GT_Y + 1]  # [P, K, N, T, 2]
         dist = np.hypot(delta[..., 0], delta[..., 1])
         current = track[:, :, cfg.track_history_samples]
+        # The current state as stored, valid or not (tf.Example scenes hold -1 there), as in the op.
         scale = speed_scale(np.hypot(current[..., GT_VX], current[..., GT_VY]), cfg)  # [P, N]
 
-        rows = np.arange(num_b * num_m)
-        first_object = np.argmax(object_mask, axis=1)
-        first_track = track[rows, first_object]
-        trajectory_type, _ = classify_tracks(
-            first_track[..., GT_X:GT_Y + 1], first_track[..., GT_HEADING], first_track[..., GT_VX:GT_VY + 1],
-            track_valid[rows, first_object], cfg.track_history_samples,
-        )
+        # mAP bucket: the highest-ranked type among the classifiable objects, right U-turns folded.
+        object_type_code, classifiable = classify_tracks(
+            track[..., GT_X:GT_Y + 1], track[..., GT_HEADING], track[..., GT_VX:GT_VY + 1], track_valid,
+            cfg.track_history_samples, fold_right_u_turns=False,
+        )  # [P, N]
+        priority = np.where(classifiable, TYPE_PRIORITY[object_type_code], -1)
+        best = np.argmax(priority, axis=1)
+        trajectory_type = object_type_code[np.arange(num_b * num_m), best]
+        trajectory_type = np.where(trajectory_type == RIGHT_U_TURN, RIGHT_TURN, trajectory_type)
+        has_type = classifiable.any(axis=1)
+
         overlap_step = self._first_overlap_step(
-            pred.reshape(num_b, num_m, k, num_n, steps, 2), score.reshape(num_b, num_m, k), gt, gt_valid,
-            indices.reshape(num_b, num_m, num_n), current.reshape(num_b, num_m, num_n, 7),
-            truth_valid.reshape(num_b, num_m, num_n, steps),
+            top_pred, gt, gt_valid, indices.reshape(num_b, num_m, num_n), index_mask,
         ).reshape(-1)
 
+        all_objects = object_mask.sum(axis=1)
         for s, step_cfg in enumerate(cfg.step_configurations):
             ms = step_cfg.measurement_step
             upto = truth_valid[..., : ms + 1]  # [P, N, ms+1]
@@ -302,28 +339,30 @@ class MotionMetricsAccumulator:
             with np.errstate(invalid="ignore", divide="ignore"):
                 object_ade = np.where(upto[:, None], dist[..., : ms + 1], 0.0).sum(axis=-1) / counts[:, None]
             has_points = (counts > 0) & object_mask
-            objects_with_points = np.maximum(has_points.sum(axis=-1), 1)[:, None]
-            joint_ade = np.where(has_points[:, None], object_ade, 0.0).sum(axis=-1) / objects_with_points
-            self._ade.add(type_slot, s, joint_ade.min(axis=1), has_points.any(axis=1) & reported)
+            # A joint ADE needs every object to have a valid step (else the op drops the prediction).
+            every_object = has_points.sum(axis=-1) == all_objects
+            joint_ade = np.where(has_points[:, None], object_ade, 0.0).sum(axis=-1) / np.maximum(all_objects, 1)[:, None]
+            self._ade.add(type_slot, s, joint_ade.min(axis=1), every_object & reported)
 
             measured = np.all(truth_valid[..., ms] | ~object_mask, axis=1) & reported
-            n_objects = np.maximum(object_mask.sum(axis=1), 1)
-            joint_fde = np.where(object_mask[:, None], dist[..., ms], 0.0).sum(axis=-1) / n_objects[:, None]
+            joint_fde = np.where(object_mask[:, None], dist[..., ms], 0.0).sum(axis=-1) / np.maximum(all_objects, 1)[:, None]
             self._fde.add(type_slot, s, joint_fde.min(axis=1), measured)
 
             heading = truth[..., ms, GT_HEADING][:, None]  # [P, 1, N]
             dx, dy = delta[..., ms, 0], delta[..., ms, 1]
-            longitudinal = np.abs(np.cos(heading) * dx + np.sin(heading) * dy)
-            lateral = np.abs(-np.sin(heading) * dx + np.cos(heading) * dy)
-            object_miss = (lateral > step_cfg.lateral_miss_threshold * scale[:, None]) | (
-                longitudinal > step_cfg.longitudinal_miss_threshold * scale[:, None]
+            # As the op: displacement divided by the speed scale against the float32 threshold.
+            longitudinal = np.abs(np.cos(heading) * dx + np.sin(heading) * dy) / scale[:, None]
+            lateral = np.abs(-np.sin(heading) * dx + np.cos(heading) * dy) / scale[:, None]
+            object_miss = (lateral > _f32(step_cfg.lateral_miss_threshold)) | (
+                longitudinal > _f32(step_cfg.longitudinal_miss_threshold)
             )
             trajectory_miss = np.any(object_miss & object_mask[:, None], axis=-1)  # [P, K]
             self._miss.add(type_slot, s, trajectory_miss.all(axis=1).astype(np.float64), measured)
 
             self._overlap.add(type_slot, s, (overlap_step <= ms).astype(np.float64), reported)
+            sampled = measured & has_type
             self._add_samples(
-                type_slot[measured], s, trajectory_type[measured], score[measured], ~trajectory_miss[measured]
+                type_slot[sampled], s, trajectory_type[sampled], score[sampled], ~trajectory_miss[sampled]
             )
 
     def _check_shapes(self, pred, score, gt, gt_valid, indices, index_mask, types) -> None:
@@ -354,41 +393,47 @@ class MotionMetricsAccumulator:
         if used.size and (used.min() < 0 or used.max() >= gt.shape[1]):
             raise SchemaError(f"indices must be in 0..{gt.shape[1] - 1}", field="prediction_ground_truth_indices")
 
-    def _first_overlap_step(self, pred, score, gt, gt_valid, indices, current, truth_valid) -> np.ndarray:
+    def _first_overlap_step(self, top, gt, gt_valid, indices, index_mask) -> np.ndarray:
         """Per joint prediction, the first prediction step at which its top trajectory overlaps
         another object (``num_prediction_steps`` when it never does), ``[B, M]``.
 
-        ``pred [B, M, K, N, T, 2]``, ``score [B, M, K]``, ``indices [B, M, N]``, ``current [B, M,
-        N, 7]`` (the objects' current ground truth), ``truth_valid [B, M, N, T]``.
+        ``top [B, M, N, T, 2]`` (the trajectory :func:`top_trajectory_index` picks),
+        ``indices [B, M, N]`` (into A, already remapped as the op does), ``index_mask [B, M, N]``.
+        Every prediction step is tested, whether or not the object's own ground truth is valid
+        there; the predicted box takes the object's ground-truth length and width *at that step*
+        as stored (so -1 values at an invalid step give a 1 m x 1 m box, zeros give no box).
         """
         cfg = self.config
-        num_b, num_m, _, num_n, steps, _ = pred.shape
-        top = np.take_along_axis(pred, np.argmax(score, axis=2)[:, :, None, None, None, None], axis=2)[:, :, 0]
-        heading = trajectory_headings(current[..., GT_X:GT_Y + 1], current[..., GT_HEADING], top)  # [B, M, N, T]
+        num_b, num_m, num_n, steps, _ = top.shape
+        first = np.full((num_b, num_m), steps, np.int64)
+        if steps < 2:  # the op has no heading, hence no box, for a one-point trajectory
+            return first
+        heading = prediction_headings(top)  # [B, M, N, T]
         track_steps = cfg.prediction_track_steps
         others = gt[:, :, track_steps]  # [B, A, T, 7], the input's dtype
         # Only objects already visible at the current step count as obstacles.
         others_valid = gt_valid[:, :, track_steps] & gt_valid[:, :, cfg.track_history_samples, None]
-        reach = 0.5 * np.hypot(current[..., GT_LENGTH], current[..., GT_WIDTH])  # [B, M, N]
+        b_grid = np.arange(num_b)[:, None, None]
+        own = others[b_grid, indices]  # [B, M, N, T, 7]: the predicted objects' stored states
+        length, width = own[..., GT_LENGTH].astype(np.float64), own[..., GT_WIDTH].astype(np.float64)
+        reach = 0.5 * np.hypot(length, width)  # [B, M, N, T]
         other_reach = 0.5 * np.hypot(others[..., GT_LENGTH], others[..., GT_WIDTH])  # [B, A, T]
         ox, oy = others[:, None, :, :, GT_X], others[:, None, :, :, GT_Y]  # [B, 1, A, T]
         b_index, m_index = np.meshgrid(np.arange(num_b), np.arange(num_m), indexing="ij")
-        first = np.full((num_b, num_m), steps, np.int64)
         for n in range(num_n):
-            # Candidates (b, m, a, t): both valid, not the object itself, bounding circles within
-            # reach (1 cm of slack for float32 inputs); the exact box test runs on those only.
+            # Candidates (b, m, a, t): the obstacle valid, not the object itself, bounding circles
+            # within reach (1 cm of slack for float32 inputs); the exact box test runs on those only.
             cx, cy = top[:, :, None, n, :, 0], top[:, :, None, n, :, 1]  # [B, M, 1, T]
-            limit = reach[:, :, n, None, None] + other_reach[:, None] + 0.01
+            limit = reach[:, :, None, n] + other_reach[:, None] + 0.01
             candidate = (ox - cx) ** 2 + (oy - cy) ** 2 <= limit * limit
-            candidate &= others_valid[:, None] & truth_valid[:, :, None, n]
+            candidate &= others_valid[:, None] & index_mask[:, :, n, None, None]
             candidate[b_index, m_index, indices[:, :, n]] = False
             b, m, a, t = np.nonzero(candidate)
             if b.size == 0:
                 continue
-            mine = current[b, m, n]
             theirs = others[b, a, t].astype(np.float64)
             hit = boxes_overlap(
-                top[b, m, n, t], heading[b, m, n, t], mine[:, GT_LENGTH], mine[:, GT_WIDTH],
+                top[b, m, n, t], heading[b, m, n, t], length[b, m, n, t], width[b, m, n, t],
                 theirs[:, GT_X:GT_Y + 1], theirs[:, GT_HEADING], theirs[:, GT_LENGTH], theirs[:, GT_WIDTH],
             )
             np.minimum.at(first, (b[hit], m[hit]), t[hit])
