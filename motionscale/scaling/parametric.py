@@ -51,10 +51,11 @@ MIN_POINTS = 6
 """Distinct (N, D) points the fit needs: five parameters and one residual degree of freedom."""
 MIN_DISTINCT = 3
 """Distinct values of N (and of D) that identify ``alpha`` (``beta``) next to ``A`` and ``E``."""
-MAX_CONDITION = 1e6
-"""Largest Jacobian condition number of an identified fit. Well-spread designs of 9-100 runs give
-~1e2; designs whose exponents are not identified give ~1e8 (N and D nearly collinear) to ~1e16
-(one or two distinct N)."""
+MAX_CONDITION = 1e5
+"""Largest Jacobian condition number of an identified fit. Measured on synthetic studies: runs
+spread over 2-3 decades of N and D give 1e2-1e3, 8 runs over half a decade ~8e3 (wide but honest
+sigmas); D nearly proportional to N gives 2e5-5e5 (with 0.5 % noise beta comes out 0.01 against a
+true 0.28, with a sigma of 0.02), one or two distinct N ~1e16."""
 PARAM_NAMES = ("a", "b", "e", "alpha", "beta")
 # Chinchilla's grid, thinned: it is only used to pick the starts of the local searches.
 DEFAULT_GRID = {

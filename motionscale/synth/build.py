@@ -3,11 +3,17 @@
 Everything is written into a scratch folder and seeded from :class:`~motionscale.synth.presets.RunParams`,
 so the same parameters give the same files. Tool failures raise :class:`SimulationError`, which the
 engine treats as "retry with the next seed".
+
+A scratch folder is marked with its owner (host and process id): a run killed with SIGKILL cannot
+remove its folder, so each new run removes the marked sibling folders whose owner process on this
+host is gone.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
+import socket
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -83,13 +89,53 @@ def _urban_network(params: RunParams, workdir: Path) -> Path:
     return network
 
 
+OWNER_FILE = ".motionscale-synth-owner"
+"""Marker in a scratch folder: ``host pid`` of the process using it."""
+
+
+def _owner_gone(marker: Path) -> bool:
+    try:
+        host, pid_text = marker.read_text().split()
+        pid = int(pid_text)
+    except (OSError, ValueError):
+        return False  # unreadable or being written: leave the folder alone
+    if host != socket.gethostname() or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
+
+
+def remove_abandoned_scratch(parent: Path) -> list[Path]:
+    """Remove the marked scratch folders in ``parent`` whose owner process (on this host) is gone;
+    returns them. A reused process id keeps a folder, never the reverse."""
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        marker = entry / OWNER_FILE
+        if marker.is_file() and _owner_gone(marker):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+    return removed
+
+
 def build_run_files(params: RunParams, workdir: Path, duration: float, record_start: float | None = None) -> RunFiles:
     """Generate the network and ``duration`` seconds of demand for ``params`` into ``workdir``.
 
     ``record_start`` (default: the warm-up's end) is when recording begins; urban runs time their
-    parking manoeuvres after it.
+    parking manoeuvres after it. ``workdir`` is marked as this process's scratch folder, and
+    abandoned sibling folders are removed first (:func:`remove_abandoned_scratch`).
     """
     workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
+    remove_abandoned_scratch(workdir.parent)
     network = workdir / "net.net.xml"
     if params.urban is None:
         _finish(_start([str(sumo_binary("netgenerate")), *params.netgenerate_args, "--seed", str(params.seed),
