@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from motionscale.data.sources import read_scenes  # noqa: E402
 from motionscale.synth.build import build_run_files  # noqa: E402
 from motionscale.synth.engine import SynthConfig, generate_dataset  # noqa: E402
-from motionscale.synth.presets import sample_run_params  # noqa: E402
+from motionscale.synth.presets import DEFAULT_PRESET, sample_run_params  # noqa: E402
 from motionscale.synth.runtime import load_libsumo, sumo_binary, sumo_version  # noqa: E402
 
 READ_STEPS = 300
@@ -70,7 +70,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", type=int, default=32)
     parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--preset", default="city")
+    parser.add_argument("--preset", default=DEFAULT_PRESET)
     parser.add_argument("--segment-seconds", type=float, default=30.0)
     args = parser.parse_args()
 

@@ -10,8 +10,11 @@ def cmd_synth(args: argparse.Namespace) -> int:
     """Generate (or complete) a sharded SUMO dataset of WOMD Scenario TFRecords."""
     from motionscale.synth.engine import MANIFEST_NAME, SynthConfig, generate_dataset
 
+    from motionscale.synth.presets import parse_lever
+
+    levers = tuple(sorted(parse_lever(text) for text in args.set or ()))
     config = SynthConfig(scenarios=args.scenarios, seed=args.seed, preset=args.preset,
-                         segment_seconds=args.segment_seconds, shard_size=args.shard_size)
+                         segment_seconds=args.segment_seconds, shard_size=args.shard_size, levers=levers)
     manifest = generate_dataset(config, args.out, workers=args.workers, show_progress=not args.quiet)
     totals = manifest["totals"]
     print(f"wrote {totals['scenarios']} scenarios ({totals['agents']} tracks) in {config.num_shards} shard(s) "
@@ -20,11 +23,40 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_stats(args: argparse.Namespace) -> int:
-    """Print agent-type mix, speed percentiles and future-behaviour buckets of a dataset."""
+def _load_stats(path: str, args: argparse.Namespace) -> dict:
+    """Statistics of one dataset: computed from its scenario files, or read from a ``stats --json`` file."""
     from motionscale.data.sources import read_scenes
-    from motionscale.synth.stats import dataset_stats, format_stats
+    from motionscale.errors import DataError
+    from motionscale.synth.stats import dataset_stats
 
+    if path.endswith(".json"):
+        try:
+            stats = json.loads(open(path).read())
+        except (OSError, ValueError) as exc:
+            raise DataError(f"cannot read statistics ({exc})", path=path) from None
+        for field in ("scenarios", "agent_types", "speed_mps", "tracks_to_predict"):
+            if not isinstance(stats, dict) or field not in stats:
+                raise DataError(f"not a 'motionscale data stats --json' file: field {field!r} missing", path=path)
+        return stats
+    future = None if args.future_steps <= 0 else args.future_steps
+    return dataset_stats(read_scenes([path], skip_corrupt=args.skip_corrupt), future_steps=future)
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    """Print agent-type mix, speed percentiles and future-behaviour buckets of a dataset, or compare two."""
+    from motionscale.data.sources import read_scenes
+    from motionscale.errors import ConfigError
+    from motionscale.synth.stats import compare_stats, dataset_stats, format_comparison, format_stats
+
+    if args.compare:
+        if len(args.paths) != 2:
+            raise ConfigError(f"--compare takes exactly two datasets A B, got {len(args.paths)} path(s)")
+        a, b = (_load_stats(path, args) for path in args.paths)
+        if args.json:
+            print(json.dumps({"a": a, "b": b, "distances": compare_stats(a, b)}, indent=2))
+        else:
+            print(format_comparison(a, b, (args.paths[0], args.paths[1])))
+        return 0
     future = None if args.future_steps <= 0 else args.future_steps
     stats = dataset_stats(read_scenes(args.paths, skip_corrupt=args.skip_corrupt), future_steps=future)
     print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
@@ -33,7 +65,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 def register_data_commands(data_subparsers) -> None:
     """Add ``synth`` and ``stats`` to the ``motionscale data`` group (its ``add_subparsers()`` object)."""
-    from motionscale.synth.presets import PRESETS
+    from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, lever_names
 
     synth = data_subparsers.add_parser(
         "synth", help="generate driving scenarios with the SUMO traffic simulator",
@@ -47,7 +79,12 @@ def register_data_commands(data_subparsers) -> None:
     synth.add_argument("--workers", type=int, default=1, help="parallel simulation processes (default 1)")
     synth.add_argument("--segment-seconds", type=float, default=30.0,
                        help="scenario length in seconds at 10 Hz (default 30; 9.1 gives WOMD's 91 steps)")
-    synth.add_argument("--preset", choices=PRESETS, default="city", help="network and traffic mix (default city)")
+    synth.add_argument("--preset", choices=PRESETS, default=DEFAULT_PRESET,
+                       help=f"network and traffic mix (default {DEFAULT_PRESET}: closest to real driving logs; "
+                            "see docs/synth.md)")
+    synth.add_argument("--set", action="append", metavar="LEVER=VALUE",
+                       help="override one lever of the urban preset (repeatable; ranges as LOW,HIGH), e.g. "
+                            "--set curvature=0.1 --set parking_occupancy=0.2,0.5. Levers: " + ", ".join(lever_names()))
     synth.add_argument("--shard-size", type=int, default=32, help="scenarios per shard (default 32)")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(func=cmd_synth)
@@ -55,7 +92,10 @@ def register_data_commands(data_subparsers) -> None:
     stats = data_subparsers.add_parser(
         "stats", help="agent-type mix, speeds and future-behaviour buckets of scenario files",
         description="Statistics of any scenario files: agent-type mix, speed percentiles per type, and the "
-                    "share of tracks_to_predict in each WOMD mAP trajectory bucket.")
+                    "share of tracks_to_predict in each WOMD mAP trajectory bucket. With --compare A B: the two "
+                    "datasets side by side and their distances (agent-type mix in points, total-variation "
+                    "distance of the 8 buckets, relative difference of vehicle speed quantiles; B is the "
+                    "reference). A or B may also be a file saved from 'data stats --json'.")
     stats.add_argument("paths", nargs="+", metavar="PATH",
                        help="scenario files, folders, globs or sharded names (any format read_scenes accepts)")
     stats.add_argument("--json", action="store_true", help="print JSON instead of tables")
@@ -63,4 +103,6 @@ def register_data_commands(data_subparsers) -> None:
                        help="steps after the current one that the behaviour buckets look at (default 80 = "
                             "WOMD's 8 s; 0 = to the end of each scenario)")
     stats.add_argument("--skip-corrupt", action="store_true", help="skip damaged records instead of failing")
+    stats.add_argument("--compare", action="store_true",
+                       help="treat the two PATHs as datasets A and B and print them side by side with distances")
     stats.set_defaults(func=cmd_stats)

@@ -31,7 +31,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 _GRID_NODE = re.compile(r"^([A-Z]+)(\d+)$")
-PARKING_MAX_SPEED = 14.0  # m/s: faster streets (arterials, ramps, freeways) have no parking or sidewalk
+PARKING_MAX_SPEED = 16.0  # m/s: faster streets (arterials, ramps, freeways) have no parking or sidewalk
 SIDEWALK_WIDTH = 2.0  # m
 
 
@@ -39,7 +39,7 @@ SIDEWALK_WIDTH = 2.0  # m
 class NetworkPlan:
     """The drawn shape of one run's network (all lengths in metres, speeds in m/s)."""
 
-    kind: str  # "grid" | "rand" | "spider"
+    kind: str  # "grid" | "rand" | "spider" | "corridor"
     netgenerate_args: tuple[str, ...]
     node_jitter: float  # standard deviation of the node offsets
     curvature: float  # largest sideways sag as a share of the street length

@@ -85,14 +85,15 @@ class UrbanLevers:
     """
 
     # Network shape
-    grid_share: float = 0.6  # runs on an irregular grid (else random planar 70%, spider 30%)
+    corridor_share: float = 0.06  # runs on a fast multi-lane road with side-road junctions (as ``highway``)
+    grid_share: float = 0.6  # of the other runs on an irregular grid (else random planar 70%, spider 30%)
     block_length: tuple[float, float] = (80.0, 180.0)  # m between grid junctions
-    node_jitter: float = 8.0  # m, standard deviation of the junction offsets
-    curvature: float = 0.12  # largest sideways sag of a street as a share of its length
+    node_jitter: float = 4.0  # m, standard deviation of the junction offsets
+    curvature: float = 0.05  # largest sideways sag of a street as a share of its length
     roundabout_share: float = 0.25  # of the interior 4-arm grid junctions (at most 2 per run)
-    street_speed: tuple[float, float] = (8.33, 13.89)  # m/s (30-50 km/h)
-    arterial_speed: tuple[float, float] = (16.7, 22.2)  # m/s (60-80 km/h), one row and column of a grid
-    freeway_share: float = 0.35  # grid runs with a freeway and ramps along one side
+    street_speed: tuple[float, float] = (11.1, 15.6)  # m/s (40-56 km/h, 25-35 mph)
+    arterial_speed: tuple[float, float] = (19.4, 25.0)  # m/s (70-90 km/h), one row and column of a grid
+    freeway_share: float = 0.6  # grid runs with a freeway and ramps along one side
     freeway_speed: tuple[float, float] = (25.0, 30.6)  # m/s (90-110 km/h)
     # Junction control and signal phasing
     signal_share: float = 0.55  # of junctions with 3+ arms; the rest: priority / stop / all-way stop
@@ -102,12 +103,12 @@ class UrbanLevers:
     # Parking
     kerb_parking_share: float = 0.7  # of the slow streets (<= 14 m/s, >= 40 m) with a parking lane
     bay_share: float = 0.25  # of those parking areas laid out as perpendicular bays (a lot)
-    parking_occupancy: tuple[float, float] = (0.55, 0.9)
+    parking_occupancy: tuple[float, float] = (0.4, 0.8)
     parking_turnover: float = 0.06  # of parked cars that pull out during the recording
     parking_arrivals: float = 0.04  # of moving cars whose trip ends in a free parking space
     # Demand and route choice
     vehicle_density: tuple[float, float] = (180.0, 420.0)  # departures per hour per km of road
-    via_edges: int = 2  # random intermediate edges per trip: routes with more turns
+    via_edges: int = 1  # random intermediate edges per trip: routes with more turns
     uturns: bool = True  # turnarounds allowed at junctions (route choice uses them)
     route_random_factor: float = 2.0  # SUMO --weights.random-factor: less shortest-path routing
     # Drivers and agent mix
@@ -117,7 +118,7 @@ class UrbanLevers:
     bus_share: float = 0.02
     motorcycle_share: float = 0.02
     bicycle_share: float = 0.03
-    pedestrian_density: tuple[float, float] = (15.0, 45.0)  # departures per hour per km of road
+    pedestrian_density: tuple[float, float] = (80.0, 200.0)  # departures per hour per km of road
     # Scene cutting
     predict_parked_max: int = 1  # parked cars among the tracks_to_predict (WOMD picks moving ones)
 
@@ -252,11 +253,15 @@ def _vehicle_types_with(rng: np.random.Generator, vclasses: dict[str, float],
 
 
 def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> RunParams:
-    if rng.uniform() < levers.grid_share:
+    if rng.uniform() < levers.corridor_share:
+        kind = "corridor"
+    elif rng.uniform() < levers.grid_share:
         kind = "grid"
     else:
         kind = "rand" if rng.uniform() < 0.7 else "spider"
-    if kind == "grid":
+    if kind == "corridor":
+        shape = _corridor_network(rng)
+    elif kind == "grid":
         shape = ("--grid", "--grid.x-number", str(int(rng.integers(3, 6))), "--grid.y-number",
                  str(int(rng.integers(3, 6))), "--grid.x-length", f"{_uniform(rng, *levers.block_length):.1f}",
                  "--grid.y-length", f"{_uniform(rng, *levers.block_length):.1f}",
@@ -274,8 +279,9 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
     rest = 1.0 - signal
     plan = NetworkPlan(
         kind=kind,
-        netgenerate_args=shape + ("--default.lanenumber", str(int(rng.integers(1, 3))), "--random-lanenumber",
-                                  "--default.speed", f"{_uniform(rng, *levers.street_speed):.2f}"),
+        netgenerate_args=shape if kind == "corridor" else shape + (
+            "--default.lanenumber", str(int(rng.integers(1, 3))), "--random-lanenumber",
+            "--default.speed", f"{_uniform(rng, *levers.street_speed):.2f}"),
         node_jitter=levers.node_jitter,
         curvature=levers.curvature,
         junction_types=(("traffic_light", signal), ("priority", 0.45 * rest), ("priority_stop", 0.35 * rest),

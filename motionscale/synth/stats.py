@@ -124,3 +124,61 @@ def format_stats(stats: dict) -> str:
         row = [ttp["buckets"][name]] + [ttp["buckets_by_type"][k][name] for k in kinds]
         lines.append(f"| {name} | " + " | ".join(f"{100 * v:.1f}%" for v in row) + " |")
     return "\n".join(lines)
+
+
+COMPARED_TYPES = ("vehicle", "pedestrian", "cyclist")
+COMPARED_SPEED_QUANTILES = ("p50", "p90", "p99")
+
+
+def compare_stats(a: dict, b: dict) -> dict:
+    """Distances between two :func:`dataset_stats` results (``b`` is the reference).
+
+    - ``type_mix_points``: the largest difference in track share of vehicles, pedestrians and
+      cyclists, in percentage points;
+    - ``bucket_tv``: total-variation distance of the 8 tracks_to_predict buckets (half the sum of
+      absolute share differences; 0 = same mix, 1 = disjoint);
+    - ``vehicle_speed_rel``: per vehicle speed quantile, ``|a - b| / b``, and its ``max``.
+    """
+    def type_share(stats: dict, name: str) -> float:
+        return float(stats["agent_types"].get(name, {}).get("share", 0.0))
+
+    points = {name: round(100.0 * (type_share(a, name) - type_share(b, name)), 2) for name in COMPARED_TYPES}
+    buckets_a, buckets_b = a["tracks_to_predict"]["buckets"], b["tracks_to_predict"]["buckets"]
+    tv = 0.5 * sum(abs(buckets_a.get(n, 0.0) - buckets_b.get(n, 0.0)) for n in TRAJECTORY_TYPE_NAMES)
+    speeds_a, speeds_b = a["speed_mps"].get("vehicle", {}), b["speed_mps"].get("vehicle", {})
+    rel = {q: round(abs(speeds_a[q] - speeds_b[q]) / speeds_b[q], 3)
+           for q in COMPARED_SPEED_QUANTILES if q in speeds_a and speeds_b.get(q)}
+    return {
+        "type_mix_points": {"by_type": points, "max": max(abs(v) for v in points.values())},
+        "bucket_tv": round(tv, 4),
+        "vehicle_speed_rel": {"by_quantile": rel, "max": max(rel.values()) if rel else None},
+    }
+
+
+def format_comparison(a: dict, b: dict, names: tuple[str, str]) -> str:
+    """The two datasets' statistics side by side (Markdown tables) with :func:`compare_stats` distances."""
+    d = compare_stats(a, b)
+    head = f"| | {names[0]} | {names[1]} |"
+    lines = [head, "|---|---:|---:|",
+             f"| scenarios | {a['scenarios']} | {b['scenarios']} |",
+             f"| tracks_to_predict | {a['tracks_to_predict']['tracks']} | {b['tracks_to_predict']['tracks']} |"]
+    for name in COMPARED_TYPES:
+        lines.append(f"| {name} tracks | {100 * a['agent_types'].get(name, {}).get('share', 0.0):.1f}% | "
+                     f"{100 * b['agent_types'].get(name, {}).get('share', 0.0):.1f}% |")
+    for q in PERCENTILES:
+        key = f"p{q}"
+        va, vb = a["speed_mps"].get("vehicle", {}).get(key), b["speed_mps"].get("vehicle", {}).get(key)
+        lines.append(f"| vehicle speed {key} (m/s) | {'-' if va is None else f'{va:.2f}'} | "
+                     f"{'-' if vb is None else f'{vb:.2f}'} |")
+    for name in TRAJECTORY_TYPE_NAMES:
+        lines.append(f"| {name} | {100 * a['tracks_to_predict']['buckets'].get(name, 0.0):.1f}% | "
+                     f"{100 * b['tracks_to_predict']['buckets'].get(name, 0.0):.1f}% |")
+    speed = d["vehicle_speed_rel"]
+    lines += ["", f"distances ({names[0]} against {names[1]}):",
+              f"- agent-type mix: largest difference {d['type_mix_points']['max']:.1f} points ("
+              + ", ".join(f"{k} {v:+.1f}" for k, v in d["type_mix_points"]["by_type"].items()) + ")",
+              f"- behaviour buckets: total-variation distance {d['bucket_tv']:.3f}",
+              "- vehicle speed quantiles: largest relative difference "
+              + ("-" if speed["max"] is None else f"{100 * speed['max']:.0f}% (" +
+                 ", ".join(f"{k} {100 * v:.0f}%" for k, v in speed["by_quantile"].items()) + ")")]
+    return "\n".join(lines)
