@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -112,6 +114,18 @@ def check_output_dir(path: str | os.PathLike, option: str | None = None) -> Path
     else:
         _check_creatable(target, option)
     return target
+
+
+@contextlib.contextmanager
+def naming_file(path: str | os.PathLike) -> Iterator[None]:
+    """Give an :class:`OSError` raised inside without a file name (numpy's short write on a full
+    disk: "1 requested and 0 written") the name of ``path``, the file being written."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc) or type(exc).__name__, os.fspath(path)) from exc
 
 
 def describe_os_error(exc: OSError) -> str:

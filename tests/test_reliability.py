@@ -151,11 +151,16 @@ def test_incomplete_synth_folder_is_refused(capsys, tmp_path, scene):
     one_line_error(code, err, "incomplete `data synth` output")
     code, out, _ = run(capsys, "data", "inspect", folder / "synth.tfrecord-*", "--json")
     assert code == 0 and json.loads(out)["scenarios"] == 1  # shards named explicitly are read as given
+    nothing_written = _synth_folder(tmp_path / "killed-early", scene, shards_present=[], complete=False)
+    code, _, err = run(capsys, "data", "inspect", nothing_written)
+    one_line_error(code, err, "incomplete `data synth` output (2 of 2 shards missing")
 
 
 def test_complete_synth_folder_is_read_by_every_reader(capsys, tmp_path, scene):
     # Before: evaluate --data took synth's manifest.json for a shards manifest.
     folder = _synth_folder(tmp_path / "synth", scene, shards_present=[0, 1], complete=True)
+    # what a SIGKILL during a write leaves beside the shards: an atomic-write temporary
+    (folder / ".synth.tfrecord-00001-of-00002.k9x2.tmp").write_bytes(b"\x00" * 7)
     code, out, _ = run(capsys, "data", "inspect", folder, "--json")
     assert code == 0 and json.loads(out)["scenarios"] == 2
     code, out, _ = run(capsys, "tokens", "check", folder, "--json")
@@ -207,6 +212,19 @@ def test_synth_out_that_is_a_file_is_one_line(capsys, a_file):
     one_line_error(code, err, str(a_file), "a file is where a folder is needed")
 
 
+def test_output_folder_without_write_permission_is_refused(monkeypatch, tmp_path):
+    from motionscale.errors import OutputError, check_output_dir, check_output_file
+
+    # as root every folder is writable, so the permission answer is what is replaced here
+    monkeypatch.setattr(os, "access", lambda path, mode: os.fspath(path) != os.fspath(tmp_path))
+    with pytest.raises(OutputError, match="no permission"):
+        check_output_dir(tmp_path, "--out")
+    with pytest.raises(OutputError, match=f"--plots {tmp_path}/new/deeper: cannot write in {tmp_path}"):
+        check_output_dir(tmp_path / "new" / "deeper", "--plots")
+    with pytest.raises(OutputError, match="cannot write in"):
+        check_output_file(tmp_path / "r.json", "--out")
+
+
 def test_full_disk_during_prepare_is_one_line(tmp_path, womd_scenario_path):
     import resource
 
@@ -216,7 +234,7 @@ def test_full_disk_during_prepare_is_one_line(tmp_path, womd_scenario_path):
     proc = subprocess.run([sys.executable, "-m", "motionscale.cli", "data", "prepare", str(womd_scenario_path),
                            "--preset", "womd", "--out", str(tmp_path / "shards"), "--no-progress"],
                           capture_output=True, text=True, preexec_fn=small_files, timeout=120)
-    one_line_error(proc.returncode, proc.stderr)
+    one_line_error(proc.returncode, proc.stderr, str(tmp_path / "shards"))  # names the file being written
     assert not list((tmp_path / "shards").rglob("*.tmp"))
 
 

@@ -45,31 +45,35 @@ def synth_manifest(folder: str | os.PathLike) -> dict | None:
     return content if isinstance(settings, dict) and settings.get("format") == MANIFEST_FORMAT else None
 
 
-def check_synth_folder(folder: str | os.PathLike) -> None:
-    """Refuse (:class:`DataError`) a ``data synth`` output folder that a killed or failed run
-    left incomplete: its manifest not marked complete, or a shard it lists missing. A folder
-    without a synth manifest passes."""
+def synth_shards(folder: str | os.PathLike) -> list[Path] | None:
+    """The shard files of a ``data synth`` output folder (exactly those its manifest implies, so
+    a stray temporary file beside them is never read), or None when ``folder`` has no synth
+    manifest. A folder a killed or failed run left incomplete — manifest not marked complete, or
+    a shard missing — raises :class:`DataError`."""
     from motionscale.synth.engine import MANIFEST_NAME, shard_path
 
     manifest = synth_manifest(folder)
     if manifest is None:
-        return
+        return None
     num_shards = manifest["settings"].get("num_shards")
     if not isinstance(num_shards, int) or num_shards < 1:
         raise DataError("synth manifest without a valid settings.num_shards", path=Path(folder) / MANIFEST_NAME,
                         field="settings.num_shards")
-    missing = [p for p in (shard_path(Path(folder), k, num_shards) for k in range(num_shards)) if not p.is_file()]
+    shards = [shard_path(Path(folder), k, num_shards) for k in range(num_shards)]
+    missing = [p for p in shards if not p.is_file()]
     if manifest.get("complete") is not True or missing:
         what = f"{len(missing)} of {num_shards} shards missing, first {missing[0].name}" if missing else \
             "its manifest is not marked complete"
         raise DataError(f"incomplete `data synth` output ({what}); re-run `motionscale data synth` with the same "
                         f"settings to complete it, or name the shard files to read only those present "
                         f"({Path(folder) / 'synth.tfrecord-*'})", path=folder)
+    return shards
 
 
 def split_sources(paths: Iterable[str | os.PathLike]) -> tuple[list[str], list[Path]]:
-    """Separate TFRecord path specs (kept as given; expand with :func:`expand_paths`) from the
-    Argoverse 2 scenario parquet files the paths name or hold."""
+    """Separate TFRecord path specs (kept as given, except a ``data synth`` folder, which becomes
+    its shard files: :func:`synth_shards`; expand with :func:`expand_paths`) from the Argoverse 2
+    scenario parquet files the paths name or hold."""
     from motionscale.data.av2 import find_av2_scenarios
 
     tfrecords: list[str] = []
@@ -80,14 +84,14 @@ def split_sources(paths: Iterable[str | os.PathLike]) -> tuple[list[str], list[P
             if not path.is_file():
                 raise DataError("no such file", path=path)
             av2.append(path)
+        elif path.is_dir() and (shards := synth_shards(path)) is not None:
+            tfrecords.extend(map(os.fspath, shards))
         elif path.is_dir() and not any(".tfrecord" in p.name for p in path.iterdir()):
             found = find_av2_scenarios(path)
             if not found:
                 raise DataError("directory holds neither *.tfrecord* files nor AV2 scenario parquet files", path=path)
             av2.extend(found)
         else:
-            if path.is_dir():
-                check_synth_folder(path)
             tfrecords.append(os.fspath(raw))
     return tfrecords, av2
 
@@ -162,5 +166,5 @@ def write_scenes(path: str | os.PathLike, scenes: Iterable[Scene], *, compressio
     return write_records(path, (scene_to_scenario_bytes(s) for s in scenes), compression=compression)
 
 
-__all__ = ["ReadStats", "check_synth_folder", "expand_paths", "read_scenes", "split_sources", "synth_manifest",
-           "mark_unrepresentable", "write_scenes"]
+__all__ = ["ReadStats", "expand_paths", "read_scenes", "split_sources", "synth_manifest",
+           "synth_shards", "mark_unrepresentable", "write_scenes"]

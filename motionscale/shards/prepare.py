@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from motionscale import __version__
-from motionscale.errors import ConfigError, DataError, check_output_dir
+from motionscale.errors import ConfigError, DataError, check_output_dir, naming_file
 from motionscale.examples import ExampleConfig, Skipped, build_examples
 from motionscale.shards.store import (
     FORMAT_NAME,
@@ -100,7 +100,8 @@ def run_unit(unit: Unit, config: ExampleConfig, out: Path, examples_per_shard: i
     def flush() -> None:
         name = unit.shard_name(len(shards))
         if not (shard_dir / name).is_file():
-            write_shard(shard_dir / name, buffer, dtype)
+            with naming_file(shard_dir / name):
+                write_shard(shard_dir / name, buffer, dtype)
         ids = [s for s, _ in traces]
         shards.append({
             "file": name,
@@ -148,7 +149,8 @@ def run_unit(unit: Unit, config: ExampleConfig, out: Path, examples_per_shard: i
         "fields": {} if dtype is None else {n: [dtype[n].base.str, list(dtype[n].shape)] for n in dtype.names},
         "shards": shards,
     }
-    write_json(out / UNITS_DIR / unit.record_name, record)
+    with naming_file(out / UNITS_DIR / unit.record_name):
+        write_json(out / UNITS_DIR / unit.record_name, record)
     return record
 
 
@@ -208,7 +210,7 @@ def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[di
         "current_index": np.array([c for s in shards for c in s["current_index"]], np.int32),
         "future_distance": np.array([d for s in shards for d in s["future_distance_m"]], np.float64),
     }
-    with atomic_write(out / INDEX, "wb") as handle:
+    with naming_file(out / INDEX), atomic_write(out / INDEX, "wb") as handle:
         np.savez(handle, **index)
     skipped: Counter[str] = Counter()
     for r in records:
@@ -235,7 +237,8 @@ def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[di
         "fields": {n: {"dtype": d, "shape": s} for n, (d, s) in fields.items()},
         "shards": [{"file": s["file"], "count": s["count"]} for s in shards],
     }
-    write_json(out / MANIFEST, manifest)
+    with naming_file(out / MANIFEST):
+        write_json(out / MANIFEST, manifest)
     return manifest
 
 
@@ -287,7 +290,8 @@ def prepare_shards(
     if previous is not None and previous.get("complete") and not todo and (out / INDEX).is_file():
         return previous
     # Readers must not take a directory with shards about to be (re)written for a finished one.
-    write_json(out / MANIFEST, {**plan, "complete": False})
+    with naming_file(out / MANIFEST):
+        write_json(out / MANIFEST, {**plan, "complete": False})
     args = (config, out, examples_per_shard, float(val_fraction), skip_corrupt)
     with tqdm(total=len(units), initial=len(records), unit="unit", desc="prepare", disable=not progress) as bar:
         def finished(record: dict) -> None:
