@@ -43,13 +43,13 @@ def train_step_rate(cfg: ModelConfig, batch: int, bf16: bool) -> dict:
     """Examples/s and FLOP/s of forward + backward + AdamW on a synthetic batch."""
     torch.manual_seed(0)
     model = MotionLM(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    scene, types, valid, tokens = dummy_batch(cfg, batch)
+    opt = torch.optim.AdamW(model.parameter_groups(0.01), lr=1e-4)
+    scene, agents, tokens = dummy_batch(cfg, batch)
     target_valid = torch.ones_like(tokens, dtype=torch.bool)
 
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss = token_loss(model(scene, types, valid, tokens), tokens, target_valid)
+            loss = token_loss(model(scene, agents, tokens), tokens, target_valid)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -60,15 +60,15 @@ def train_step_rate(cfg: ModelConfig, batch: int, bf16: bool) -> dict:
 
 
 @torch.no_grad()
-def sample_uncached(model: MotionLM, scene, types, valid, rollouts: int, cfg: SamplingConfig, generator) -> torch.Tensor:
+def sample_uncached(model: MotionLM, scene, agents, rollouts: int, cfg: SamplingConfig, generator) -> torch.Tensor:
     """Reference sampler without a KV cache: a full forward over all steps for every new step."""
     expand = lambda x: x.repeat_interleave(rollouts, dim=0)
     scene_r = {k: (expand(f), expand(m)) for k, (f, m) in scene.items()}
-    types_r, valid_r = expand(types), expand(valid)
+    agents_r = agents.repeat(rollouts)
     steps = model.cfg.num_steps
-    tokens = torch.zeros(types_r.shape[0], model.cfg.num_agents, steps, dtype=torch.long)
+    tokens = torch.zeros(agents_r.types.shape[0], model.cfg.num_agents, steps, dtype=torch.long)
     for t in range(steps):
-        logits = model(scene_r, types_r, valid_r, tokens)[:, :, t]
+        logits = model(scene_r, agents_r, tokens)[:, :, t]
         tokens[:, :, t] = top_p_sample(logits, cfg, generator)
     return tokens
 
@@ -110,19 +110,19 @@ def main() -> None:
 
     cfg = ModelConfig(layers=2, width=args.sample_width)
     model = MotionLM(cfg).eval()
-    scene, types, valid, _ = dummy_batch(cfg, 1)
+    scene, agents, _ = dummy_batch(cfg, 1)
     sampling = SamplingConfig()
     uncached = set(map(int, args.uncached_rollouts.split(","))) if args.uncached_rollouts else set()
     samples = []
     for rollouts in map(int, args.rollouts.split(",")):
         g = torch.Generator().manual_seed(0)
         start = time.perf_counter()
-        sample_rollouts(model, scene, types, valid, rollouts, sampling, g)
+        sample_rollouts(model, scene, agents, rollouts, sampling, g)
         entry = {"rollouts": rollouts, "width": args.sample_width, "layers": 2,
                  "cached_s": time.perf_counter() - start}
         if rollouts in uncached:
             start = time.perf_counter()
-            sample_uncached(model, scene, types, valid, rollouts, sampling, g)
+            sample_uncached(model, scene, agents, rollouts, sampling, g)
             entry["uncached_s"] = time.perf_counter() - start
             entry["cache_speedup"] = entry["uncached_s"] / entry["cached_s"]
         samples.append(entry)

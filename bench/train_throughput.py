@@ -24,7 +24,7 @@ from motionscale.cli import main as cli
 from motionscale.model.motionlm import MotionLM
 from motionscale.shards import open_shards
 from motionscale.shards.loader import ShardLoader
-from motionscale.train.batch import loss_sums, model_config_for, modality_names, to_model_batch
+from motionscale.train.batch import batch_loss_sums, model_config_for, modality_names, to_model_batch
 from motionscale.train.config import TrainConfig
 from motionscale.train.trainer import plan_run, train
 
@@ -36,12 +36,12 @@ def bare_step_rate(shards_dir: Path, config: TrainConfig, seconds: float = 5.0) 
     names = modality_names(example)
     model = MotionLM(model_config_for(example, vocab_size=shards.config.tokens.vocab_size, layers=config.layers,
                                       width=config.width))
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(model.parameter_groups(0.01), lr=1e-4)
     raw = next(iter(ShardLoader(shards, "train", config.batch, seed=0)))
     batch = to_model_batch(raw, names)
 
     def step():
-        sums = loss_sums(model(batch.scene, batch.agent_types, batch.agent_valid, batch.tokens), batch)
+        sums = batch_loss_sums(model(batch.scene, batch.agents, batch.tokens), batch)
         loss = sums["all"][0] / sums["all"][1].clamp_min(1)
         opt.zero_grad(set_to_none=True)
         loss.backward()

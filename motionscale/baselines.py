@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from motionscale.data.scene import Scene
+from motionscale.data.scene import Scene, State
 from motionscale.errors import ConfigError, SchemaError
 from motionscale.metrics.trajectory_types import wrap_angle
 
@@ -63,7 +63,7 @@ def constant_velocity(
     indices = _check(scene, track_indices, num_steps, rate)
     state, last, has = _last_history_state(scene, indices)
     t = _horizons(scene, last, num_steps, rate)
-    xy = state[:, None, 0:2] + state[:, None, 7:9] * t[..., None]
+    xy = state[:, None, State.XY] + state[:, None, State.VELOCITY] * t[..., None]
     xy[~has] = np.nan
     return xy[:, None]
 
@@ -105,14 +105,15 @@ def constant_turn_rate_velocity(
     yaw_rate = np.clip(yaw_rate, -max_yaw_rate, max_yaw_rate)[:, None]
 
     t = _horizons(scene, last, num_steps, rate)
-    speed = np.hypot(state[:, 7], state[:, 8])[:, None]
-    direction = np.arctan2(state[:, 8], state[:, 7])[:, None]
+    vx, vy = state[:, State.VELOCITY].T
+    speed = np.hypot(vx, vy)[:, None]
+    direction = np.arctan2(vy, vx)[:, None]
     turned = direction + yaw_rate * t
     # Exact arc where the yaw rate is not negligible, the straight-line limit elsewhere.
     straight = np.abs(yaw_rate) < 1e-6
     safe_rate = np.where(straight, 1.0, yaw_rate)
     dx = np.where(straight, speed * np.cos(direction) * t, speed / safe_rate * (np.sin(turned) - np.sin(direction)))
     dy = np.where(straight, speed * np.sin(direction) * t, speed / safe_rate * (np.cos(direction) - np.cos(turned)))
-    xy = state[:, None, 0:2] + np.stack([dx, dy], axis=-1)
+    xy = state[:, None, State.XY] + np.stack([dx, dy], axis=-1)
     xy[~has] = np.nan
     return xy[:, None]

@@ -165,17 +165,18 @@ def test_modes_are_sane(sumo_run):
     predictor = ModelPredictor(model, config, rollouts=16, seed=0)
     twelve, six, many = predictor.predict(items, arrays, (12, 6, 20))
     num_m = config.num_modeled_agents
-    assert twelve.trajectories.shape == (3, 12, num_m, config.future_steps, 2)
-    assert six.trajectories.shape == (3, 6, num_m, config.future_steps, 2)
+    assert twelve.trajectories.shape == (3, num_m, 12, config.future_steps, 2)
+    assert six.trajectories.shape == (3, num_m, 6, config.future_steps, 2)
+    assert not six.joint  # per-agent (marginal) modes by default
     for modes in (twelve, six, many):
-        np.testing.assert_allclose(modes.probabilities.sum(axis=1), 1.0)
-        assert np.all(np.diff(modes.probabilities, axis=1) <= 1e-12)  # sorted by probability
+        np.testing.assert_allclose(modes.probabilities.sum(axis=-1), 1.0)
+        assert np.all(np.diff(modes.probabilities, axis=-1) <= 1e-12)  # sorted by probability
         assert np.isfinite(modes.trajectories).all()
     # 16 rollouts cannot fill 20 modes: the rest is padding of probability 0.
-    assert many.valid.sum(axis=1).max() <= 16 and np.all(many.probabilities[~many.valid] == 0)
+    assert many.valid.sum(axis=-1).max() <= 16 and np.all(many.probabilities[~many.valid] == 0)
     # The modes start near each agent's current position (world frame), not near the origin.
     current = np.stack([it.scene.tracks.xy[it.example.modeled.track_index, it.example.current_index] for it in items])
-    first_step = six.trajectories[:, 0, :, 0]
+    first_step = six.trajectories[:, :, 0, 0]
     valid = arrays["modeled/valid"]
     assert np.all(np.hypot(*(first_step - current)[valid].T) < 20.0)
 

@@ -1,5 +1,7 @@
 """The motion model: causality, agent independence, padding invariance, KV cache, accounting."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -29,65 +31,68 @@ def batch():
 
 @pytest.mark.parametrize("t", range(SMALL.num_steps))
 def test_no_future_leakage(model, batch, t):
-    scene, types, valid, tokens = batch
+    scene, agents, tokens = batch
     changed = tokens.clone()
     changed[:, :, t:] = torch.randint(0, SMALL.vocab_size, changed[:, :, t:].shape)
     with torch.no_grad():
-        a, b = model(scene, types, valid, tokens), model(scene, types, valid, changed)
+        a, b = model(scene, agents, tokens), model(scene, agents, changed)
     torch.testing.assert_close(a[:, :, : t + 1], b[:, :, : t + 1], rtol=0, atol=1e-6)
     if t + 1 < SMALL.num_steps:
         assert (a[:, :, t + 1:] - b[:, :, t + 1:]).abs().max() > 1e-4  # later steps do see the change
 
 
 def test_agents_independent_within_a_step(model, batch):
-    scene, types, valid, tokens = batch
+    scene, agents, tokens = batch
     t = 3
     for agent in range(SMALL.num_agents):
         changed = tokens.clone()
         changed[:, agent, t] = (changed[:, agent, t] + 1) % SMALL.vocab_size
         with torch.no_grad():
-            a, b = model(scene, types, valid, tokens), model(scene, types, valid, changed)
+            a, b = model(scene, agents, tokens), model(scene, agents, changed)
         # agent's own action at t is an input only from step t+1 on, for every agent
         torch.testing.assert_close(a[:, :, : t + 1], b[:, :, : t + 1], rtol=0, atol=1e-6)
         assert (a[:, :, t + 1] - b[:, :, t + 1]).abs().max() > 1e-4
 
 
 def test_scene_padding_invariance(model, batch):
-    scene, types, valid, tokens = batch
+    scene, agents, tokens = batch
     features, mask = scene["roadgraph"]
     mask = mask.clone()
     mask[:, 6:] = False
     noisy = features.clone()
     noisy[:, 6:] = torch.randn_like(noisy[:, 6:]) * 100
     with torch.no_grad():
-        a = model({**scene, "roadgraph": (features, mask)}, types, valid, tokens)
-        b = model({**scene, "roadgraph": (noisy, mask)}, types, valid, tokens)
+        a = model({**scene, "roadgraph": (features, mask)}, agents, tokens)
+        b = model({**scene, "roadgraph": (noisy, mask)}, agents, tokens)
     torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
 
 
 def test_padded_agents_do_not_influence_real_ones(model, batch):
-    scene, types, valid, tokens = batch
-    valid = valid.clone()
+    scene, agents, tokens = batch
+    valid = agents.valid.clone()
     valid[:, 3] = False
+    padded = dataclasses.replace(agents, valid=valid)
     changed = tokens.clone()
     changed[:, 3] = torch.randint(0, SMALL.vocab_size, changed[:, 3].shape)
-    types2 = types.clone()
+    types2, state2 = agents.types.clone(), agents.state.clone()
     types2[:, 3] = 0
+    state2[:, 3] = torch.randn_like(state2[:, 3]) * 10
     with torch.no_grad():
-        a = model(scene, types, valid, tokens)
-        b = model(scene, types2, valid, changed)
+        a = model(scene, padded, tokens)
+        b = model(scene, dataclasses.replace(padded, types=types2, state=state2), changed)
     torch.testing.assert_close(a[:, :3], b[:, :3], rtol=0, atol=1e-5)
     assert torch.isfinite(b).all()
 
 
 @pytest.mark.parametrize("rollouts", [1, 3])
 def test_kv_cache_matches_full_forward(model, batch, rollouts):
-    scene, types, valid, tokens = batch
-    valid = valid.clone()
+    scene, agents, tokens = batch
+    valid = agents.valid.clone()
     valid[1, 2:] = False
+    agents = dataclasses.replace(agents, valid=valid)
     with torch.no_grad():
-        full = model(scene, types, valid, tokens).repeat_interleave(rollouts, dim=0)
-        state = model.start_decode(model.encode(scene), types, valid, rollouts)
+        full = model(scene, agents, tokens).repeat_interleave(rollouts, dim=0)
+        state = model.start_decode(model.encode(scene), agents, rollouts)
         steps = [model.decode_step(state, None)]
         expanded = tokens.repeat_interleave(rollouts, dim=0)
         for t in range(1, SMALL.num_steps):
@@ -98,22 +103,22 @@ def test_kv_cache_matches_full_forward(model, batch, rollouts):
 
 
 def test_empty_scene_gives_finite_logits(model, batch):
-    scene, types, valid, tokens = batch
+    scene, agents, tokens = batch
     empty = {k: (f, torch.zeros_like(m)) for k, (f, m) in scene.items()}
     with torch.no_grad():
-        assert torch.isfinite(model(empty, types, valid, tokens)).all()
+        assert torch.isfinite(model(empty, agents, tokens)).all()
 
 
 def test_loss_goes_down_when_fitting_one_batch(batch):
     torch.manual_seed(1)
     model = MotionLM(SMALL)
-    scene, types, valid, tokens = batch
+    scene, agents, tokens = batch
     target_valid = torch.ones_like(tokens, dtype=torch.bool)
     target_valid[0, 0, 2:] = False
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(40):
-        loss = token_loss(model(scene, types, valid, tokens), tokens, target_valid)
+        loss = token_loss(model(scene, agents, tokens), tokens, target_valid)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -35,8 +35,8 @@ def test_tiny_top_p_or_temperature_is_greedy():
 def test_rollouts_are_deterministic_and_shaped():
     cfg = ModelConfig(layers=1, width=32, num_steps=5)
     model = MotionLM(cfg)
-    scene, types, valid, _ = dummy_batch(cfg, batch=2)
-    run = lambda seed: sample_rollouts(model, scene, types, valid, 6, generator=torch.Generator().manual_seed(seed))
+    scene, agents, _ = dummy_batch(cfg, batch=2)
+    run = lambda seed: sample_rollouts(model, scene, agents, 6, generator=torch.Generator().manual_seed(seed))
     a, b, c = run(0), run(0), run(1)
     assert a.shape == (2, 6, cfg.num_agents, 5)
     assert torch.equal(a, b) and not torch.equal(a, c)

@@ -116,7 +116,7 @@ def test_two_ddp_ranks_match_one(shards, tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(shards, tmp_path, monkeypatch):
-    real = trainer_module.loss_sums
+    real = trainer_module.batch_loss_sums
     calls = {"n": 0}
 
     def poisoned(logits, batch):
@@ -126,7 +126,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(shards, tmp_path, mon
             sums["all"] = sums["all"] * float("nan")
         return sums
 
-    monkeypatch.setattr(trainer_module, "loss_sums", poisoned)
+    monkeypatch.setattr(trainer_module, "batch_loss_sums", poisoned)
     with pytest.raises(TrainingDiverged, match="step 4"):
         train(tiny(shards, tmp_path / "run", checkpoint_every=2, eval_every=100), progress=False)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)

@@ -41,7 +41,7 @@ def test_plan_follows_the_budget():
     model = ModelConfig(layers=2, width=64)
     cfg = TrainConfig(budget_flops=1e12, batch=16)
     plan = plan_run(cfg, model)
-    assert plan.train_flops_per_example == 3 * 1440350208  # Appendix A formula, E = 1392, D = 128
+    assert plan.train_flops_per_example == 3 * 392675840  # Appendix A formula, E = 593, D = 128
     assert plan.steps == math.ceil(1e12 / plan.train_flops_per_example / 16)
     assert plan.examples == plan.steps * 16
 

@@ -1,5 +1,9 @@
-"""Aggregation of sampled joint rollouts into a few weighted modes (NMS + k-means, SPEC §5)."""
+"""Aggregation of sampled rollouts into a few weighted modes, per agent (marginal, the default)
+or per joint future (NMS + k-means, SPEC §5)."""
 
-from motionscale.aggregate.nms import AggregatedModes, aggregate_rollouts
+from motionscale.aggregate.nms import (
+    AGGREGATIONS, AgentModes, AggregatedModes, aggregate, aggregate_marginal, aggregate_rollouts, per_agent,
+)
 
-__all__ = ["AggregatedModes", "aggregate_rollouts"]
+__all__ = ["AGGREGATIONS", "AgentModes", "AggregatedModes", "aggregate", "aggregate_marginal", "aggregate_rollouts",
+           "per_agent"]

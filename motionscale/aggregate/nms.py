@@ -1,6 +1,17 @@
 """Rollout aggregation: R sampled joint rollouts -> K modes with probabilities (SPEC §5).
 
-The scheme of MultiPath++ / Wayformer (App. C), as the report uses it (§5.1):
+Two questions, two aggregations of the same rollouts:
+
+- **marginal** (:func:`aggregate_marginal`, the default of the evaluation): modes *per agent*, as
+  the report defines its metrics (§5.1, "modes with associated probabilities, per agent";
+  MultiPath++): each agent's R trajectories are clustered on their own, so agent m's K modes and
+  their probabilities answer "where will m be", whatever the others do. minADE, minFDE, wADE and
+  the WOMD marginal metrics judge these.
+- **joint** (:func:`aggregate_rollouts`): a mode is one joint future of all M agents, for joint
+  (interactive) metrics. With M = 1 both are the same.
+
+The scheme of MultiPath++ / Wayformer (App. C), as the report uses it (§5.1), applied to the
+agents clustered together (all M for joint, one for marginal):
 
 1. **Greedy NMS.** Rollout ``r`` *covers* rollout ``s`` when every valid agent's trajectory
    endpoint (the last step) in ``r`` lies within ``threshold`` metres of its endpoint in ``s``
@@ -41,6 +52,28 @@ class AggregatedModes:
     trajectories: np.ndarray
     probabilities: np.ndarray
     valid: np.ndarray
+
+
+@dataclass(frozen=True)
+class AgentModes:
+    """K modes of every agent: ``trajectories [B, M, K, T, 2]``, ``probabilities [B, M, K]``
+    (summing to 1 over K) and ``valid [B, M, K]`` (False for padding modes, of probability 0),
+    sorted by descending probability per agent. ``joint`` says whether mode k of every agent
+    comes from the same joint mode (then the probabilities are equal across agents)."""
+
+    trajectories: np.ndarray
+    probabilities: np.ndarray
+    valid: np.ndarray
+    joint: bool
+
+
+def per_agent(modes: AggregatedModes) -> AgentModes:
+    """Joint modes in the per-agent layout (every agent's mode k is joint mode k, with its
+    probability)."""
+    num_m = modes.trajectories.shape[2]
+    spread = lambda x: np.repeat(x[:, None], num_m, axis=1)  # noqa: E731
+    return AgentModes(trajectories=np.moveaxis(modes.trajectories, 1, 2), probabilities=spread(modes.probabilities),
+                      valid=spread(modes.valid), joint=True)
 
 
 def _endpoint_distance(endpoints: np.ndarray) -> np.ndarray:
@@ -165,3 +198,47 @@ def aggregate_rollouts(
         probabilities = np.concatenate([probabilities, np.zeros((num_b, pad), probabilities.dtype)], axis=1)
         valid = np.concatenate([valid, np.zeros((num_b, pad), bool)], axis=1)
     return AggregatedModes(trajectories=centres, probabilities=probabilities, valid=valid)
+
+
+def aggregate_marginal(
+    rollouts: np.ndarray,
+    agent_valid: np.ndarray | None = None,
+    num_modes: int = 6,
+    threshold: float = DEFAULT_THRESHOLD,
+    iterations: int = DEFAULT_ITERATIONS,
+) -> AgentModes:
+    """Aggregate ``rollouts [B, R, M, T, 2]`` into ``num_modes`` modes **per agent**: the NMS +
+    k-means of :func:`aggregate_rollouts` run on each agent's R trajectories alone (coverage by
+    that agent's endpoint only). ``agent_valid [B, M]`` marks the agents to aggregate; others
+    come back as zeros."""
+    rollouts = np.asarray(rollouts)
+    if rollouts.ndim != 5 or rollouts.shape[-1] != 2:
+        raise SchemaError(f"expected [B, R, M, T, 2], got shape {rollouts.shape}", field="rollouts")
+    num_b, num_r, num_m, num_t, _ = rollouts.shape
+    if agent_valid is None:
+        agent_valid = np.ones((num_b, num_m), bool)
+    agent_valid = np.asarray(agent_valid, bool)
+    if agent_valid.shape != (num_b, num_m):
+        raise SchemaError(f"shape {agent_valid.shape}, expected {(num_b, num_m)}", field="agent_valid")
+    # Every (example, agent) becomes an example of one agent.
+    single = np.moveaxis(rollouts, 2, 1).reshape(num_b * num_m, num_r, 1, num_t, 2)
+    modes = aggregate_rollouts(single, agent_valid.reshape(-1, 1), num_modes, threshold, iterations)
+    k = modes.probabilities.shape[1]
+    return AgentModes(trajectories=modes.trajectories.reshape(num_b, num_m, k, num_t, 2),
+                      probabilities=modes.probabilities.reshape(num_b, num_m, k),
+                      valid=modes.valid.reshape(num_b, num_m, k), joint=False)
+
+
+AGGREGATIONS = ("marginal", "joint")
+
+
+def aggregate(rollouts: np.ndarray, agent_valid: np.ndarray | None = None, num_modes: int = 6, *,
+              kind: str = "marginal", threshold: float = DEFAULT_THRESHOLD,
+              iterations: int = DEFAULT_ITERATIONS) -> AgentModes:
+    """Modes of ``rollouts [B, R, M, T, 2]`` in the per-agent layout, by the aggregation ``kind``
+    (one of :data:`AGGREGATIONS`)."""
+    if kind == "marginal":
+        return aggregate_marginal(rollouts, agent_valid, num_modes, threshold, iterations)
+    if kind == "joint":
+        return per_agent(aggregate_rollouts(rollouts, agent_valid, num_modes, threshold, iterations))
+    raise ConfigError(f"aggregation must be one of {', '.join(AGGREGATIONS)}, got {kind!r}")

@@ -33,6 +33,29 @@ class ObjectType(enum.IntEnum):
     OTHER = 4
 
 
+AGENT_GROUPS: tuple[str, ...] = ("av", "vehicle", "pedestrian", "cyclist")
+"""The agent groups losses and metrics are reported for: the AV apart, then the other agents by
+type. Agents of type UNSET / OTHER belong to none (group -1) and count only in totals."""
+
+_GROUP_OF_TYPE = np.array([-1, 1, 2, 3, -1])
+
+
+def agent_group(is_av, object_type):
+    """Index into :data:`AGENT_GROUPS` per agent (-1: none) from the AV flag and WOMD object
+    type; takes and returns numpy arrays or torch tensors alike."""
+    if not isinstance(object_type, (np.ndarray, list, tuple, int)):  # a torch tensor: stay on its device
+        import torch
+
+        table = torch.as_tensor(_GROUP_OF_TYPE, device=object_type.device)
+        code = object_type.long()
+        group = torch.where((code >= 0) & (code < table.numel()), table[code.clamp(0, table.numel() - 1)], -1)
+        return torch.where(is_av.bool(), 0, group)
+    code = np.asarray(object_type, np.int64)
+    inside = (code >= 0) & (code < _GROUP_OF_TYPE.size)
+    group = np.where(inside, _GROUP_OF_TYPE[np.clip(code, 0, _GROUP_OF_TYPE.size - 1)], -1)
+    return np.where(np.asarray(is_av, bool), 0, group)
+
+
 class MapFeatureType(enum.IntEnum):
     """The kind of a map feature; the numbers are ours (WOMD uses a protobuf ``oneof``)."""
 
@@ -96,6 +119,18 @@ STATE_FIELDS: tuple[str, ...] = (
 """Order of the last axis of :attr:`Tracks.state`."""
 
 _STATE_INDEX = {name: i for i, name in enumerate(STATE_FIELDS)}
+
+
+class State:
+    """Named columns of :attr:`Tracks.state` (``state[..., State.VELOCITY]``), so that no code
+    spells the field order as numbers."""
+
+    XY = slice(0, 2)
+    XYZ = slice(0, 3)
+    BOX = slice(3, 6)
+    """length, width, height"""
+    HEADING = 6
+    VELOCITY = slice(7, 9)
 
 
 def _as_array(owner: str, name: str, value: Any, dtype: Any, ndim: int) -> np.ndarray:
@@ -185,12 +220,12 @@ class Tracks:
     @property
     def xy(self) -> np.ndarray:
         """Positions ``[A, T, 2]`` (view)."""
-        return self.state[..., 0:2]
+        return self.state[..., State.XY]
 
     @property
     def velocity(self) -> np.ndarray:
         """Velocities ``[A, T, 2]`` (view)."""
-        return self.state[..., 7:9]
+        return self.state[..., State.VELOCITY]
 
     def slice_time(self, start: int, stop: int) -> "Tracks":
         """The same tracks restricted to steps ``[start, stop)``."""

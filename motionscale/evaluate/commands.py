@@ -22,6 +22,7 @@ HELP = {
     "agents": "evaluated agents: every modeled agent, or only those in the scene's tracks_to_predict",
     "threshold": "NMS coverage radius of the endpoints (m)",
     "iterations": "k-means refinement rounds after NMS",
+    "aggregation": "modes per agent (marginal, the report's metrics) or per joint future of all modeled agents",
     "preset": "example preset for a baseline on scenario files (default womd; a model uses its run's config)",
     "device": "auto, cpu or cuda",
     "threads": "torch CPU threads (0: torch's default)",
@@ -63,7 +64,7 @@ def _load_model(args: argparse.Namespace):
     model, config = load_trained_model(args.checkpoint, device)
     predictor = ModelPredictor(model, config, rollouts=args.rollouts, top_p=args.top_p, temperature=args.temperature,
                                seed=args.seed, device=device, memory_mb=args.memory_mb, threshold=args.threshold,
-                               iterations=args.iterations)
+                               iterations=args.iterations, aggregation=args.aggregation)
     description = {"name": "model", "checkpoint": str(args.checkpoint), "layers": model.cfg.layers,
                    "width": model.cfg.width, "device": device}
     return predictor, config, description
@@ -80,14 +81,15 @@ def _write_plots(folder: str, plotted, config) -> list[str]:
     written = []
     for n, (item, modes, b, evaluated) in enumerate(plotted):
         tracks = item.example.modeled.track_index[evaluated]
-        keep = modes.valid[b]
+        keep = modes.valid[b][evaluated]
         truth_xy, truth_valid = future_truth(item.scene, item.example.current_index, tracks, config.future_steps,
                                              config.action_stride)
         path = Path(folder) / f"{n:03d}_{item.scene.scenario_id}_{item.example.current_index}.png"
         save_modes_plot(path, item.scene, item.example.current_index, tracks,
-                        modes.trajectories[b][keep][:, evaluated], modes.probabilities[b][keep], truth_xy, truth_valid,
+                        modes.trajectories[b][evaluated], np.where(keep, modes.probabilities[b][evaluated], np.nan),
+                        truth_xy, truth_valid,
                         title=f"scenario {item.scene.scenario_id} · step {item.example.current_index} · "
-                              f"{int(keep.sum())} modes, {int(np.sum(evaluated))} agents")
+                              f"{int(keep.any(axis=0).sum())} modes, {int(np.sum(evaluated))} agents")
         written.append(str(path))
     return written
 
@@ -157,6 +159,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "rollouts": args.rollouts if is_model else None, "top_p": args.top_p if is_model else None,
             "temperature": args.temperature if is_model else None, "seed": args.seed if is_model else None,
             "threshold": args.threshold if is_model else None, "iterations": args.iterations if is_model else None,
+            "aggregation": args.aggregation if is_model else None,
             "batch": args.batch, "memory_mb": args.memory_mb if is_model else None, "max_examples": args.max_examples,
         },
         "counts": {"skipped": dict(sorted(data.skipped.items()))},
@@ -202,6 +205,7 @@ def register(subparsers) -> None:
     parser.add_argument("--agents", choices=AGENT_SETS, default="modeled", help=HELP["agents"])
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help=HELP["threshold"])
     parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help=HELP["iterations"])
+    parser.add_argument("--aggregation", choices=("marginal", "joint"), default="marginal", help=HELP["aggregation"])
     parser.add_argument("--preset", choices=("womd", "paper"), default=None, help=HELP["preset"])
     parser.add_argument("--device", default="auto", help=HELP["device"])
     parser.add_argument("--threads", type=int, default=0, help=HELP["threads"])

@@ -7,9 +7,10 @@ are also in the scene's ``tracks_to_predict`` (``agents="tracks-to-predict"``, W
 population). The AV is its own group in the displacement metrics and a vehicle in the WOMD
 breakdowns (as in the official op, which knows no AV).
 
-The WOMD metrics see each evaluated agent as one joint prediction of one object, scored by the
-joint modes' probabilities (the marginal of the joint modes), so their miss rate, mAP and overlap
-are the standard per-agent WOMD Motion Prediction numbers.
+Modes are per agent (:class:`~motionscale.aggregate.AgentModes`): by default each agent's own
+(marginal) modes; with joint aggregation, the joint modes seen per agent. The WOMD metrics see each
+evaluated agent as one prediction of one object, scored by its modes' probabilities, so their miss
+rate, mAP and overlap are the standard per-agent WOMD Motion Prediction numbers.
 """
 
 from __future__ import annotations
@@ -19,30 +20,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from motionscale.aggregate import AggregatedModes
-from motionscale.data.scene import ObjectType
+from motionscale.aggregate import AgentModes
+from motionscale.data.scene import AGENT_GROUPS, agent_group
 from motionscale.errors import ConfigError
 from motionscale.evaluate.frames import future_truth, womd_ground_truth
 from motionscale.evaluate.sources import EvalItem
 from motionscale.metrics import MotionMetricsAccumulator, average_displacement
 from motionscale.metrics.womd import REPORTED_OBJECT_TYPES
 
-GROUPS = ("all", "av", "vehicle", "pedestrian", "cyclist")
-"""Agent groups of the displacement metrics: every evaluated agent, the AV, and the other agents
-by WOMD type (vehicle excludes the AV; agents of type OTHER/UNSET count only in ``all``)."""
+GROUPS = ("all", *AGENT_GROUPS)
+"""Agent groups of the displacement metrics: every evaluated agent, then
+:data:`~motionscale.data.scene.AGENT_GROUPS` (vehicle excludes the AV; agents of type OTHER/UNSET
+count only in ``all``)."""
 
 AGENT_SETS = ("modeled", "tracks-to-predict")
-
-
-def agent_groups(is_av: np.ndarray, object_type: np.ndarray) -> np.ndarray:
-    """Group index into :data:`GROUPS` (without ``all``) per agent: 1 AV, 2 vehicle, 3
-    pedestrian, 4 cyclist, -1 other."""
-    codes = {int(ObjectType.VEHICLE): 2, int(ObjectType.PEDESTRIAN): 3, int(ObjectType.CYCLIST): 4}
-    lookup = np.full(256, -1, np.int64)
-    for code, group in codes.items():
-        lookup[code] = group
-    groups = lookup[np.asarray(object_type, np.int64) % 256]
-    return np.where(np.asarray(is_av, bool), 1, groups)
 
 
 @dataclass
@@ -56,21 +47,22 @@ class DisplacementAccumulator:
     sums: np.ndarray = field(default_factory=lambda: np.zeros((len(GROUPS), 3)))
     counts: np.ndarray = field(default_factory=lambda: np.zeros((len(GROUPS), 2), np.int64))
 
-    def update(self, modes: AggregatedModes, truth_xy: np.ndarray, truth_valid: np.ndarray,
+    def update(self, modes: AgentModes, truth_xy: np.ndarray, truth_valid: np.ndarray,
                groups: np.ndarray, evaluated: np.ndarray) -> None:
-        """Add a batch: ``modes`` ``[B, K, M, T, 2]``, ``truth_xy [B, M, T, 2]``, ``truth_valid
-        [B, M, T]``, ``groups [B, M]`` (:func:`agent_groups`), ``evaluated [B, M]``."""
-        prediction = np.moveaxis(modes.trajectories, 1, 2)  # [B, M, K, T, 2]
+        """Add a batch: ``modes`` ``[B, M, K, T, 2]``, ``truth_xy [B, M, T, 2]``, ``truth_valid
+        [B, M, T]``, ``groups [B, M]`` (:func:`~motionscale.data.scene.agent_group`),
+        ``evaluated [B, M]``."""
+        prediction = modes.trajectories
         with np.errstate(invalid="ignore"):
             ade = average_displacement(prediction, truth_xy, truth_valid)  # [B, M, K]
         last = np.hypot(*np.moveaxis(prediction[..., -1, :] - truth_xy[:, :, None, -1, :], -1, 0))  # [B, M, K]
         has_steps = evaluated & truth_valid.any(axis=-1)
         has_last = evaluated & truth_valid[..., -1]
         min_ade = np.where(has_steps, np.where(has_steps[..., None], ade, 0.0).min(axis=-1), 0.0)
-        wade = np.where(has_steps, np.sum(modes.probabilities[:, None, :] * np.where(has_steps[..., None], ade, 0.0), -1), 0.0)
+        wade = np.where(has_steps, np.sum(modes.probabilities * np.where(has_steps[..., None], ade, 0.0), -1), 0.0)
         min_fde = np.where(has_last, last.min(axis=-1), 0.0)
         for g, name in enumerate(GROUPS):
-            member = np.ones_like(groups, bool) if name == "all" else groups == g
+            member = np.ones_like(groups, bool) if name == "all" else groups == g - 1
             self.sums[g] += [min_ade[member & has_steps].sum(), min_fde[member & has_last].sum(),
                              wade[member & has_steps].sum()]
             self.counts[g] += [(member & has_steps).sum(), (member & has_last).sum()]
@@ -97,7 +89,7 @@ def stack_arrays(items: Sequence[EvalItem]) -> dict[str, np.ndarray]:
     return {key: np.stack([a[key] for a in arrays]) for key in arrays[0]}
 
 
-def womd_inputs(items: Sequence[EvalItem], modes: AggregatedModes, tracks: np.ndarray,
+def womd_inputs(items: Sequence[EvalItem], modes: AgentModes, tracks: np.ndarray,
                 evaluated: np.ndarray) -> dict[str, np.ndarray]:
     """The official op's arrays for a batch: every evaluated agent ``(b, m)`` is one joint
     prediction of one object (its scene track), with the K modes as trajectories scored by
@@ -112,10 +104,9 @@ def womd_inputs(items: Sequence[EvalItem], modes: AggregatedModes, tracks: np.nd
         a = truth["object_type"].shape[0]
         gt[b, :a], gt_valid[b, :a], types[b, :a] = (
             truth["ground_truth_trajectory"], truth["ground_truth_is_valid"], truth["object_type"])
-    num_k = modes.probabilities.shape[1]
     return {
-        "prediction_trajectory": np.moveaxis(modes.trajectories, 1, 2)[:, :, :, None],  # [B, M, K, 1, T, 2]
-        "prediction_score": np.broadcast_to(modes.probabilities[:, None, :], (num_b, tracks.shape[1], num_k)),
+        "prediction_trajectory": modes.trajectories[:, :, :, None],  # [B, M, K, 1, T, 2]
+        "prediction_score": modes.probabilities,
         "ground_truth_trajectory": gt,
         "ground_truth_is_valid": gt_valid,
         "prediction_ground_truth_indices": np.clip(tracks, 0, None)[..., None],
@@ -190,7 +181,7 @@ def run_evaluation(items: Iterable[EvalItem], predictor, *, config, modes: int =
                  for b, item in enumerate(batch)]
         truth_xy, truth_valid = np.stack([t[0] for t in truth]), np.stack([t[1] for t in truth])
         ade_modes, metric_modes = predictor.predict(batch, arrays, (modes, womd_modes))
-        groups = agent_groups(arrays["modeled/is_av"], arrays["modeled/object_type"])
+        groups = agent_group(arrays["modeled/is_av"], arrays["modeled/object_type"])
         result.displacement.update(ade_modes, truth_xy, truth_valid, groups, evaluated)
         result.womd.update(**womd_inputs(batch, metric_modes, tracks, evaluated))
         for b, item in enumerate(batch):

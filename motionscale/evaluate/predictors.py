@@ -2,7 +2,7 @@
 and the kinematic baselines (one mode of probability 1).
 
 Both map a batch of :class:`~motionscale.evaluate.sources.EvalItem` and its stacked example
-arrays to :class:`~motionscale.aggregate.AggregatedModes` in the **world** frame at the action
+arrays to per-agent :class:`~motionscale.aggregate.AgentModes` in the **world** frame at the action
 rate, for each requested number of modes, so everything after prediction is shared.
 """
 
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from motionscale.aggregate import AggregatedModes, aggregate_rollouts
+from motionscale.aggregate import AGGREGATIONS, AgentModes, aggregate
 from motionscale.aggregate.nms import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
 from motionscale.errors import ConfigError
 from motionscale.evaluate.frames import decode_rollouts
@@ -44,7 +44,8 @@ def rollout_chunks(examples: int, rollouts: int, row_bytes: int, memory_bytes: i
 
 class ModelPredictor:
     """R joint rollouts per example from a :class:`~motionscale.model.motionlm.MotionLM`, decoded
-    to the world frame and aggregated (NMS + k-means) into modes.
+    to the world frame and aggregated (NMS + k-means) into modes, per agent (``aggregation =
+    "marginal"``, the default) or per joint future (``"joint"``).
 
     One ``torch.Generator`` seeded with ``seed`` draws every sample in call order, so a run is
     deterministic for a seed, the same batch size and the same memory budget (which fix the
@@ -53,7 +54,8 @@ class ModelPredictor:
 
     def __init__(self, model, config: ExampleConfig, *, rollouts: int = 64, top_p: float = 0.95,
                  temperature: float = 1.0, seed: int = 0, device: str = "cpu", memory_mb: float = 1024.0,
-                 threshold: float = DEFAULT_THRESHOLD, iterations: int = DEFAULT_ITERATIONS) -> None:
+                 threshold: float = DEFAULT_THRESHOLD, iterations: int = DEFAULT_ITERATIONS,
+                 aggregation: str = "marginal") -> None:
         import torch
 
         from motionscale.sample import SamplingConfig
@@ -72,6 +74,9 @@ class ModelPredictor:
         self.memory_bytes = memory_mb * 2**20
         self.threshold = threshold
         self.iterations = iterations
+        if aggregation not in AGGREGATIONS:
+            raise ConfigError(f"--aggregation must be one of {', '.join(AGGREGATIONS)}, got {aggregation!r}")
+        self.aggregation = aggregation
 
     def sample_tokens(self, arrays: dict[str, np.ndarray]):
         """Rollout tokens ``[B, R, M, T]`` (torch, on the device) for stacked example arrays,
@@ -84,7 +89,7 @@ class ModelPredictor:
         batch = to_model_batch({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
                                modality_names(arrays), self.device)
         chunks = rollout_chunks(batch.size, self.rollouts, rollout_bytes(self.model.cfg), self.memory_bytes)
-        parts = [sample_rollouts(self.model, batch.scene, batch.agent_types, batch.agent_valid, n,
+        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n,
                                  self.sampling, self.generator) for n in chunks]
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
@@ -93,11 +98,12 @@ class ModelPredictor:
         return decode_rollouts(self.sample_tokens(arrays), arrays, self.tokenizer)
 
     def predict(self, items: Sequence[EvalItem], arrays: dict[str, np.ndarray],
-                num_modes: Sequence[int]) -> list[AggregatedModes]:
-        """One :class:`AggregatedModes` per entry of ``num_modes``, all from the same rollouts."""
+                num_modes: Sequence[int]) -> list[AgentModes]:
+        """One :class:`AgentModes` per entry of ``num_modes``, all from the same rollouts."""
         rollouts = self.rollouts_world(arrays)
         valid = np.asarray(arrays["modeled/valid"], bool)
-        return [aggregate_rollouts(rollouts, valid, k, self.threshold, self.iterations) for k in num_modes]
+        return [aggregate(rollouts, valid, k, kind=self.aggregation, threshold=self.threshold,
+                          iterations=self.iterations) for k in num_modes]
 
 
 class BaselinePredictor:
@@ -112,8 +118,8 @@ class BaselinePredictor:
         self.config = config
 
     def predict(self, items: Sequence[EvalItem], arrays: dict[str, np.ndarray],
-                num_modes: Sequence[int]) -> list[AggregatedModes]:
-        """The baseline's single mode, world frame, ``[B, 1, M, T, 2]``, once per ``num_modes``."""
+                num_modes: Sequence[int]) -> list[AgentModes]:
+        """The baseline's single mode, world frame, ``[B, M, 1, T, 2]``, once per ``num_modes``."""
         from motionscale.baselines import constant_turn_rate_velocity, constant_velocity
 
         predictor = constant_velocity if self.name == "constant-velocity" else constant_turn_rate_velocity
@@ -121,11 +127,12 @@ class BaselinePredictor:
         valid = np.asarray(arrays["modeled/valid"], bool)
         num_b, num_m = tracks.shape
         steps = self.config.future_steps
-        out = np.zeros((num_b, 1, num_m, steps, 2))
+        out = np.zeros((num_b, num_m, 1, steps, 2))
         for b, item in enumerate(items):
             scene = dataclasses.replace(item.scene, current_index=item.example.current_index)
             rows = np.flatnonzero(valid[b])
             prediction = predictor(scene, tracks[b, rows], num_steps=steps, rate=self.config.tokens.steps_per_second)
-            out[b, 0, rows] = prediction[:, 0]
-        modes = AggregatedModes(trajectories=out, probabilities=np.ones((num_b, 1)), valid=np.ones((num_b, 1), bool))
+            out[b, rows, 0] = prediction[:, 0]
+        modes = AgentModes(trajectories=out, probabilities=np.ones((num_b, num_m, 1)),
+                           valid=np.ones((num_b, num_m, 1), bool), joint=False)
         return [modes for _ in num_modes]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from motionscale.data.scene import Scene
+from motionscale.data.scene import Scene, State
 from motionscale.examples.config import ExampleConfig
 from motionscale.examples.modalities import MODALITIES, FrameContext, Modality
 from motionscale.tokens.tokenizer import VerletTokenizer, motion_targets, step_rate_problem
@@ -60,7 +60,8 @@ class ModeledAgents:
     ``track_index [M]`` (scene track, -1 for padding), ``valid [M]``, ``is_av [M]``,
     ``object_type [M]`` (WOMD codes), ``current_xy [M, 2]`` / ``current_heading [M]`` (example
     frame, the decoding origin), ``initial_index [M, 2]`` (the tokenizer's previous-delta grid
-    index), ``tokens [M, T]``, ``token_valid [M, T]`` (the loss mask), ``target_xy [M, T, 2]``
+    index), ``reference_delta [M, 2]`` (its value in metres, agent frame: the displacement the
+    "same delta" token repeats), ``tokens [M, T]``, ``token_valid [M, T]`` (the loss mask), ``target_xy [M, T, 2]``
     (ground truth at the action rate, example frame; zero where invalid),
     ``future_distance [M]`` (metres travelled along the valid action-rate targets, starting at
     the current position).
@@ -73,6 +74,7 @@ class ModeledAgents:
     current_xy: np.ndarray
     current_heading: np.ndarray
     initial_index: np.ndarray
+    reference_delta: np.ndarray
     tokens: np.ndarray
     token_valid: np.ndarray
     target_xy: np.ndarray
@@ -159,7 +161,7 @@ def _modeled_order(scene: Scene, c: int, config: ExampleConfig, distance: np.nda
 
 def _frame_scene_xy(ctx: FrameContext, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     state = ctx.scene.tracks.state[rows]
-    return ctx.points(state[..., 0:2]), ctx.headings(state[..., 6]), ctx.vectors(state[..., 7:9])
+    return ctx.points(state[..., State.XY]), ctx.headings(state[..., State.HEADING]), ctx.vectors(state[..., State.VELOCITY])
 
 
 def _modeled_targets(ctx: FrameContext, modeled: np.ndarray, tokenizer: VerletTokenizer) -> ModeledAgents:
@@ -194,6 +196,7 @@ def _modeled_targets(ctx: FrameContext, modeled: np.ndarray, tokenizer: VerletTo
         current_xy=pad(targets.current_xy.astype(np.float32)),
         current_heading=pad(targets.current_heading.astype(np.float32)),
         initial_index=pad(encoded.initial_index.astype(np.int16), config.tokens.zero_index),
+        reference_delta=pad(config.tokens.bin_values()[encoded.initial_index].astype(np.float32)),
         tokens=pad(encoded.tokens.astype(np.int16), config.tokens.same_delta_token),
         token_valid=pad(encoded.valid, False),
         target_xy=pad(target_xy.astype(np.float32)),
@@ -237,14 +240,14 @@ def build_example(
     av_state = tracks.state[av, c]
     history = np.arange(start, c + 1)
     ctx = FrameContext(scene=scene, config=config, current_index=c, history=history,
-                       origin=av_state[0:3].copy(), heading=float(av_state[6]),
+                       origin=av_state[State.XYZ].copy(), heading=float(av_state[State.HEADING]),
                        agent_rows=np.zeros(0, np.int64), cache={} if cache is None else cache)
 
     hist_valid = tracks.valid[:, history]
     seen = hist_valid.any(axis=1)
     last = (history.size - 1) - np.argmax(hist_valid[:, ::-1], axis=1)
-    last_xy = tracks.state[np.arange(tracks.num_tracks), history[last], 0:2]
-    distance = np.where(seen, np.linalg.norm(last_xy - av_state[0:2], axis=1), np.inf)
+    last_xy = tracks.state[np.arange(tracks.num_tracks), history[last], State.XY]
+    distance = np.where(seen, np.linalg.norm(last_xy - av_state[State.XY], axis=1), np.inf)
     modeled = _modeled_order(scene, c, config, np.where(tracks.valid[:, c], distance, np.inf))
     if modeled.size == 0:
         return skip(SkipReason.NO_MODELED_AGENTS, "no agent other than the excluded AV is valid at the current step")
@@ -259,7 +262,7 @@ def build_example(
     return Example(
         scenario_id=scene.scenario_id,
         current_index=c,
-        frame_pose=np.array([*av_state[0:3], av_state[6]]),
+        frame_pose=np.array([*av_state[State.XYZ], av_state[State.HEADING]]),
         context_tracks=np.concatenate([ctx.agent_rows, np.full(config.max_agents - ctx.agent_rows.size, -1)]),
         inputs=inputs,
         modeled=_modeled_targets(ctx, modeled, tokenizer),

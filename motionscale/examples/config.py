@@ -81,6 +81,18 @@ class ExampleConfig:
         """Scene steps from the current step to the last target."""
         return self.future_steps * self.action_stride
 
+    def model_inputs(self) -> dict:
+        """The :class:`~motionscale.model.config.ModalitySpec` of every scene input this config
+        builds (rows, steps, feature width), in order: what a model for its examples takes."""
+        from motionscale.examples.modalities import MODALITIES
+        from motionscale.model.config import ModalitySpec
+
+        rows = {"agents": self.max_agents, "roadgraph": self.max_roadgraph_segments,
+                "traffic_lights": self.max_traffic_lights}
+        steps = {"agents": self.history_steps, "roadgraph": 1, "traffic_lights": self.history_steps}
+        return {name: ModalitySpec(feature_dim=len(MODALITIES[name].feature_names), num_elements=rows[name],
+                                   num_steps=steps[name]) for name in self.modalities}
+
     def replace(self, **changes: Any) -> ExampleConfig:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
@@ -90,8 +102,10 @@ PRESETS: dict[str, ExampleConfig] = {
     # WOMD: 1 s of history + the current step at 10 Hz, 8 s future = 16 tokens at 2 Hz.
     "womd": ExampleConfig(name="womd"),
     # The report: 5 s of history + the current step, 11 s future = 22 tokens; windows slide
-    # every 1.5 s over 30 s segments.
-    "paper": ExampleConfig(name="paper", history_steps=51, future_steps=22, window_stride_s=1.5),
+    # every 1.5 s over 30 s segments. Its 673 context tokens: 128 agents + 512 roadgraph
+    # segments + 32 traffic lights + 1 global token (one token per element).
+    "paper": ExampleConfig(name="paper", history_steps=51, future_steps=22, window_stride_s=1.5,
+                           max_agents=128, max_traffic_lights=32),
 }
 
 

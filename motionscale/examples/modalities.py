@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from motionscale.data.scene import LaneState, LaneType, MapFeatureType, ObjectType, RoadEdgeType, RoadLineType, Scene
+from motionscale.data.scene import LaneState, LaneType, MapFeatureType, ObjectType, RoadEdgeType, RoadLineType, Scene, State
 
 if TYPE_CHECKING:
     from motionscale.examples.config import ExampleConfig
@@ -139,14 +139,14 @@ def agent_history(ctx: FrameContext) -> Modality:
     rows = ctx.agent_rows
     state = tracks.state[rows][:, ctx.history]
     valid = tracks.valid[rows][:, ctx.history]
-    heading = ctx.headings(state[..., 6])
+    heading = ctx.headings(state[..., State.HEADING])
     type_hot = _one_hot(agent_type_class(tracks.object_type[rows]), len(AGENT_TYPES))
     features = np.concatenate(
         [
-            ctx.points(state[..., 0:3]),
+            ctx.points(state[..., State.XYZ]),
             np.cos(heading)[..., None], np.sin(heading)[..., None],
-            ctx.vectors(state[..., 7:9]),
-            state[..., 3:6],
+            ctx.vectors(state[..., State.VELOCITY]),
+            state[..., State.BOX],
             np.broadcast_to(type_hot[:, None, :], valid.shape + (len(AGENT_TYPES),)),
             valid[..., None].astype(np.float64),
         ],

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from motionscale.model.config import ModelConfig
-from motionscale.model.motionlm import MotionLM
+from motionscale.model.config import STATE_FEATURES, ModelConfig
+from motionscale.model.motionlm import ModeledInputs, MotionLM
 
 TRAIN_FLOPS_MULTIPLIER = 3
 
@@ -48,6 +48,13 @@ def sample_flops_per_rollout(cfg: ModelConfig, rollouts: int = 1) -> int:
     return (encoder + cross_kv) // rollouts + m * steps
 
 
+def attention_flops(cfg: ModelConfig) -> int:
+    """The attention score and value products of one forward pass: ``4 d E^2`` per encoder
+    layer, ``4 d D^2 + 4 d D E`` per decoder layer (part of :func:`forward_flops_formula`)."""
+    d, e, dd = cfg.width, cfg.scene_tokens, cfg.decoder_tokens
+    return cfg.layers * (4 * d * e * e) + cfg.layers * (4 * d * dd * dd + 4 * d * dd * e)
+
+
 def _is_stack_matrix(name: str, model: MotionLM) -> bool:
     module_name, _, leaf = name.rpartition(".")
     module = model.get_submodule(module_name) if module_name else model
@@ -71,17 +78,23 @@ def count_parameters(model: MotionLM) -> dict[str, int]:
 
 
 def dummy_batch(cfg: ModelConfig, batch: int = 1, device: str | torch.device = "cpu"):
-    """All-valid random inputs of the configured shapes: ``(scene, agent_types, agent_valid, tokens)``."""
+    """All-valid random inputs of the configured shapes: ``(scene, agents, tokens)`` with
+    agent 0 the AV."""
     g = torch.Generator().manual_seed(0)
     scene = {
         name: (torch.randn(batch, s.num_elements, s.num_steps, s.feature_dim, generator=g).to(device),
                torch.ones(batch, s.num_elements, s.num_steps, dtype=torch.bool, device=device))
         for name, s in cfg.modalities.items()
     }
-    types = torch.randint(1, cfg.num_agent_types, (batch, cfg.num_agents), generator=g).to(device)
-    valid = torch.ones(batch, cfg.num_agents, dtype=torch.bool, device=device)
+    is_av = torch.zeros(batch, cfg.num_agents, dtype=torch.bool)
+    is_av[:, 0] = True
+    agents = ModeledInputs(
+        types=torch.randint(1, cfg.num_agent_types, (batch, cfg.num_agents), generator=g).to(device),
+        valid=torch.ones(batch, cfg.num_agents, dtype=torch.bool, device=device),
+        is_av=is_av.to(device),
+        state=torch.randn(batch, cfg.num_agents, STATE_FEATURES, generator=g).to(device))
     tokens = torch.randint(0, cfg.vocab_size, (batch, cfg.num_agents, cfg.num_steps), generator=g).to(device)
-    return scene, types, valid, tokens
+    return scene, agents, tokens
 
 
 @dataclass
@@ -113,18 +126,17 @@ class MeasuredFlops:
 def measure_forward_flops(cfg: ModelConfig) -> MeasuredFlops:
     """Run one forward pass of a batch of one under the FLOP counter."""
     model = MotionLM(cfg).eval()
-    scene, types, valid, tokens = dummy_batch(cfg)
+    scene, agents, tokens = dummy_batch(cfg)
     counter = FlopCounterMode(display=False, depth=None)
     with counter:  # grad mode on: the module tracker needs autograd-tracked inputs
-        model(scene, types, valid, tokens)
+        model(scene, agents, tokens)
     per_module = counter.get_flop_counts()
     total = sum(per_module.get("Global", {}).values())
     # Leaf Linear layers are attributed by their full path wherever they are called from.
     stack = sum(sum(per_module.get(f"MotionLM.{name}", {}).values())
                 for name, module in model.named_modules()
                 if isinstance(module, torch.nn.Linear) and name.startswith(("encoder.", "decoder.")))
-    d, e, dd = cfg.width, cfg.scene_tokens, cfg.decoder_tokens
-    attention = cfg.layers * (4 * d * e * e) + cfg.layers * (4 * d * dd * dd + 4 * d * dd * e)
+    attention = attention_flops(cfg)
     return MeasuredFlops(stack_matmul=int(stack), attention=int(attention), other_matmul=int(total - stack))
 
 
@@ -136,13 +148,18 @@ def model_info(cfg: ModelConfig, *, measure: bool = True) -> dict[str, int | flo
     forward = forward_flops_formula(n, m, cfg.width, cfg.scene_tokens, cfg.decoder_tokens)
     info: dict[str, int | float | str] = {
         "layers": cfg.layers, "width": cfg.width, "heads": cfg.num_heads,
-        "scene_tokens": cfg.scene_tokens, "decoder_tokens": cfg.decoder_tokens,
+        "scene_encoding": cfg.scene_encoding,
+        "scene_tokens": cfg.scene_tokens,
+        "scene_tokens_by_input": {**{name: cfg.modality_tokens(spec) for name, spec in cfg.modalities.items()},
+                                  "global": cfg.global_tokens},
+        "decoder_tokens": cfg.decoder_tokens,
         "params_formula": params_formula(n, m, cfg.width),
         "params_counted_non_embedding": counted["non_embedding"],
         "params_norms": counted["norms"],
         "params_embeddings_projections_head": counted["other"],
         "params_total": counted["total"],
         "forward_flops_formula": forward,
+        "attention_flops_share": attention_flops(cfg) / forward,
         "train_flops_per_example": TRAIN_FLOPS_MULTIPLIER * forward,
         "train_flops_convention": "3 x forward FLOPs per example (forward + backward = 2 x forward)",
         "sample_flops_per_rollout": sample_flops_per_rollout(cfg),

@@ -10,17 +10,23 @@ def _config_from_args(args: argparse.Namespace):
     from motionscale.errors import ConfigError
     from motionscale.model.config import ModalitySpec, ModelConfig
 
-    overrides = {}
+    from motionscale.examples.config import preset
+
+    overrides = {"modalities": preset(args.preset).model_inputs()}
     if args.scene_tokens is not None:
-        if args.scene_tokens < 1:
-            raise ConfigError("--scene-tokens must be positive")
-        overrides["modalities"] = {"scene": ModalitySpec(feature_dim=16, num_elements=args.scene_tokens)}
+        if args.scene_tokens < max(args.agents, 1) + 1:
+            raise ConfigError(f"--scene-tokens must be at least --agents + 1 = {args.agents + 1} "
+                              "(one token per modeled agent and the global token)")
+        overrides["modalities"] = {"agents": ModalitySpec(feature_dim=16, num_elements=args.scene_tokens - 1)}
     if args.decoder_tokens is not None:
         if args.decoder_tokens < 1 or args.decoder_tokens % args.agents:
             raise ConfigError(f"--decoder-tokens {args.decoder_tokens} must be a positive multiple of --agents {args.agents}")
         overrides["num_steps"] = args.decoder_tokens // args.agents
+    elif args.preset == "paper" and args.decoder_tokens is None:
+        overrides["num_steps"] = preset("paper").future_steps
     return ModelConfig(layers=args.layers, width=args.width, heads=args.heads, num_agents=args.agents,
-                       latent_queries=args.latent_queries, **overrides)
+                       latent_queries=args.latent_queries, scene_encoding=args.scene_encoding.replace("-", "_"),
+                       **overrides)
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -33,13 +39,17 @@ def cmd_info(args: argparse.Namespace) -> int:
         return 0
     rows = [
         ("layers per stack (n = m)", info["layers"]), ("width d", info["width"]), ("heads", info["heads"]),
-        ("scene tokens E", info["scene_tokens"]), ("decoder tokens D = M x T", info["decoder_tokens"]),
+        ("scene encoding", info["scene_encoding"]),
+        ("scene tokens E", f"{info['scene_tokens']}  ("
+         + " + ".join(f"{n} {k}" for k, n in info["scene_tokens_by_input"].items()) + ")"),
+        ("decoder tokens D = M x T", info["decoder_tokens"]),
         ("non-embedding params, (12n+16m) d^2", f"{info['params_formula']:,}"),
         ("non-embedding params, counted", f"{info['params_counted_non_embedding']:,}"),
         ("LayerNorm params", f"{info['params_norms']:,}"),
         ("embeddings, input projections, head", f"{info['params_embeddings_projections_head']:,}"),
         ("total params", f"{info['params_total']:,}"),
         ("forward FLOPs / example, formula", f"{info['forward_flops_formula']:.4e}"),
+        ("  share in attention products", f"{info['attention_flops_share']:.1%}"),
     ]
     if "forward_flops_measured" in info:
         rows += [("forward FLOPs / example, measured", f"{info['forward_flops_measured']:.4e}"
@@ -67,8 +77,14 @@ def register(subparsers) -> None:
     info.add_argument("--width", type=int, required=True, metavar="D", help="hidden width d")
     info.add_argument("--heads", type=int, default=0, help="attention heads (default: heads of size 64, see ModelConfig)")
     info.add_argument("--agents", type=int, default=8, metavar="M", help="modeled agents (default 8)")
-    info.add_argument("--scene-tokens", type=int, metavar="E", help="scene tokens E (default: the womd preset's inputs)")
-    info.add_argument("--decoder-tokens", type=int, metavar="D", help="decoder tokens M x T (default 8 x 16 = 128)")
+    info.add_argument("--preset", choices=("womd", "paper"), default="womd",
+                      help="scene inputs and horizon of this example preset (default womd: E = 593; paper: E = 673, "
+                           "D = 8 x 22)")
+    info.add_argument("--scene-encoding", choices=("per-element", "per-step"), default="per-element",
+                      help="one scene token per agent / segment / light (default), or per element and history step")
+    info.add_argument("--scene-tokens", type=int, metavar="E",
+                      help="override E (agent tokens E - 1 plus the global token) instead of the preset's inputs")
+    info.add_argument("--decoder-tokens", type=int, metavar="D", help="decoder tokens M x T (default 8 x the preset's steps)")
     info.add_argument("--latent-queries", type=int, default=0, metavar="Q", help="compress the scene to Q latent queries")
     info.add_argument("--no-measure", action="store_true", help="skip the measured FLOP count (faster for big models)")
     info.add_argument("--json", action="store_true", help="print JSON")

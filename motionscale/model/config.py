@@ -18,16 +18,21 @@ class ModalitySpec:
     num_elements: int
     num_steps: int = 1
 
-    @property
-    def num_tokens(self) -> int:
-        """Scene tokens this modality contributes (elements x steps)."""
-        return self.num_elements * self.num_steps
+
+SCENE_ENCODINGS = ("per_element", "per_step")
+"""``per_element``: one scene token per agent, roadgraph segment and traffic light, its whole
+history folded into its features by the input projection (the report's 673 context tokens);
+``per_step``: one token per element and history step (E grows with the history length)."""
+
+STATE_FEATURES = 6
+"""Width of a modeled agent's state vector (:func:`motionscale.model.motionlm.modeled_state`)."""
 
 
 def default_modalities() -> dict[str, ModalitySpec]:
     """The three inputs of the report's scene context S, shaped as the ``womd`` example preset
-    builds them (64 agents x 11 steps, 512 roadgraph segments, 16 signals x 11 steps: E = 1392;
-    ``tests/test_model.py`` checks them against a real example)."""
+    builds them (64 agents x 11 steps, 512 roadgraph segments, 16 signals x 11 steps: with one
+    token per element and one global token, E = 593; ``tests/test_model.py`` checks them
+    against a real example)."""
     return {
         "agents": ModalitySpec(feature_dim=15, num_elements=64, num_steps=11),
         "roadgraph": ModalitySpec(feature_dim=30, num_elements=512, num_steps=1),
@@ -38,6 +43,11 @@ def default_modalities() -> dict[str, ModalitySpec]:
 @dataclass(frozen=True)
 class ModelConfig:
     """Encoder-decoder sizes. ``layers`` is L, the depth of *each* stack (n = m = L).
+
+    ``scene_encoding`` is one of :data:`SCENE_ENCODINGS`. ``global_tokens`` learned tokens join
+    the scene tokens (always valid, so a query never meets an all-masked scene). The rows of
+    ``agent_modality`` are the context agents with the M modeled agents first: decoder slot ``m``
+    is bound to row ``m`` (its encoded token and its current state reach the slot's inputs).
 
     ``heads = 0`` picks heads of size 64 where the width allows: the largest divisor of ``width``
     not above ``width // 64`` (at least one head). Measured on CPU (bench/model_step.py, d = 256):
@@ -56,6 +66,9 @@ class ModelConfig:
     num_agent_types: int = 5
     latent_queries: int = 0
     dropout: float = 0.0
+    scene_encoding: str = "per_element"
+    global_tokens: int = 1
+    agent_modality: str = "agents"
     modalities: dict[str, ModalitySpec] = field(default_factory=default_modalities)
 
     def __post_init__(self) -> None:
@@ -63,14 +76,27 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"model.{name} must be a positive integer, got {value!r}")
-        if self.heads < 0 or self.latent_queries < 0:
-            raise ConfigError("model.heads and model.latent_queries must be >= 0")
+        if self.heads < 0 or self.latent_queries < 0 or self.global_tokens < 0:
+            raise ConfigError("model.heads, model.latent_queries and model.global_tokens must be >= 0")
+        if self.scene_encoding not in SCENE_ENCODINGS:
+            raise ConfigError(f"model.scene_encoding must be one of {SCENE_ENCODINGS}, got {self.scene_encoding!r}")
         if self.width % self.num_heads:
             raise ConfigError(f"model.width {self.width} is not divisible by model.heads {self.num_heads}")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"model.dropout must be in [0, 1), got {self.dropout}")
         if not self.modalities:
             raise ConfigError("model.modalities must name at least one scene input")
+        agents = self.modalities.get(self.agent_modality)
+        if agents is None:
+            raise ConfigError(f"model.agent_modality {self.agent_modality!r} is not among the scene inputs "
+                              f"{list(self.modalities)}: the modeled agents must be bound to their scene rows")
+        if agents.num_elements < self.num_agents:
+            raise ConfigError(f"model.modalities[{self.agent_modality!r}] has {agents.num_elements} rows, fewer than "
+                              f"the {self.num_agents} modeled agents bound to its first rows")
+
+    def modality_tokens(self, spec: ModalitySpec) -> int:
+        """Scene tokens one modality contributes under :attr:`scene_encoding`."""
+        return spec.num_elements * (spec.num_steps if self.scene_encoding == "per_step" else 1)
 
     @property
     def num_heads(self) -> int:
@@ -85,12 +111,12 @@ class ModelConfig:
     @property
     def scene_tokens(self) -> int:
         """E: tokens the encoder stack attends over (latent queries when compression is on)."""
-        return self.latent_queries or sum(m.num_tokens for m in self.modalities.values())
+        return self.latent_queries or self.input_tokens
 
     @property
     def input_tokens(self) -> int:
-        """Scene tokens before any latent compression."""
-        return sum(m.num_tokens for m in self.modalities.values())
+        """Scene tokens before any latent compression (global tokens included)."""
+        return sum(self.modality_tokens(m) for m in self.modalities.values()) + self.global_tokens
 
     @property
     def decoder_tokens(self) -> int:

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from motionscale.model.config import ModelConfig
+from motionscale.model.config import STATE_FEATURES, ModelConfig
 
 SceneInputs = dict[str, tuple[Tensor, Tensor]]
 
@@ -120,25 +120,59 @@ class DecoderBlock(nn.Module):
         return x + self.ffn(self.norm_ffn(x))
 
 
+POSITION_SCALE = 50.0
+"""Metres per unit of a modeled agent's position in its state vector (the frame is ~100 m across)."""
+DELTA_SCALE = 5.0
+"""Metres per unit of the reference delta (one action step; 5 m per 0.5 s is 10 m/s)."""
+
+
+def modeled_state(current_xy: Tensor, current_heading: Tensor, reference_delta: Tensor) -> Tensor:
+    """The state vector ``[..., STATE_FEATURES]`` of modeled agents that their decoder slots see:
+    position in the example frame / :data:`POSITION_SCALE`, cos and sin of the heading in that
+    frame, and the reference delta (the previous displacement per action step, in the agent's
+    own frame, that the "same delta" token repeats) / :data:`DELTA_SCALE`."""
+    return torch.cat([current_xy / POSITION_SCALE, torch.cos(current_heading)[..., None],
+                      torch.sin(current_heading)[..., None], reference_delta / DELTA_SCALE], dim=-1)
+
+
+@dataclass
+class ModeledInputs:
+    """What the decoder knows of its M modeled agents, each bound to row ``m`` of the agent
+    modality: ``types [B, M]`` (WOMD codes), ``valid [B, M]``, ``is_av [B, M]`` and ``state
+    [B, M, STATE_FEATURES]`` (:func:`modeled_state`)."""
+
+    types: Tensor
+    valid: Tensor
+    is_av: Tensor
+    state: Tensor
+
+    def repeat(self, rollouts: int) -> "ModeledInputs":
+        """Every example repeated ``rollouts`` times (adjacent), for batched sampling."""
+        return ModeledInputs(*(x.repeat_interleave(rollouts, dim=0) for x in (self.types, self.valid, self.is_av, self.state)))
+
+
 @dataclass
 class SceneEncoding:
-    """Encoder output: ``tokens [B, E, d]`` and ``valid [B, E]``."""
+    """Encoder output: ``tokens [B, E, d]``, ``valid [B, E]`` and ``agents [B, M, d]``, the
+    encoding of each modeled agent's own scene token (see :meth:`MotionLM.encode`)."""
 
     tokens: Tensor
     valid: Tensor
+    agents: Tensor
 
 
 @dataclass
 class DecodeState:
-    """KV cache of an incremental decode: per-layer self K/V buffers ``[B * R, ...]`` and cross
-    K/V ``[B, ...]`` shared by the R rollouts of each example."""
+    """KV cache of an incremental decode: per-layer self K/V buffers ``[B * R, ...]``, cross
+    K/V ``[B, ...]`` shared by the R rollouts of each example, and the per-agent part of the
+    decoder inputs ``[B * R, M, d]`` (bound agent, type, AV flag), fixed over the steps."""
 
     self_k: list[Tensor]
     self_v: list[Tensor]
     cross_k: list[Tensor]
     cross_v: list[Tensor]
     cross_mask: Tensor
-    agent_types: Tensor
+    agent_inputs: Tensor
     agent_valid: Tensor
     rollouts: int
     step: int = 0
@@ -163,16 +197,23 @@ def staircase_mask(agent_valid: Tensor, query_steps: Tensor, key_steps: int) -> 
 
 
 class MotionLM(nn.Module):
-    """Joint motion-token model: ``logits = model(scene, agent_types, agent_valid, tokens)``."""
+    """Joint motion-token model: ``logits = model(scene, agents, tokens)`` with ``agents`` the
+    :class:`ModeledInputs` of the M modeled agents."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
         d = cfg.width
-        self.input_proj = nn.ModuleDict({name: nn.Linear(spec.feature_dim, d) for name, spec in cfg.modalities.items()})
-        self.input_time = nn.ParameterDict(
-            {name: nn.Parameter(torch.zeros(spec.num_steps, d)) for name, spec in cfg.modalities.items()})
+        per_step = cfg.scene_encoding == "per_step"
+        self.input_proj = nn.ModuleDict({
+            name: nn.Linear(spec.feature_dim if per_step else spec.feature_dim * spec.num_steps, d)
+            for name, spec in cfg.modalities.items()})
+        if per_step:
+            self.input_time = nn.ParameterDict(
+                {name: nn.Parameter(torch.zeros(spec.num_steps, d)) for name, spec in cfg.modalities.items()})
         self.modality_type = nn.Parameter(torch.zeros(len(cfg.modalities), d))
+        if cfg.global_tokens:
+            self.global_tokens = nn.Parameter(torch.randn(cfg.global_tokens, d) * 0.02)
         if cfg.latent_queries:
             self.latents = nn.Parameter(torch.randn(cfg.latent_queries, d) * 0.02)
             self.latent_norm = nn.LayerNorm(d)
@@ -182,12 +223,17 @@ class MotionLM(nn.Module):
 
         self.token_embedding = nn.Embedding(cfg.vocab_size + 1, d)  # last index: start token
         self.step_embedding = nn.Embedding(cfg.num_steps, d)
-        self.agent_embedding = nn.Embedding(cfg.num_agents, d)
         self.type_embedding = nn.Embedding(cfg.num_agent_types, d)
+        self.av_embedding = nn.Embedding(2, d)
+        self.bind_agent = nn.Linear(d, d, bias=False)
+        self.bind_state = nn.Linear(STATE_FEATURES, d)
         self.decoder = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.layers))
         self.decoder_norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, cfg.vocab_size, bias=False)
         self.apply(self._init_weights)
+        # Raw state features would shift every decoder input at initialisation; start from zero.
+        nn.init.zeros_(self.bind_state.weight)
+        nn.init.zeros_(self.bind_state.bias)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -196,48 +242,94 @@ class MotionLM(nn.Module):
             if getattr(module, "bias", None) is not None:
                 nn.init.zeros_(module.bias)
 
+    def parameter_groups(self, weight_decay: float) -> list[dict]:
+        """AdamW groups: weight decay on the matrices of linear layers and embedding tables; none
+        on LayerNorms, biases and the free learned vectors (time, modality, global, latent)."""
+        decay_ids = {id(m.weight) for m in self.modules() if isinstance(m, (nn.Linear, nn.Embedding))}
+        decay = [p for p in self.parameters() if id(p) in decay_ids]
+        rest = [p for p in self.parameters() if id(p) not in decay_ids]
+        return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+
     @property
     def start_token(self) -> int:
         """Token index fed at step 0."""
         return self.cfg.vocab_size
 
     # -- encoder ---------------------------------------------------------------------------
-    def encode(self, scene: SceneInputs) -> SceneEncoding:
-        """Project every modality, add time and modality embeddings, run the encoder stack."""
+    def embed_scene(self, scene: SceneInputs) -> tuple[Tensor, Tensor, Tensor]:
+        """Scene tokens ``[B, E_in, d]`` with their validity ``[B, E_in]``, and the index ``[M]``
+        of each modeled agent's own token among them.
+
+        ``per_element``: a row's features over its steps ``[T, F]`` are flattened into one
+        vector and projected, the row is valid when any of its steps is; ``per_step``: every
+        (row, step) is a token with a learned time embedding, and agent ``m`` is bound to its
+        current (last) step's token.
+        """
+        cfg = self.cfg
         tokens, valid = [], []
-        for index, (name, spec) in enumerate(self.cfg.modalities.items()):
+        offset, agent_index = 0, None
+        for index, (name, spec) in enumerate(cfg.modalities.items()):
             try:
                 features, mask = scene[name]
             except KeyError:
-                raise KeyError(f"scene input {name!r} missing; the model expects {list(self.cfg.modalities)}") from None
-            b = features.shape[0]
-            x = self.input_proj[name](features) + self.input_time[name] + self.modality_type[index]
-            tokens.append(x.reshape(b, spec.num_tokens, -1))
-            valid.append(mask.reshape(b, spec.num_tokens).bool())
-        x = torch.cat(tokens, dim=1)
-        key_valid = torch.cat(valid, dim=1)
+                raise KeyError(f"scene input {name!r} missing; the model expects {list(cfg.modalities)}") from None
+            b, rows = features.shape[:2]
+            if cfg.scene_encoding == "per_step":
+                x = self.input_proj[name](features) + self.input_time[name]
+                x, mask = x.reshape(b, rows * spec.num_steps, -1), mask.reshape(b, rows * spec.num_steps)
+                row_token = torch.arange(cfg.num_agents) * spec.num_steps + spec.num_steps - 1
+            else:
+                x = self.input_proj[name](features.reshape(b, rows, -1))
+                mask = mask.reshape(b, rows, -1).any(dim=-1)
+                row_token = torch.arange(cfg.num_agents)
+            if name == cfg.agent_modality:
+                agent_index = offset + row_token
+            tokens.append(x + self.modality_type[index])
+            valid.append(mask.bool())
+            offset += x.shape[1]
+        if cfg.global_tokens:
+            tokens.append(self.global_tokens.expand(tokens[0].shape[0], -1, -1))
+            valid.append(torch.ones(tokens[-1].shape[:2], dtype=torch.bool, device=tokens[0].device))
+        return torch.cat(tokens, dim=1), torch.cat(valid, dim=1), agent_index.to(tokens[0].device)
+
+    def encode(self, scene: SceneInputs) -> SceneEncoding:
+        """Embed the scene and run the encoder stack.
+
+        :attr:`SceneEncoding.agents` are the modeled agents' own tokens after the encoder (with
+        latent-query compression, which has no per-agent outputs, their input embeddings).
+        """
+        x, key_valid, agent_index = self.embed_scene(scene)
         # An example with no valid input would give all-masked rows (NaN); let it see token 0.
         empty = ~key_valid.any(dim=1, keepdim=True)
         key_valid = key_valid.clone()
         key_valid[:, :1] |= empty
         if self.cfg.latent_queries:
+            agents = x[:, agent_index]
             latents = self.latents.expand(x.shape[0], -1, -1)
             x = latents + self.latent_attn(self.latent_norm(latents), x, key_valid[:, None, None, :])
             key_valid = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
         mask = key_valid[:, None, None, :]
         for block in self.encoder:
             x = block(x, mask)
-        return SceneEncoding(self.encoder_norm(x), key_valid)
+        x = self.encoder_norm(x)
+        if not self.cfg.latent_queries:
+            agents = x[:, agent_index]
+        return SceneEncoding(x, key_valid, agents)
 
     # -- decoder ---------------------------------------------------------------------------
-    def embed_inputs(self, prev_tokens: Tensor, steps: Tensor, agent_types: Tensor) -> Tensor:
-        """Embeddings ``[B, S*M, d]`` of inputs at ``steps`` given the previous actions ``[B, M, S]``."""
+    def agent_inputs(self, enc: SceneEncoding, agents: ModeledInputs) -> Tensor:
+        """The step-independent part of each slot's decoder input ``[B, M, d]``: its bound scene
+        agent's encoding, its current state and reference delta, its type and AV flag. Nothing
+        here depends on the slot's index, so permuting the modeled agents permutes the outputs."""
+        types = agents.types.long().clamp(0, self.cfg.num_agent_types - 1)
+        return (self.bind_agent(enc.agents) + self.bind_state(agents.state.to(enc.agents.dtype))
+                + self.type_embedding(types) + self.av_embedding(agents.is_av.long()))
+
+    def embed_inputs(self, prev_tokens: Tensor, steps: Tensor, agent_inputs: Tensor) -> Tensor:
+        """Decoder inputs ``[B, S*M, d]`` (time-major) at ``steps`` given the previous actions
+        ``[B, M, S]`` and the per-agent inputs ``[B, M, d]``."""
         b, m, s = prev_tokens.shape
-        agents = torch.arange(m, device=prev_tokens.device)
-        x = (self.token_embedding(prev_tokens)
-             + self.step_embedding(steps)[None, None, :, :]
-             + self.agent_embedding(agents)[None, :, None, :]
-             + self.type_embedding(agent_types)[:, :, None, :])
+        x = self.token_embedding(prev_tokens) + self.step_embedding(steps)[None, None] + agent_inputs[:, :, None]
         return x.transpose(1, 2).reshape(b, s * m, -1)
 
     def shift_right(self, tokens: Tensor) -> Tensor:
@@ -245,13 +337,13 @@ class MotionLM(nn.Module):
         start = torch.full_like(tokens[..., :1], self.start_token)
         return torch.cat([start, tokens[..., :-1]], dim=-1)
 
-    def forward(self, scene: SceneInputs, agent_types: Tensor, agent_valid: Tensor, tokens: Tensor) -> Tensor:
+    def forward(self, scene: SceneInputs, agents: ModeledInputs, tokens: Tensor) -> Tensor:
         """Teacher-forced logits ``[B, M, T, V]`` for target tokens ``[B, M, T]``."""
         enc = self.encode(scene)
         b, m, t = tokens.shape
         steps = torch.arange(t, device=tokens.device)
-        x = self.embed_inputs(self.shift_right(tokens), steps, agent_types)
-        self_mask = staircase_mask(agent_valid.bool(), steps, t)
+        x = self.embed_inputs(self.shift_right(tokens), steps, self.agent_inputs(enc, agents))
+        self_mask = staircase_mask(agents.valid.bool(), steps, t)
         cross_mask = enc.valid[:, None, None, :]
         for block in self.decoder:
             k, v = block.self_attn.project_key_value(block.norm_self(x))
@@ -261,7 +353,7 @@ class MotionLM(nn.Module):
         return logits.view(b, t, m, -1).transpose(1, 2)
 
     # -- incremental decoding --------------------------------------------------------------
-    def start_decode(self, enc: SceneEncoding, agent_types: Tensor, agent_valid: Tensor, rollouts: int = 1) -> DecodeState:
+    def start_decode(self, enc: SceneEncoding, agents: ModeledInputs, rollouts: int = 1) -> DecodeState:
         """A KV cache for ``rollouts`` joint samples of each example (batch becomes B * rollouts,
         the rollouts of an example adjacent).
 
@@ -282,8 +374,8 @@ class MotionLM(nn.Module):
             self_v=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
             cross_k=cross_k, cross_v=cross_v,
             cross_mask=enc.valid[:, None, None, :],
-            agent_types=agent_types.repeat_interleave(rollouts, dim=0),
-            agent_valid=agent_valid.bool().repeat_interleave(rollouts, dim=0),
+            agent_inputs=self.agent_inputs(enc, agents).repeat_interleave(rollouts, dim=0),
+            agent_valid=agents.valid.bool().repeat_interleave(rollouts, dim=0),
             rollouts=rollouts,
         )
 
@@ -293,13 +385,13 @@ class MotionLM(nn.Module):
         t, m = state.step, self.cfg.num_agents
         if t >= self.cfg.num_steps:
             raise ValueError(f"all {self.cfg.num_steps} steps are already decoded")
-        b = state.agent_types.shape[0]
+        b = state.agent_inputs.shape[0]
         if prev_tokens is None:
             if t != 0:
                 raise ValueError("prev_tokens is required after step 0")
-            prev_tokens = torch.full((b, m), self.start_token, dtype=torch.long, device=state.agent_types.device)
+            prev_tokens = torch.full((b, m), self.start_token, dtype=torch.long, device=state.agent_inputs.device)
         steps = torch.tensor([t], device=prev_tokens.device)
-        x = self.embed_inputs(prev_tokens[:, :, None], steps, state.agent_types)
+        x = self.embed_inputs(prev_tokens[:, :, None], steps, state.agent_inputs)
         end = (t + 1) * m
         self_mask = staircase_mask(state.agent_valid, steps, t + 1)
         for i, block in enumerate(self.decoder):
@@ -310,10 +402,3 @@ class MotionLM(nn.Module):
                       state.cross_k[i], state.cross_v[i], state.cross_mask, state.rollouts)
         state.step += 1
         return self.head(self.decoder_norm(x))
-
-
-def token_loss(logits: Tensor, targets: Tensor, valid: Tensor) -> Tensor:
-    """Mean cross-entropy over valid target tokens (``logits [B, M, T, V]``, ``targets/valid [B, M, T]``)."""
-    losses = F.cross_entropy(logits.flatten(0, 2).float(), targets.flatten(), reduction="none")
-    weights = valid.flatten().to(losses.dtype)
-    return (losses * weights).sum() / weights.sum().clamp_min(1.0)

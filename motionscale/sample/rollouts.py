@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from motionscale.errors import ConfigError
-from motionscale.model.motionlm import MotionLM, SceneInputs
+from motionscale.model.motionlm import ModeledInputs, MotionLM, SceneInputs
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,7 @@ def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator
 def sample_rollouts(
     model: MotionLM,
     scene: SceneInputs,
-    agent_types: Tensor,
-    agent_valid: Tensor,
+    agents: ModeledInputs,
     rollouts: int,
     cfg: SamplingConfig = SamplingConfig(),
     generator: torch.Generator | None = None,
@@ -63,9 +62,9 @@ def sample_rollouts(
     if rollouts < 1:
         raise ConfigError(f"rollouts must be >= 1, got {rollouts}")
     model.eval()
-    state = model.start_decode(model.encode(scene), agent_types, agent_valid, rollouts)
-    b, m, steps = agent_types.shape[0], model.cfg.num_agents, model.cfg.num_steps
-    tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=agent_types.device)
+    state = model.start_decode(model.encode(scene), agents, rollouts)
+    b, m, steps = agents.types.shape[0], model.cfg.num_agents, model.cfg.num_steps
+    tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=agents.types.device)
     previous = None
     for t in range(steps):
         previous = top_p_sample(model.decode_step(state, previous), cfg, generator)

@@ -11,15 +11,13 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from motionscale.data.scene import ObjectType
+from motionscale.data.scene import agent_group
+from motionscale.errors import SchemaError
 from motionscale.model.config import ModalitySpec, ModelConfig
-from motionscale.model.motionlm import SceneInputs
-
-LOSS_GROUPS = ("av", "vehicle", "pedestrian", "cyclist")
-"""Per-type losses reported alongside the overall one (the AV apart from other vehicles)."""
+from motionscale.model.loss import loss_sums
+from motionscale.model.motionlm import ModeledInputs, SceneInputs, modeled_state
 
 
 def modality_names(arrays: Mapping[str, object]) -> list[str]:
@@ -44,14 +42,15 @@ def model_config_for(example: Mapping[str, object], *, vocab_size: int, **sizes)
 
 @dataclass
 class ModelBatch:
-    """Tensors the model and the loss consume."""
+    """Tensors the model and the loss consume: ``scene``, the modeled ``agents``, target
+    ``tokens [B, M, T]``, the loss ``mask [B, M, T]`` (valid targets of real agents) and the
+    agent ``groups [B, M]`` (:func:`~motionscale.data.scene.agent_group`)."""
 
     scene: SceneInputs
-    agent_types: Tensor
-    agent_valid: Tensor
+    agents: ModeledInputs
     tokens: Tensor
-    token_valid: Tensor
-    is_av: Tensor
+    mask: Tensor
+    groups: Tensor
 
     @property
     def size(self) -> int:
@@ -62,7 +61,11 @@ class ModelBatch:
 def to_model_batch(batch: Mapping[str, Tensor], modalities: list[str], device: torch.device | str = "cpu") -> ModelBatch:
     """Move a loader batch to ``device`` and cast it to what the model expects."""
     def get(key: str) -> Tensor:
-        return batch[key].to(device, non_blocking=True)
+        try:
+            return batch[key].to(device, non_blocking=True)
+        except KeyError:
+            raise SchemaError(f"the examples have no {key!r}: they were prepared by an older motionscale; "
+                              f"run `motionscale data prepare` again", field=key) from None
 
     scene = {}
     for name in modalities:
@@ -73,28 +76,16 @@ def to_model_batch(batch: Mapping[str, Tensor], modalities: list[str], device: t
     agent_valid = get("modeled/valid").bool()
     if "example_index" in batch:  # padding examples of a padded last batch (index -1) carry no loss
         agent_valid = agent_valid & (get("example_index") >= 0)[:, None]
-    return ModelBatch(
-        scene=scene,
-        agent_types=get("modeled/object_type").long().clamp(0, len(ObjectType) - 1),
-        agent_valid=agent_valid,
-        tokens=get("modeled/tokens").long(),
-        token_valid=get("modeled/token_valid").bool(),
-        is_av=get("modeled/is_av").bool(),
-    )
+    types, is_av = get("modeled/object_type").long(), get("modeled/is_av").bool()
+    agents = ModeledInputs(
+        types=types, valid=agent_valid, is_av=is_av,
+        state=modeled_state(get("modeled/current_xy").float(), get("modeled/current_heading").float(),
+                            get("modeled/reference_delta").float()))
+    return ModelBatch(scene=scene, agents=agents, tokens=get("modeled/tokens").long(),
+                      mask=get("modeled/token_valid").bool() & agent_valid[:, :, None],
+                      groups=agent_group(is_av, types))
 
 
-def loss_sums(logits: Tensor, batch: ModelBatch) -> dict[str, Tensor]:
-    """Summed cross-entropy and valid-token counts, overall and per :data:`LOSS_GROUPS`.
-
-    Returned as ``{"all": [sum, count], "av": [...], ...}`` (float tensors) so that sums can be
-    all-reduced across ranks before dividing: the mean is then the same for any split of a batch.
-    """
-    ce = F.cross_entropy(logits.flatten(0, 2).float(), batch.tokens.flatten(), reduction="none").view(batch.tokens.shape)
-    valid = batch.token_valid & batch.agent_valid[:, :, None]
-    groups = {
-        "all": valid,
-        "av": valid & batch.is_av[:, :, None],
-    }
-    for name, code in (("vehicle", ObjectType.VEHICLE), ("pedestrian", ObjectType.PEDESTRIAN), ("cyclist", ObjectType.CYCLIST)):
-        groups[name] = valid & ~batch.is_av[:, :, None] & (batch.agent_types == int(code))[:, :, None]
-    return {name: torch.stack([(ce * mask).sum(), mask.sum().to(ce.dtype)]) for name, mask in groups.items()}
+def batch_loss_sums(logits: Tensor, batch: ModelBatch) -> dict[str, Tensor]:
+    """:func:`motionscale.model.loss.loss_sums` of a batch's logits."""
+    return loss_sums(logits, batch.tokens, batch.mask, batch.groups)

@@ -38,7 +38,8 @@ from motionscale.io import atomic_write
 from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER, count_parameters, forward_flops_formula, params_formula
 from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.model.motionlm import MotionLM
-from motionscale.train.batch import LOSS_GROUPS, loss_sums, model_config_for, modality_names, to_model_batch
+from motionscale.data.scene import AGENT_GROUPS
+from motionscale.train.batch import batch_loss_sums, model_config_for, modality_names, to_model_batch
 from motionscale.train.config import TrainConfig, from_dict, warmup_for
 from motionscale.train.events import EventWriter
 from motionscale.train.schedule import learning_rate
@@ -122,14 +123,10 @@ def _set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.AdamW:
-    """AdamW with weight decay on matrices only (not on norms, biases or embeddings' position tables)."""
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        (decay if p.dim() >= 2 and "input_time" not in name and "modality_type" not in name else no_decay).append(p)
-    return torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
-                              {"params": no_decay, "weight_decay": 0.0}],
-                             lr=config.peak_lr, betas=(config.beta1, config.beta2))
+def _optimizer(model: MotionLM, config: TrainConfig) -> torch.optim.AdamW:
+    """AdamW over the model's own weight-decay groups (:meth:`MotionLM.parameter_groups`)."""
+    return torch.optim.AdamW(model.parameter_groups(config.weight_decay), lr=config.peak_lr,
+                             betas=(config.beta1, config.beta2))
 
 
 class RunDirectory:
@@ -208,14 +205,14 @@ def evaluate(model: torch.nn.Module, loader, modalities: list[str], config: Trai
              dist_info: Distributed) -> dict[str, float]:
     """Held-out loss over the loader's batches (all of them, or ``eval_batches``), per type too."""
     model.eval()
-    totals = {name: torch.zeros(2, dtype=torch.float64, device=dist_info.device) for name in ("all", *LOSS_GROUPS)}
+    totals = {name: torch.zeros(2, dtype=torch.float64, device=dist_info.device) for name in ("all", *AGENT_GROUPS)}
     for i, raw in enumerate(loader):
         if config.eval_batches and i >= config.eval_batches:
             break
         batch = to_model_batch(raw, modalities, dist_info.device)
         with _autocast(config, dist_info.device):
-            logits = model(batch.scene, batch.agent_types, batch.agent_valid, batch.tokens)
-        for name, value in loss_sums(logits, batch).items():
+            logits = model(batch.scene, batch.agents, batch.tokens)
+        for name, value in batch_loss_sums(logits, batch).items():
             totals[name] += value.double()
     for value in totals.values():
         _all_reduce(value, dist_info)
@@ -300,7 +297,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
                                  "loader": train_loader.state_dict(), "rng": _rng_state(), "plan": plan.__dict__,
                                  "wall_time_s": wall_before + time.perf_counter() - started})
 
-    window = {name: torch.zeros(2, dtype=torch.float64, device=dist_info.device) for name in ("all", *LOSS_GROUPS)}
+    window = {name: torch.zeros(2, dtype=torch.float64, device=dist_info.device) for name in ("all", *AGENT_GROUPS)}
     window_started, window_examples = time.perf_counter(), 0
     last_train: dict[str, float] = {}
     last_val: dict[str, float] = {}
@@ -312,8 +309,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
             group["lr"] = lr
         batch = to_model_batch(next(batches), modalities, dist_info.device)
         with _autocast(config, dist_info.device):
-            logits = net(batch.scene, batch.agent_types, batch.agent_valid, batch.tokens)
-        sums = loss_sums(logits, batch)
+            logits = net(batch.scene, batch.agents, batch.tokens)
+        sums = batch_loss_sums(logits, batch)
         global_count = _all_reduce(sums["all"][1].detach().clone(), dist_info).clamp_min(1.0)
         # Sum over this rank's tokens / global tokens, times world size: DDP's gradient average
         # then equals the gradient of the global mean, however the batch is split.
@@ -399,9 +396,17 @@ def load_trained_model(run_dir: str | os.PathLike, device: str | torch.device = 
     saved = _saved_config(run_dir)
     model_fields = dict(saved["model"])
     model_fields["modalities"] = {name: ModalitySpec(**spec) for name, spec in model_fields["modalities"].items()}
-    model = MotionLM(ModelConfig(**model_fields))
+    try:
+        model = MotionLM(ModelConfig(**model_fields))
+    except TypeError as exc:
+        raise MotionscaleError(f"{run.config}: the model settings are not this version's ({exc})") from None
     if not run.checkpoint.exists():
         raise MotionscaleError(f"{run.root}: no checkpoint")
     state = torch.load(run.checkpoint, map_location=device, weights_only=False)
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise MotionscaleError(f"{run.checkpoint}: the weights do not fit the model of {run.config} (a run made by an "
+                               f"older motionscale, or an edited config): {first}") from None
     return model.to(device).eval(), config_from_dict(saved["examples"])

@@ -13,7 +13,6 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 
 from motionscale.data.scene import Scene
@@ -29,22 +28,27 @@ def plot_modes(scene: Scene, current_index: int, tracks: np.ndarray, trajectorie
                radius: float | None = None, title: str | None = None):
     """Figure of ``scene`` at ``current_index`` with the modes of the agents ``tracks [N]``.
 
-    ``trajectories [K, N, T, 2]`` (world frame), ``probabilities [K]``, ``truth_xy [N, T, 2]``,
-    ``truth_valid [N, T]``. Mode k of every agent is drawn with alpha ``0.15 + 0.85 p_k / max p``
-    and a colour from the mode's rank, so the most likely joint mode stands out; ground truth is
-    drawn in red with dots at the action steps.
+    ``trajectories [N, K, T, 2]`` (world frame), ``probabilities [N, K]`` (NaN: a padding mode,
+    not drawn), ``truth_xy [N, T, 2]``, ``truth_valid [N, T]``. Each agent's mode k is drawn with
+    alpha ``0.15 + 0.85 p / max p`` of that agent and a colour from its rank, so every agent's
+    most likely mode stands out; ground truth is drawn in red with dots at the action steps.
     """
     scene = dataclasses.replace(scene, current_index=int(current_index))
     fig = plot_scene(scene, radius=radius, title=title)
     ax = fig.axes[0]
     probabilities = np.asarray(probabilities, np.float64)
-    top = probabilities.max() if probabilities.size and probabilities.max() > 0 else 1.0
-    colors = plt.get_cmap(MODE_CMAP)(np.linspace(0.0, 1.0, max(len(probabilities), 2)))
+    num_k = probabilities.shape[1] if probabilities.ndim == 2 else 0
+    colors = plt.get_cmap(MODE_CMAP)(np.linspace(0.0, 1.0, max(num_k, 2)))
     start = scene.tracks.xy[np.asarray(tracks), current_index]  # [N, 2]
-    for k in np.argsort(probabilities, kind="stable"):  # least likely first, so the likely ones end on top
-        paths = np.concatenate([start[:, None], trajectories[k]], axis=1)
-        alpha = 0.15 + 0.85 * probabilities[k] / top
-        ax.add_collection(LineCollection(list(paths), colors=[colors[k]], linewidths=1.6, alpha=alpha, zorder=10))
+    for n in range(len(tracks)):
+        p = probabilities[n]
+        top = np.nanmax(p) if np.isfinite(p).any() and np.nanmax(p) > 0 else 1.0
+        rank = np.argsort(np.argsort(-np.nan_to_num(p, nan=-1.0), kind="stable"), kind="stable")
+        for k in np.argsort(np.nan_to_num(p, nan=-1.0), kind="stable"):  # least likely first: likely ones on top
+            if not np.isfinite(p[k]):
+                continue
+            path = np.concatenate([start[n:n + 1], trajectories[n, k]])
+            ax.plot(path[:, 0], path[:, 1], color=colors[rank[k]], lw=1.6, alpha=0.15 + 0.85 * p[k] / top, zorder=10)
     for n in range(len(tracks)):
         ok = truth_valid[n]
         if ok.any():
@@ -53,7 +57,7 @@ def plot_modes(scene: Scene, current_index: int, tracks: np.ndarray, trajectorie
             ax.scatter(truth_xy[n][ok, 0], truth_xy[n][ok, 1], color=TRUTH_COLOR, s=6, zorder=11)
     legend = ax.get_legend()
     handles = list(legend.legend_handles) if legend is not None else []
-    handles += [Line2D([], [], color=colors[0], lw=1.6, label=f"predicted modes ({len(probabilities)}, alpha ~ p)"),
+    handles += [Line2D([], [], color=colors[0], lw=1.6, label=f"predicted modes ({num_k} per agent, alpha ~ p)"),
                 Line2D([], [], color=TRUTH_COLOR, lw=1.4, marker="o", markersize=3, label="ground truth (2 Hz)")]
     ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.9)
     return fig
