@@ -132,7 +132,9 @@ def describe_os_error(exc: OSError) -> str:
     """One line for an :class:`OSError` (full disk, permissions, a path that is a file ...),
     naming the file(s) when the error knows them."""
     reason = exc.strerror or str(exc) or type(exc).__name__
-    if isinstance(exc, (FileExistsError, NotADirectoryError)):
+    in_the_way = isinstance(exc, NotADirectoryError) or (
+        isinstance(exc, FileExistsError) and exc.filename is not None and os.path.isfile(exc.filename))
+    if in_the_way:
         reason += " (a file is where a folder is needed)"
     names = [os.fspath(n) for n in (exc.filename, exc.filename2) if n is not None]
     return f"{' -> '.join(map(str, names))}: {reason}" if names else reason

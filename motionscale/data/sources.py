@@ -4,8 +4,9 @@
 apart per record), Argoverse 2 scenario parquet files and folders of either, and yields
 :class:`~motionscale.data.scene.Scene` objects. A ``data synth`` output folder is read only when
 its manifest says it is complete and every shard it lists is there (a killed run leaves it
-incomplete); its shard files named one by one, or by a glob, are read as given. :func:`write_scenes` writes scenes as WOMD
-Scenario TFRecords, the toolkit's interchange format.
+incomplete); its shard files named one by one, or by a glob, are read as given. Values too large
+for any map frame are read as NaN (:data:`MAX_ABS_VALUE`). :func:`write_scenes` writes scenes as
+WOMD Scenario TFRecords, the toolkit's interchange format.
 """
 
 from __future__ import annotations
