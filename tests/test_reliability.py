@@ -269,6 +269,8 @@ def test_empty_tfrecord_says_so(capsys, tmp_path):
     code, out, err = run(capsys, "data", "inspect", path)
     assert code == 0 and out.startswith("scenarios            0")
     assert "no scenario in" in err and "no records" in err
+    code, _, err = run(capsys, "data", "show", path, "--out", tmp_path / "x.png")
+    one_line_error(code, err, str(path), "the files hold no scenario")  # before: "scenario None not found"
 
 
 def test_sigterm_runs_the_cleanup(tmp_path):

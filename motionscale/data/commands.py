@@ -62,6 +62,8 @@ def cmd_show(args: argparse.Namespace) -> int:
             chosen = scene
             break
         seen.append(scene.scenario_id)
+    if chosen is None and args.scenario is None:
+        raise DataError("the files hold no scenario (no records)", path=" ".join(args.paths))
     if chosen is None:
         listed = ", ".join(seen[:10]) + (" ..." if len(seen) > 10 else "")
         raise DataError(f"scenario {args.scenario!r} not found; the files hold: {listed or 'no scenarios'}",
