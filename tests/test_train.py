@@ -57,8 +57,21 @@ def test_loss_goes_down_and_run_directory_is_complete(shards, tmp_path):
     for key in ("val_loss", "val_loss_av", "val_loss_vehicle", "train_loss", "params", "wall_time_s", "examples_per_s"):
         assert key in saved
     assert summary["val_loss"] == saved["val_loss"]
+    unique = len(__import__("motionscale.shards", fromlist=["open_shards"]).open_shards(shards).split("train"))
+    assert saved["unique_train_examples"] == unique and saved["epochs"] == pytest.approx(160 / unique)
+    assert saved["warmup_steps"] == 2
     model, example_config = load_trained_model(tmp_path / "run")
     assert model.cfg.width == 16 and example_config.future_steps == 16
+
+    # The runs table takes compute from the run's own Appendix A count, and carries the epochs.
+    assert main(["fit", "collect", str(tmp_path / "run"), "--out", str(tmp_path / "runs.csv")]) == 0
+    from motionscale.scaling.table import read_runs, training_compute
+
+    table = read_runs(tmp_path / "runs.csv")
+    compute, rule = training_compute(table)
+    assert compute.tolist() == [saved["flops_spent"]] and rule == "compute column"
+    assert table.numeric("epochs").tolist() == [pytest.approx(160 / unique)]
+    assert table.numeric("unique_examples").tolist() == [unique]
 
 
 def test_budget_sets_the_number_of_steps(shards, tmp_path):

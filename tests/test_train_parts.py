@@ -34,7 +34,17 @@ def test_warmup_scaled_for_short_runs():
     assert warmup_for(cfg, 1_000_000) == 3000
     assert warmup_for(cfg, 500) == 50
     assert warmup_for(cfg, 3) == 1
-    assert warmup_for(cfg.replace(warmup_steps=20), 10) == 10
+    assert warmup_for(cfg.replace(warmup_steps=20, warmup_cap=0.0), 10) == 9  # never the whole run
+    assert (cfg.batch, cfg.warmup_steps) == (512, 3000)  # the report's recipe
+
+
+def test_runs_of_a_band_share_their_warmup():
+    # A band's runs plan different step counts; referred to the band's shortest run, the
+    # warm-up is the same for all of them.
+    band = TrainConfig(warmup_reference_steps=800)
+    assert {warmup_for(band, steps) for steps in (800, 2_400, 12_000, 90_000)} == {80}
+    own = TrainConfig()
+    assert len({warmup_for(own, steps) for steps in (800, 2_400, 12_000)}) == 3
 
 
 def test_plan_follows_the_budget():

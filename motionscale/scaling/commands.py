@@ -10,7 +10,7 @@ from motionscale.cli import non_negative_int
 
 
 def register(subparsers) -> None:
-    """Add the ``fit`` command group (isoflop, parametric, isoloss, crossover)."""
+    """Add the ``fit`` command group (isoflop, parametric, isoloss, crossover, collect)."""
     fit = subparsers.add_parser(
         "fit", help="scaling-law fits on a table of runs",
         description="Scaling-law analysis of runs tables (CSV or Parquet, one row per run).",
@@ -81,6 +81,15 @@ def register(subparsers) -> None:
     cross.add_argument("--plots", metavar="DIR", help="write the figure (PNG) into DIR")
     cross.set_defaults(func=_crossover)
 
+    collect = sub.add_parser(
+        "collect", help="runs table from finished run directories",
+        description="One row per run directory (its summary.json): params, examples seen, compute (the Appendix A "
+                    "count of the run), band (budget), validation losses per agent group, unique training "
+                    "examples, epochs, sizes. Written as CSV for the other fits.")
+    collect.add_argument("runs", nargs="+", metavar="RUN", help="run directories (motionscale train --out)")
+    collect.add_argument("--out", required=True, metavar="FILE.csv", help="CSV file to write (atomically)")
+    collect.set_defaults(func=_collect)
+
 
 def _clean(value):
     """JSON-safe copy: NaN/inf become null, numpy scalars become Python numbers."""
@@ -111,12 +120,35 @@ def _check_plots(args: argparse.Namespace) -> None:
         check_output_dir(args.plots, "--plots")
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from motionscale.errors import check_output_file
+    from motionscale.scaling.table import collect_runs, write_runs_csv
+
+    check_output_file(args.out, "--out")
+    columns = collect_runs(args.runs)
+    write_runs_csv(args.out, columns)
+    print(f"{len(columns['run'])} runs -> {args.out}")
+    return 0
+
+
+def _warn_compute_rule(table) -> None:
+    """One line on stderr when the table's compute is an approximation, naming the rule."""
+    import sys
+
+    from motionscale.scaling.table import APPROXIMATE_COMPUTE_RULES, training_compute
+
+    _, rule = training_compute(table)
+    if rule in APPROXIMATE_COMPUTE_RULES:
+        print(f"warning: {table.path}: compute from {rule}", file=sys.stderr)
+
+
 def _isoflop(args: argparse.Namespace) -> int:
     from motionscale.scaling.isoflop import isoflop_from_table
     from motionscale.scaling.table import read_runs, training_compute
 
     _check_plots(args)
     table = read_runs(args.runs)
+    _warn_compute_rule(table)
     result = isoflop_from_table(
         table, x=args.x, y=args.y, y_sigma=args.y_sigma, rtol=args.rtol,
         curvature_sigmas=args.curvature_sigmas, band_errors=args.band_errors,

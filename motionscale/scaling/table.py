@@ -28,12 +28,17 @@ from motionscale.errors import SchemaError
 # The project's convention (SPEC §3): training compute = 3 x forward FLOPs per example x examples.
 COMPUTE_FROM_COLUMN = "compute column"
 COMPUTE_FROM_FORWARD = "C = 3 * forward_flops * examples (3 x forward FLOPs per example x examples seen)"
-COMPUTE_FROM_TOKENS = "C ~= 6 * params * tokens_per_example * examples (2N FLOPs per token forward, x3 for training)"
+COMPUTE_FROM_TOKENS = (
+    "C ~= 6 * params * tokens_per_example * examples (2N FLOPs per token forward, x3 for training): "
+    "an approximation that omits attention products, whose share of the forward FLOPs varies with size"
+)
 COMPUTE_FROM_6ND = (
     "C ~= 6 * params * examples (no compute, forward_flops or tokens_per_example column): "
-    "a per-token rule applied per example, so C is low by the tokens per example; "
-    "exponents are unaffected, compute prefactors are not comparable with FLOPs"
+    "a per-token rule applied per example; forward FLOPs / 2N vary several-fold across model sizes "
+    "(attention products and E), so fitted exponents and prefactors can both be off"
 )
+APPROXIMATE_COMPUTE_RULES = (COMPUTE_FROM_TOKENS, COMPUTE_FROM_6ND)
+"""Rules that are not the Appendix A count: the fit commands warn when they are used."""
 
 
 @dataclass(frozen=True)
@@ -164,7 +169,10 @@ def training_compute(table: RunsTable) -> tuple[np.ndarray, str]:
     In order of preference: the ``compute`` column; ``3 * forward_flops * examples`` (the project
     convention, SPEC §3, with ``forward_flops`` the report's Appendix A FLOPs per example);
     ``6 * params * tokens_per_example * examples``; and, last, ``6 * params * examples``, which
-    treats an example as one token. The constant factor does not move any fitted exponent.
+    treats an example as one token. The last two are approximations
+    (:data:`APPROXIMATE_COMPUTE_RULES`): the ratio of forward FLOPs to 2N changes with the model
+    size, so they can move exponents as well as prefactors. Runs collected by
+    :func:`collect_runs` carry the Appendix A count in ``compute``.
     """
     if table.has("compute"):
         return table.numeric("compute"), COMPUTE_FROM_COLUMN
@@ -190,3 +198,35 @@ def write_runs_csv(path: str | os.PathLike, columns: dict[str, np.ndarray | list
         writer.writerow(names)
         for row in zip(*(columns[name] for name in names)):
             writer.writerow([repr(float(v)) if isinstance(v, (float, np.floating)) else v for v in row])
+
+
+RUN_COLUMNS = {
+    "params": "params", "examples": "examples_seen", "compute": "flops_spent",
+    "forward_flops": "forward_flops_per_example", "band": "budget_flops", "loss": "val_loss",
+    "loss_av": "val_loss_av", "loss_vehicle": "val_loss_vehicle", "loss_pedestrian": "val_loss_pedestrian",
+    "loss_cyclist": "val_loss_cyclist", "unique_examples": "unique_train_examples", "epochs": "epochs",
+    "layers": "layers", "width": "width", "batch": "batch", "steps": "steps", "warmup_steps": "warmup_steps",
+    "scene_tokens": "scene_tokens",
+}
+"""Runs-table column -> ``summary.json`` field, as :func:`collect_runs` fills them."""
+
+
+def collect_runs(run_dirs: list[str | os.PathLike]) -> dict[str, list]:
+    """A runs table (columns of :data:`RUN_COLUMNS` plus ``run``) from finished run directories:
+    compute is each run's Appendix A count, ``band`` its budget. A directory without a readable
+    ``summary.json``, or a summary without a column's field, is refused by name."""
+    import json
+
+    columns: dict[str, list] = {"run": [], **{name: [] for name in RUN_COLUMNS}}
+    for run in run_dirs:
+        path = Path(run) / "summary.json"
+        try:
+            summary = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise SchemaError(f"not a finished run (no readable summary.json: {exc})", path=path) from None
+        columns["run"].append(str(run))
+        for name, key in RUN_COLUMNS.items():
+            if key not in summary:
+                raise SchemaError(f"summary has no {key!r} (made by an older motionscale?)", path=path, field=key)
+            columns[name].append(summary[key])
+    return columns

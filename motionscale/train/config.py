@@ -24,9 +24,12 @@ class TrainConfig:
 
     The number of optimiser steps follows from the budget: examples seen ``D = budget_flops /
     train_flops_per_example`` (training FLOPs = 3 x forward, the report's convention) and
-    ``steps = ceil(D / batch)``. The learning rate warms up linearly for ``warmup_steps`` (0 =
-    the report's 3000 steps, scaled down to 10% of the planned steps for short runs) to
-    ``peak_lr``, then follows a cosine to ``min_lr`` at the last planned step.
+    ``steps = ceil(D / batch)``. The learning rate warms up linearly to ``peak_lr``, then follows
+    a cosine to ``min_lr`` at the last planned step. Defaults are the report's: batch 512, 3000
+    warm-up steps. The warm-up actually used is :func:`warmup_for`: ``warmup_steps``, capped at
+    ``warmup_cap`` (10%) of ``warmup_reference_steps`` — the planned steps of the shortest run of
+    the study band, set by whoever plans the band so that every run of a band warms up for the
+    same number of steps — or of this run's own planned steps when that is 0.
     """
 
     data: str = ""
@@ -36,11 +39,13 @@ class TrainConfig:
     heads: int = 0
     latent_queries: int = 0
     budget_flops: float = 1e13
-    batch: int = 32
+    batch: int = 512
     seed: int = 0
     peak_lr: float = 2e-4
     min_lr: float = 2e-5
-    warmup_steps: int = 0
+    warmup_steps: int = 3000
+    warmup_cap: float = 0.1
+    warmup_reference_steps: int = 0
     weight_decay: float = 0.01
     beta1: float = 0.9
     beta2: float = 0.95
@@ -58,7 +63,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         positive = ("layers", "width", "batch", "log_every")
-        non_negative = ("heads", "latent_queries", "warmup_steps", "eval_every", "eval_batches",
+        non_negative = ("heads", "latent_queries", "warmup_steps", "warmup_reference_steps", "eval_every", "eval_batches",
                         "checkpoint_every", "num_workers", "threads", "max_steps", "seed")
         for name in positive + non_negative:
             value = getattr(self, name)
@@ -66,7 +71,7 @@ class TrainConfig:
                 raise ConfigError(f"train.{name} must be an integer, got {value!r}")
             if value < (1 if name in positive else 0):
                 raise ConfigError(f"train.{name} must be {'>= 1' if name in positive else '>= 0'}, got {value}")
-        for name in ("budget_flops", "peak_lr", "min_lr", "weight_decay", "grad_clip", "beta1", "beta2"):
+        for name in ("budget_flops", "peak_lr", "min_lr", "weight_decay", "grad_clip", "beta1", "beta2", "warmup_cap"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"train.{name} must be a finite number, got {value!r}")
@@ -74,6 +79,8 @@ class TrainConfig:
             raise ConfigError(f"train.budget_flops must be > 0, got {self.budget_flops}")
         if not 0 < self.min_lr <= self.peak_lr:
             raise ConfigError(f"train.min_lr ({self.min_lr}) must be in (0, peak_lr = {self.peak_lr}]")
+        if not 0 <= self.warmup_cap < 1:
+            raise ConfigError(f"train.warmup_cap must be in [0, 1) (0: no cap), got {self.warmup_cap}")
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ConfigError("train.weight_decay and train.grad_clip must be >= 0")
         if not (0 <= self.beta1 < 1 and 0 <= self.beta2 < 1):
@@ -128,8 +135,15 @@ def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
     return values
 
 
+WARMUP_RULE = ("min(warmup_steps, floor(warmup_cap x R)), R = warmup_reference_steps (the shortest run of the "
+               "band) or, when 0, the run's own planned steps; at least 1 step, and never the whole run")
+
+
 def warmup_for(config: TrainConfig, total_steps: int) -> int:
-    """Warm-up steps actually used: the setting, or 3000 capped at 10% of the planned steps."""
-    if config.warmup_steps:
-        return min(config.warmup_steps, total_steps)
-    return max(1, min(3000, total_steps // 10))
+    """Warm-up steps actually used (:data:`WARMUP_RULE`): with the defaults, the report's 3000
+    steps for runs of 30,000 steps or more, 10% of the planned steps below that."""
+    warmup = config.warmup_steps
+    if config.warmup_cap:
+        reference = config.warmup_reference_steps or total_steps
+        warmup = min(warmup, int(config.warmup_cap * reference))
+    return max(1, min(warmup, total_steps - 1)) if total_steps > 1 else 1

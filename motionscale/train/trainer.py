@@ -40,7 +40,7 @@ from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.model.motionlm import MotionLM
 from motionscale.data.scene import AGENT_GROUPS
 from motionscale.train.batch import batch_loss_sums, model_config_for, modality_names, to_model_batch
-from motionscale.train.config import TrainConfig, from_dict, warmup_for
+from motionscale.train.config import WARMUP_RULE, TrainConfig, from_dict, warmup_for
 from motionscale.train.events import EventWriter
 from motionscale.train.schedule import learning_rate
 
@@ -356,12 +356,18 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
 
     counted = count_parameters(model)
     wall = wall_before + time.perf_counter() - started
+    unique = int(shards.split("train").size)
     summary = {
         "params": params_formula(model_config.layers, model_config.layers, model_config.width),
         "params_counted_non_embedding": counted["non_embedding"], "params_total": counted["total"],
         "layers": model_config.layers, "width": model_config.width,
         "budget_flops": config.budget_flops, "steps": plan.steps, "batch": config.batch,
         "examples_seen": plan.steps * config.batch,
+        "unique_train_examples": unique,
+        "epochs": plan.steps * config.batch / unique if unique else None,
+        "warmup_steps": plan.warmup_steps, "warmup_rule": WARMUP_RULE,
+        "forward_flops_per_example": plan.train_flops_per_example // TRAIN_FLOPS_MULTIPLIER,
+        "scene_tokens": model_config.scene_tokens, "decoder_tokens": model_config.decoder_tokens,
         "flops_spent": plan.steps * config.batch * plan.train_flops_per_example,
         "train_flops_per_example": plan.train_flops_per_example,
         "flops_convention": "C = 3 x forward FLOPs per example (Appendix A) x examples seen",
