@@ -101,7 +101,7 @@ class UrbanLevers:
     cycle_seconds: tuple[float, float] = (60.0, 110.0)
     left_green_seconds: tuple[float, float] = (0.0, 8.0)  # protected left-turn phase (0 = none)
     # Parking
-    kerb_parking_share: float = 0.7  # of the slow streets (<= 14 m/s, >= 40 m) with a parking lane
+    kerb_parking_share: float = 0.5  # of the slow streets (<= 14 m/s, >= 40 m) with a parking lane
     bay_share: float = 0.25  # of those parking areas laid out as perpendicular bays (a lot)
     parking_occupancy: tuple[float, float] = (0.4, 0.8)
     parking_turnover: float = 0.06  # of parked cars that pull out during the recording
@@ -118,7 +118,8 @@ class UrbanLevers:
     bus_share: float = 0.02
     motorcycle_share: float = 0.02
     bicycle_share: float = 0.03
-    pedestrian_density: tuple[float, float] = (80.0, 200.0)  # departures per hour per km of road
+    pedestrian_density: tuple[float, float] = (60.0, 150.0)  # departures per hour per km of road
+    warmup_seconds: tuple[float, float] = (45.0, 90.0)  # before recording: parked cars are in place by then
     # Scene cutting
     predict_parked_max: int = 1  # parked cars among the tracks_to_predict (WOMD picks moving ones)
 
@@ -272,7 +273,7 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
                  "--spider.omit-center")
     else:
         low = _uniform(rng, *levers.block_length)
-        shape = ("--rand", "--rand.iterations", str(int(rng.integers(25, 50))), "--rand.min-distance",
+        shape = ("--rand", "--rand.iterations", str(int(rng.integers(15, 35))), "--rand.min-distance",
                  f"{low:.1f}", "--rand.max-distance", f"{low + _uniform(rng, 50, 120):.1f}",
                  "--rand.connectivity", f"{_uniform(rng, 0.8, 0.95):.2f}")
     signal = levers.signal_share
@@ -309,7 +310,8 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
         seed=int(seed), network=kind, netgenerate_args=plan.netgenerate_args, vehicle_types=vehicle_types,
         vehicle_density=_uniform(rng, *levers.vehicle_density),
         pedestrian_density=_uniform(rng, *levers.pedestrian_density),
-        warmup_seconds=_uniform(rng, 60.0, 120.0), lanechange_duration=_uniform(rng, 2.0, 4.0), urban=urban,
+        warmup_seconds=_uniform(rng, *levers.warmup_seconds), lanechange_duration=_uniform(rng, 2.0, 4.0),
+        urban=urban,
     )
 
 

@@ -175,8 +175,8 @@ def build_tracks(recording: Recording, max_jump: float, smooth_steps: int = PEDE
     starts = np.flatnonzero(breaks)
 
     if smooth_steps > 1:
-        pedestrian = recording.object_type[agent] == ObjectType.PEDESTRIAN
-        front[pedestrian] = _moving_average(front, track, smooth_steps)[pedestrian]
+        pedestrian = np.flatnonzero(recording.object_type[agent] == ObjectType.PEDESTRIAN)
+        front[pedestrian] = _moving_average(front[pedestrian], track[pedestrian], smooth_steps)
         gaps = np.where(breaks[1:], gaps, np.hypot(*np.diff(front, axis=0).T))
 
     # Arc length of the front point along each track, then the rear point by interpolation in
@@ -243,8 +243,11 @@ def choose_avs(segment: Segment, table: TrackTable, recording: Recording, config
     if candidates.size == 0:
         return candidates
     coarse = slice(None, None, 10)
-    offsets = xy[None, :, coarse] - xy[candidates, None, coarse]
-    near = (np.hypot(offsets[..., 0], offsets[..., 1]) < 30.0) & segment.valid[None, :, coarse]
+    # Squared distances (no square root) in float32: this is the costliest step of a crowded run.
+    points = xy[:, coarse].astype(np.float32)
+    dx = points[None, :, :, 0] - points[candidates, None, :, 0]
+    dy = points[None, :, :, 1] - points[candidates, None, :, 1]
+    near = (dx * dx + dy * dy < np.float32(900.0)) & segment.valid[None, :, coarse]
     crowd = near.sum(axis=(1, 2)) / near.shape[2]
     now = xy[candidates, config.current_index]
     far = np.ones(candidates.size, bool)

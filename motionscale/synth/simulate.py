@@ -69,6 +69,17 @@ def _last_error(log: Path) -> str:
     return lines[-1].strip() if lines else ""
 
 
+def _expand(stretches: list[tuple[int, int, tuple[int, float, float, float, float]]]) -> np.ndarray:
+    """Rows ``(step, agent, x, y, angle, speed)`` of parked stretches ``(first, end, row)`` (end exclusive)."""
+    if not stretches:
+        return np.zeros((0, 6))
+    first = np.array([s[0] for s in stretches], np.int64)
+    count = np.maximum(np.array([s[1] for s in stretches], np.int64) - first, 0)
+    values = np.repeat(np.array([s[2] for s in stretches], np.float64), count, axis=0)
+    steps = np.repeat(first - np.concatenate([[0], np.cumsum(count)[:-1]]), count) + np.arange(count.sum())
+    return np.concatenate([steps[:, None].astype(np.float64), values], axis=1)
+
+
 def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) -> Recording:
     """Run the simulation of ``files``: warm up for ``params.warmup_seconds``, then record ``num_steps`` steps."""
     ls = load_libsumo()
@@ -103,25 +114,27 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         signal_ids = road_map.signal_ids
         get_signal = ls.trafficlight.getRedYellowGreenState
         signals = []
-        # A parked car does not move: its row is read once and repeated, so a street lined with
-        # parked cars costs no libsumo calls per step.
-        parked: dict[str, tuple[int, float, float, float, float]] = {}
+        # A parked car does not move: its row is read once and kept as a stretch (first step,
+        # row), expanded with numpy at the end, so a street lined with parked cars costs neither
+        # libsumo calls nor Python work per step.
+        parked: dict[str, tuple[int, tuple[int, float, float, float, float]]] = {}
+        stretches: list[tuple[int, int, tuple[int, float, float, float, float]]] = []
         to_cache = {name for name in ls.vehicle.getIDList() if ls.vehicle.isStoppedParking(name)}
         events: list[tuple[int, int]] = []
         for step in range(num_steps):
             ls.simulationStep()
             starting = ls.simulation.getParkingStartingVehiclesIDList()
             for name in ls.simulation.getParkingEndingVehiclesIDList():
-                parked.pop(name, None)
+                stretch = parked.pop(name, None)
+                if stretch is not None:
+                    stretches.append((stretch[0], step, stretch[1]))
                 to_cache.discard(name)
                 if name in index:
                     events.append((step, index[name], -1))
             to_cache.update(starting)
             for ids, position, angle, speed, type_of in domains:
                 for name in ids():
-                    cached = parked.get(name)
-                    if cached is not None:
-                        rows.append((step, *cached))
+                    if name in parked:
                         continue
                     agent = index.get(name)
                     if agent is None:
@@ -138,7 +151,7 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
                     row = (agent, x, y, angle(name), speed(name))
                     rows.append((step, *row))
                     if name in to_cache:
-                        parked[name] = row[:4] + (0.0,)
+                        parked[name] = (step + 1, row[:4] + (0.0,))
                         to_cache.discard(name)
             events += [(step, index[name], 1) for name in starting if name in index]
             signals.append("".join(get_signal(tls) for tls in signal_ids))
@@ -146,7 +159,9 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         raise SimulationError(f"SUMO failed during the run: {_last_error(error_log) or exc}") from None
     finally:
         ls.close()
-    table = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
+    stretches += [(first, num_steps, row) for first, row in parked.values()]
+    table = np.concatenate([np.asarray(rows, dtype=np.float64).reshape(-1, 6), _expand(stretches)])
+    table = table[np.argsort(table[:, 0], kind="stable")]
     chars = np.frombuffer("".join(signals).encode("ascii"), np.uint8).reshape(num_steps, -1)
     return Recording(
         num_steps=num_steps, step=table[:, 0].astype(np.int32), agent=table[:, 1].astype(np.int64),
