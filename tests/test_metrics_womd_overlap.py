@@ -76,3 +76,16 @@ def test_box_overlap_needs_a_positive_area():
     assert not hit([0.0, 0.0], own=(0.0, 2.0)) and not hit([0.5, 0.0], length=0.0)
     assert hit([1.4, 0.0], own=(-1.0, -1.0)) and not hit([1.6, 0.0], own=(-1.0, -1.0))
     assert not hit([0.0, 0.0], own=(-1.0, 2.0))
+
+
+def test_an_area_below_the_ops_epsilon_is_no_overlap():
+    """The op's polygon area is 0 up to 5e-11 m^2: a corner poking 1e-6 m into an edge (area
+    1e-12) does not overlap, one poking 1e-5 m (1e-10) does, and so does a 1e-6 m sliver along a
+    whole 2 m edge (2e-6). Found on a random batch where one prediction's corner poked 4e-6 m."""
+    diagonal = np.sqrt(2.0)
+
+    def hit(x, heading):
+        return bool(boxes_overlap(np.zeros(2), 0.0, 2.0, 2.0, np.array([x, 0.0]), heading, 2.0, 2.0))
+
+    assert not hit(1.0 + diagonal - 1e-6, np.pi / 4) and hit(1.0 + diagonal - 1e-5, np.pi / 4)
+    assert hit(2.0 - 1e-6, 0.0)

@@ -7,31 +7,58 @@ evaluation set can be fed in batches through :class:`MotionMetricsAccumulator`; 
 computed over all of it, as the official op does when given the whole set in one call, while the
 memory stays bounded by one batch plus the per-bucket score lists.
 
-Definitions (see docs/metrics.md for the quirks reproduced):
+Definitions (see docs/metrics.md for the quirks reproduced; every output agrees with the op to
+1e-4 on the golden cases of tests/data/womd_metrics_golden, womd_metrics_overlap and
+womd_metrics_diff):
 
 - A *joint prediction* is row ``(b, m)``: ``K`` trajectories of the ``N`` objects
   ``prediction_ground_truth_indices[b, m]`` (those whose mask is set), scored by
-  ``prediction_score[b, m]``. Only the first ``max_predictions`` trajectories are used, as given.
+  ``prediction_score[b, m]``. Only the first ``max_predictions`` trajectories are used, as given
+  (the overlap rate normalises the scores over all K first, see below).
 - Prediction step ``i`` is track step ``track_history_samples + (i + 1) * r`` with ``r =
   track_steps_per_second / prediction_steps_per_second`` (0.5 s, 1 s, ... after the current step).
 - For a measurement step ``s``: ADE averages over the valid steps ``<= s`` of each object, then
-  over the objects; FDE, miss and mAP need every object valid at ``s`` (else the joint prediction
-  is left out of them). A trajectory misses when any object's displacement, rotated into its
-  ground-truth heading at ``s``, exceeds the lateral or longitudinal threshold, scaled by the
-  object's current speed (``speed_scale_lower`` below ``speed_lower_bound``, ``speed_scale_upper``
-  above ``speed_upper_bound``, linear between); the joint prediction misses when every trajectory
-  misses.
-- Overlap: the highest-scoring trajectory overlaps when, at some step ``<= s`` where the object's
-  ground truth is valid, its box (the current ground-truth length and width, centred on the
-  prediction, heading along the predicted motion) intersects the ground-truth box of another
-  object valid at that step and at the current step.
-- mAP: per (object type, step, trajectory type of the first object's ground truth) bucket, every
-  trajectory is a sample with its score; the best-scored non-miss of a joint prediction is a true
-  positive and every other trajectory a false positive (soft mAP leaves the later non-misses out
-  instead). The precision-recall curve has one point per distinct score (tied samples enter
-  together, as the golden outputs require); AP is the area under its precision envelope against
-  recall (recall's denominator: the number of joint predictions in the bucket); mAP is the mean
-  over the buckets with at least one joint prediction.
+  over the objects, and needs every object to have such a step; FDE, miss and mAP need every
+  object valid at ``s`` (else the joint prediction is left out of them). A trajectory misses
+  when any object's displacement, rotated into its ground-truth heading at ``s`` and divided by
+  the speed scale of the object's current state (``speed_scale_lower`` below
+  ``speed_lower_bound``, ``speed_scale_upper`` above ``speed_upper_bound``, linear between; the
+  current state is read as stored, valid or not), exceeds the lateral or longitudinal threshold;
+  the joint prediction misses when every trajectory misses. Config values are rounded to float32,
+  as the op's proto holds them.
+- Overlap (``ComputeOverlapRate`` / ``PredictionToPolygon`` of 1.6.7), for every joint prediction
+  of the type, at every measurement step:
+
+  1. the trajectory tested is the first maximum of ``score / sum(score)`` over all K scores (a
+     float32 sum; equal shares if it is 0), among the first ``max_predictions`` — the
+     highest-scoring one for positive scores, the *lowest* for scores with a negative sum;
+  2. each of its objects is tested at every prediction step ``<= s``, whether or not its own
+     ground truth is valid there;
+  3. the predicted box is centred on the predicted point; its heading comes from the predicted
+     points alone (:func:`prediction_headings`: step 0 along the first segment, the last step
+     along the last, interior steps the circular mean of the two segment angles; a zero-length
+     segment has angle 0);
+  4. its length and width are the object's ground-truth values *at that step's track step* as
+     stored: at an invalid step, -1 values (tf.Example) give a 1 m x 1 m box, zeros give no box;
+  5. obstacles are the ground-truth boxes of every other object valid at the current step and at
+     that step (the other objects of the joint prediction included, by their ground truth; their
+     predictions are never tested against each other);
+  6. the joint prediction overlaps when some box intersects an obstacle with a *positive* area
+     (:func:`~motionscale.metrics.boxes.boxes_overlap`): boxes that only touch do not count.
+- mAP: per (object type, step, trajectory type) bucket, every trajectory is a sample with its
+  score; the best-scored non-miss of a joint prediction is a true positive and every other
+  trajectory a false positive (soft mAP leaves the later non-misses out instead). The trajectory
+  type of a joint prediction is the highest-ranked type among its objects that have one
+  (stationary < straight < straight-right < straight-left < right < left < left U-turn < right
+  U-turn, then right U-turns folded into right turns); one without any is left out of mAP. The
+  precision-recall curve has one point per distinct score (tied samples enter together, as the
+  golden outputs require); AP is the area under its precision envelope against recall (recall's
+  denominator: the number of joint predictions in the bucket); mAP is the mean over the buckets
+  with at least one joint prediction.
+- An index to an object without any valid state is taken, as the op does (it only makes tracks
+  of objects valid somewhere, and a missing index maps to the first track), as the first object
+  of the scenario that has one. Object ids are assumed unique (the op skips the predicted object
+  by id).
 - A breakdown without any joint prediction of its type reports -1 for every metric; one whose
   accumulators are empty (e.g. the ground truth is invalid at the step) reports 0.
 - The type of a joint prediction of mixed types is the rarest: cyclist, then pedestrian, then
