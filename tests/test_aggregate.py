@@ -1,4 +1,4 @@
-"""Rollout aggregation: NMS + k-means to K weighted joint modes."""
+"""Rollout aggregation: NMS + k-means to K weighted modes, per agent (marginal) or joint."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from motionscale.aggregate import aggregate_rollouts
+from motionscale.aggregate import aggregate, aggregate_marginal, aggregate_rollouts
 from motionscale.errors import ConfigError, SchemaError
 
 T = 16
@@ -122,3 +122,62 @@ def test_world_position_does_not_matter(ox, oy, seed):
     far = aggregate_rollouts((local + [ox, oy]).astype(np.float32), num_modes=2)
     np.testing.assert_allclose(far.probabilities, at_origin.probabilities)
     np.testing.assert_allclose(far.trajectories - [ox, oy], at_origin.trajectories, atol=0.05)
+
+
+def _independent_agents(seed: int = 0):
+    """100 rollouts of two agents whose futures are independent: agent 0 turns left (60 rollouts)
+    or right (40), agent 1 goes on (50, every even rollout) or stops (50); 0.1 m noise."""
+    rng = np.random.default_rng(seed)
+    left, right, on, stop = _line(20, 15)[0], _line(20, -15)[0], _line(30, 0)[0], _line(2, 0)[0]
+    agent0 = np.stack([left if r < 60 else right for r in range(100)])
+    agent1 = np.stack([on if r % 2 == 0 else stop for r in range(100)])
+    rollouts = np.stack([agent0, agent1], axis=1)[None] + rng.normal(0, 0.1, (1, 100, 2, T, 2))
+    return rollouts, {0: (left, right), 1: (on, stop)}
+
+
+def test_marginal_modes_recover_each_agents_own_clusters():
+    rollouts, clusters = _independent_agents()
+    modes = aggregate_marginal(rollouts, num_modes=2)
+    assert modes.trajectories.shape == (1, 2, 2, T, 2) and not modes.joint
+    np.testing.assert_allclose(modes.probabilities[0, 0], [0.6, 0.4])
+    np.testing.assert_allclose(modes.probabilities[0, 1], [0.5, 0.5])
+    for agent, (first, second) in clusters.items():
+        found = modes.trajectories[0, agent]
+        # Each mode is its cluster's mean: within the noise of 50 samples of 0.1 m.
+        assert {tuple(np.round(found[k, -1])) for k in range(2)} == {tuple(first[-1]), tuple(second[-1])}
+        assert min(np.abs(found - first).max(axis=(1, 2))) < 0.1 and min(np.abs(found - second).max(axis=(1, 2))) < 0.1
+
+
+def test_joint_modes_cannot_separate_independent_agents():
+    # Two joint modes for four equally real joint outcomes: some agent's cluster gets lost or merged,
+    # which is why per-agent metrics use marginal modes.
+    rollouts, _ = _independent_agents()
+    joint = aggregate(rollouts, num_modes=2, kind="joint")
+    assert joint.joint and joint.trajectories.shape == (1, 2, 2, T, 2)
+    np.testing.assert_allclose(joint.probabilities[0, 0], joint.probabilities[0, 1])  # one p per joint mode
+    marginal = aggregate(rollouts, num_modes=2)
+    assert not np.allclose(joint.probabilities, marginal.probabilities)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 8), st.integers(0, 3), st.integers(0, 2**31 - 1))
+def test_joint_and_marginal_agree_for_one_agent(num_rollouts, num_modes, iterations, seed):
+    rollouts = np.random.default_rng(seed).normal(0, 5, (3, num_rollouts, 1, T, 2))
+    marginal = aggregate(rollouts, num_modes=num_modes, iterations=iterations)
+    joint = aggregate(rollouts, num_modes=num_modes, iterations=iterations, kind="joint")
+    np.testing.assert_array_equal(marginal.trajectories, joint.trajectories)
+    np.testing.assert_array_equal(marginal.probabilities, joint.probabilities)
+    np.testing.assert_array_equal(marginal.valid, joint.valid)
+
+
+def test_marginal_leaves_invalid_agents_out():
+    rollouts, _ = _independent_agents()
+    rollouts[:, :, 1] = np.nan  # an absent agent need not be finite
+    modes = aggregate_marginal(rollouts, agent_valid=np.array([[True, False]]), num_modes=2)
+    np.testing.assert_allclose(modes.probabilities[0, 0], [0.6, 0.4])
+    assert np.all(modes.trajectories[0, 1] == 0.0)
+
+
+def test_unknown_aggregation_is_refused():
+    with pytest.raises(ConfigError, match="aggregation"):
+        aggregate(np.zeros((1, 3, 2, T, 2)), kind="pairs")
