@@ -122,6 +122,21 @@ def _greedy_nms(worst: np.ndarray, threshold: float, num_centres: int) -> np.nda
     return centres
 
 
+def _checked_inputs(rollouts, agent_valid) -> tuple[np.ndarray, np.ndarray]:
+    """``rollouts [B, R, M, T, 2]`` as floats and ``agent_valid [B, M]`` (default all), or a
+    :class:`SchemaError` naming the array."""
+    rollouts = np.asarray(rollouts)
+    if rollouts.ndim != 5 or rollouts.shape[-1] != 2:
+        raise SchemaError(f"expected [B, R, M, T, 2], got shape {rollouts.shape}", field="rollouts")
+    if not np.issubdtype(rollouts.dtype, np.floating):
+        rollouts = rollouts.astype(np.float64)
+    num_b, _, num_m = rollouts.shape[:3]
+    agent_valid = np.ones((num_b, num_m), bool) if agent_valid is None else np.asarray(agent_valid, bool)
+    if agent_valid.shape != (num_b, num_m):
+        raise SchemaError(f"shape {agent_valid.shape}, expected {(num_b, num_m)}", field="agent_valid")
+    return rollouts, agent_valid
+
+
 def aggregate_rollouts(
     rollouts: np.ndarray,
     agent_valid: np.ndarray | None = None,
@@ -137,17 +152,8 @@ def aggregate_rollouts(
     radius of the endpoints, ``iterations`` the number of k-means rounds (0: the NMS centres).
     Invalid agents come back as zeros in the modes.
     """
-    rollouts = np.asarray(rollouts)
-    if rollouts.ndim != 5 or rollouts.shape[-1] != 2:
-        raise SchemaError(f"expected [B, R, M, T, 2], got shape {rollouts.shape}", field="rollouts")
-    if not np.issubdtype(rollouts.dtype, np.floating):
-        rollouts = rollouts.astype(np.float64)
+    rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
     num_b, num_r, num_m, num_t, _ = rollouts.shape
-    if agent_valid is None:
-        agent_valid = np.ones((num_b, num_m), bool)
-    agent_valid = np.asarray(agent_valid, bool)
-    if agent_valid.shape != (num_b, num_m):
-        raise SchemaError(f"shape {agent_valid.shape}, expected {(num_b, num_m)}", field="agent_valid")
     if num_modes < 1:
         raise ConfigError(f"num_modes must be at least 1, got {num_modes}")
     if not threshold > 0:
@@ -211,15 +217,8 @@ def aggregate_marginal(
     k-means of :func:`aggregate_rollouts` run on each agent's R trajectories alone (coverage by
     that agent's endpoint only). ``agent_valid [B, M]`` marks the agents to aggregate; others
     come back as zeros."""
-    rollouts = np.asarray(rollouts)
-    if rollouts.ndim != 5 or rollouts.shape[-1] != 2:
-        raise SchemaError(f"expected [B, R, M, T, 2], got shape {rollouts.shape}", field="rollouts")
+    rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
     num_b, num_r, num_m, num_t, _ = rollouts.shape
-    if agent_valid is None:
-        agent_valid = np.ones((num_b, num_m), bool)
-    agent_valid = np.asarray(agent_valid, bool)
-    if agent_valid.shape != (num_b, num_m):
-        raise SchemaError(f"shape {agent_valid.shape}, expected {(num_b, num_m)}", field="agent_valid")
     # Every (example, agent) becomes an example of one agent.
     single = np.moveaxis(rollouts, 2, 1).reshape(num_b * num_m, num_r, 1, num_t, 2)
     modes = aggregate_rollouts(single, agent_valid.reshape(-1, 1), num_modes, threshold, iterations)
