@@ -35,11 +35,12 @@ CASES = [
     ((15.0, -15.0), -1.5, 8.0, 8.0, "right_turn"),
     ((-3.0, -12.0), -2.9, 6.0, 6.0, "right_turn"),  # right U-turns are folded into right
     ((15.0, 3.0), -1.5, 8.0, 8.0, "left_turn"),  # turned right but ended left of the start line
-    # Issue 19 (seed 7, scenario 888 of the shared generator's 2000): the heading turns left by
-    # 2.0 rad while the track ends 3.7 m right of and just behind its start. The side comes from
-    # the lateral displacement alone, so it is a right U-turn, folded into right turns.
-    ((-0.3, -3.7), 2.0, 8.0, 8.0, "right_turn"),
-    ((-0.3, 3.7), -2.0, 8.0, 8.0, "left_u_turn"),  # its mirror image
+    # Issue 19, the track that decided a 0.07 vehicle-mAP gap (object 8 of scenario 888 of the
+    # shared generator's seed-7 batch of 2000): the heading turns left by 2.05 rad while the track
+    # ends 3.67 m right of and 1 cm behind its start. The side comes from the lateral displacement
+    # alone, so it is a right U-turn, folded into right turns.
+    ((-0.01, -3.67), 2.05, 8.0, 8.0, "right_turn"),
+    ((-0.01, 3.67), -2.05, 8.0, 8.0, "left_u_turn"),  # its mirror image
     ((20.0, -6.0), 0.9, 8.0, 8.0, "right_turn"),  # turned left, ended right: right
 ]
 
@@ -129,6 +130,6 @@ def test_invariant_to_the_world_frame(dx, dy, dh, v0, v1, rotation, ox, oy):
 def test_right_u_turns_are_kept_apart_on_request():
     """The op ranks a joint prediction's objects with right U-turn highest and only then folds it
     into right turns, so the unfolded code is needed too."""
-    args = (np.zeros(2), 0.0, 8.0, np.array([-0.3, -3.7]), 2.0, 8.0)
+    args = (np.zeros(2), 0.0, 8.0, np.array([-0.01, -3.67]), 2.05, 8.0)
     assert TRAJECTORY_TYPE_NAMES[int(classify_trajectories(*args, fold_right_u_turns=False))] == "right_u_turn"
     assert TRAJECTORY_TYPE_NAMES[int(classify_trajectories(*args))] == "right_turn"
