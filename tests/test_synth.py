@@ -29,8 +29,9 @@ needs_sumo = pytest.mark.skipif(
     reason="SUMO wheels (eclipse-sumo, libsumo) are not installed",
 )
 
-# Six 9.1 s city scenarios in three shards of two: one simulation run per shard.
-SMALL = SynthConfig(scenarios=6, seed=7, segment_seconds=9.1, shard_size=2)
+# Six 9.1 s city scenarios in three shards of two: one simulation run per shard. (The mapping
+# rules are checked on the city preset; tests/test_synth_urban.py covers the urban preset.)
+SMALL = SynthConfig(scenarios=6, seed=7, segment_seconds=9.1, shard_size=2, preset="city")
 
 
 @pytest.fixture(scope="module")
@@ -239,7 +240,7 @@ def test_resume_rewrites_only_the_missing_shard(small_dataset):
     assert [paths[0].stat().st_mtime_ns, paths[2].stat().st_mtime_ns] == [before[0], before[2]]
     assert manifest["complete"] and manifest["totals"]["scenarios"] == 6
     with pytest.raises(ConfigError, match="other settings"):
-        generate_dataset(SynthConfig(scenarios=6, seed=8, segment_seconds=9.1, shard_size=2), out,
+        generate_dataset(SynthConfig(scenarios=6, seed=8, segment_seconds=9.1, shard_size=2, preset="city"), out,
                          show_progress=False)
 
 
@@ -255,7 +256,7 @@ def test_failed_runs_are_retried_with_the_next_seed_and_counted(tmp_path, monkey
         return real(config, run_seed, num_segments, id_of)
 
     monkeypatch.setattr(engine, "simulate_scenes", flaky)
-    config = SynthConfig(scenarios=2, seed=3, segment_seconds=2.0)
+    config = SynthConfig(scenarios=2, seed=3, segment_seconds=2.0, preset="city")
     manifest = generate_dataset(config, tmp_path, show_progress=False)
     assert manifest["totals"]["failed_runs"] == 1 and manifest["totals"]["scenarios"] == 2
     assert len(set(calls)) == 2  # the retry used another seed

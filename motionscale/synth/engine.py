@@ -230,7 +230,8 @@ def _load_manifest(out_dir: Path, config: SynthConfig) -> dict:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: unreadable manifest ({exc}); remove it to start over") from None
-    differing = [k for k, v in settings.items() if manifest.get("settings", {}).get(k) != v]
+    on_disk = manifest.get("settings", {})
+    differing = [k for k in sorted(set(settings) | set(on_disk)) if on_disk.get(k) != settings.get(k)]
     if differing:
         raise ConfigError(f"{out_dir} holds a dataset made with other settings ({', '.join(differing)}); "
                           "use the same settings to resume, or another --out")

@@ -50,6 +50,7 @@ class Recording:
     signal_chars: np.ndarray
     road_map: RoadMap
     parking_events: np.ndarray | None = None  # [E, 3] (step, agent, +1 parked / -1 pulled out)
+    names: tuple[str, ...] = ()  # SUMO id of each agent
 
 
 def _object_type(vclass: str) -> int:
@@ -148,11 +149,13 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
                         vclasses.append(vclass)
                         extents.append(extent)
                     x, y = position(name)
-                    row = (agent, x, y, angle(name), speed(name))
-                    rows.append((step, *row))
-                    if name in to_cache:
-                        parked[name] = (step + 1, row[:4] + (0.0,))
+                    if name in to_cache:  # in its space from this step on (SUMO may report a residual speed)
+                        row = (agent, x, y, angle(name), 0.0)
+                        parked[name] = (step + 1, row)
                         to_cache.discard(name)
+                    else:
+                        row = (agent, x, y, angle(name), speed(name))
+                    rows.append((step, *row))
             events += [(step, index[name], 1) for name in starting if name in index]
             signals.append("".join(get_signal(tls) for tls in signal_ids))
     except ls.TraCIException as exc:
@@ -168,5 +171,5 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         x=table[:, 2], y=table[:, 3], angle=table[:, 4], speed=table[:, 5],
         object_type=np.array([_object_type(v) for v in vclasses], np.int8), vclass=tuple(vclasses),
         extent=np.asarray(extents, np.float64).reshape(-1, 3), signal_chars=chars, road_map=road_map,
-        parking_events=np.asarray(events, np.int64).reshape(-1, 3),
+        parking_events=np.asarray(events, np.int64).reshape(-1, 3), names=tuple(index),
     )
