@@ -42,8 +42,10 @@ OP_VERSION = "waymo-open-dataset-tf-2-12-0 1.6.7, tensorflow-cpu 2.13.1 (Python 
 RUN_OP = Path(__file__).resolve().parent / "run_op.py"
 
 # (variant, seed, scenarios, objects, scenario rows kept or None for all): the committed set.
-# The single scenarios are cut out of large batches where the per-scenario comparison found the
-# old rules apart from the op (trajectory type, overlap heading, box size, touching boxes).
+# The cut-out scenarios are ones where the per-scenario comparison (--isolate) found the old rules
+# apart from the op: seed 7 / 2000 rows 440, 846, 888 (888: the issue-19 track, mAP; 440, 846:
+# overlap and mAP), seed 2 / 1000 rows 321, 392 (mAP), and k3 seed 7 / 1000 row 871, where a
+# predicted corner pokes 4e-6 m into an obstacle (the op's 5e-11 m^2 area threshold).
 FIXTURES: tuple[tuple[str, int, int, int, tuple[int, ...] | None], ...] = (
     ("plain", 3, 6, 32, None),
     ("padded_minus1", 4, 6, 32, None),
@@ -51,7 +53,9 @@ FIXTURES: tuple[tuple[str, int, int, int, tuple[int, ...] | None], ...] = (
     ("k3_unnormalised", 6, 6, 32, None),
     ("k8_logits", 8, 6, 32, None),
     ("tied", 9, 6, 32, None),
-    ("plain", 7, 2000, 64, (888,)),
+    ("plain", 7, 2000, 64, (440, 846, 888)),
+    ("plain", 2, 1000, 64, (321, 392)),
+    ("k3_unnormalised", 7, 1000, 64, (871,)),
 )
 
 
