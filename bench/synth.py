@@ -7,7 +7,15 @@
    calls (``getPosition`` / ``getAngle`` / ``getSpeed`` for every vehicle and person), each from a
    fresh load with the same seed, minus the cost of stepping alone; the ratio is the baseline.
 
-Run: ``.venv/bin/python bench/synth.py [--scenarios N] [--workers W] [--preset P]``.
+3. ``--levers``: the effect of each urban-preset lever. The default urban preset and one variant
+   per lever (the lever turned off or down, everything else equal, the same seeds) each generate
+   ``--lever-scenarios`` scenarios from runs of 4 (so many networks are drawn); for each, the
+   statistics that lever should move: agent-type mix, vehicle speed quantiles, the behaviour
+   buckets, the share of vehicle tracks that never move (parked), the share of at-rest states of
+   vehicles that do move (queues), the share of lanes that bend by more than 1 m, and the
+   distances to the real WOMD column of issue 20.
+
+Run: ``.venv/bin/python bench/synth.py [--scenarios N] [--workers W] [--preset P] [--levers]``.
 """
 
 from __future__ import annotations
@@ -66,15 +74,118 @@ def _readout_ms(files, params, mode: str) -> float:
         ls.close()
 
 
+# The real WOMD column of issue 20 (92 scenes, tracks_to_predict, 8 s futures), the reference of
+# the lever table; its straight_left + straight_right (7.4%) is compared as one bucket.
+REAL_COLUMN = {
+    "types": {"vehicle": 0.901, "pedestrian": 0.093, "cyclist": 0.006},
+    "vehicle_speed": {"p50": 0.05, "p90": 8.4, "p99": 23.5},
+    "buckets": {"stationary": 0.347, "straight": 0.431, "straight_sideways": 0.074, "left_u_turn": 0.013,
+                "left_turn": 0.066, "right_u_turn": 0.0, "right_turn": 0.068},
+}
+
+# (label, lever overrides): each variant turns one lever (or a pair that acts together) off.
+LEVER_VARIANTS = (
+    ("default", ()),
+    ("no kerb parking", (("kerb_parking_share", 0.0),)),
+    ("no parking turnover/arrivals", (("parking_turnover", 0.0), ("parking_arrivals", 0.0))),
+    ("straight streets (curvature 0, jitter 0)", (("curvature", 0.0), ("node_jitter", 0.0))),
+    ("no roundabouts", (("roundabout_share", 0.0),)),
+    ("no freeway/corridor, arterial at street speed", (("freeway_share", 0.0), ("corridor_share", 0.0),
+                                                        ("arterial_speed", (11.1, 15.6)))),
+    ("shortest-path routes (no via edges, factor 1)", (("via_edges", 0), ("route_random_factor", 1.0))),
+    ("no U-turns", (("uturns", False),)),
+    ("no signals", (("signal_share", 0.0),)),
+    ("fixed-time signals only, no left phase", (("actuated_share", 0.0), ("left_green_seconds", (0.0, 0.0)))),
+    ("timid lane changes (lcSpeedGain 0-0.5)", (("lc_speed_gain", (0.0, 0.5)),)),
+    ("city type mix (13% bicycles, 3x pedestrians)", (("bicycle_share", 0.13), ("passenger_share", 0.75),
+                                                      ("pedestrian_density", (180.0, 450.0)))),
+    ("parked cars allowed in tracks_to_predict", (("predict_parked_max", 8),)),
+)
+
+
+def _lever_measures(out: Path) -> dict:
+    from motionscale.data.scene import MapFeatureType, ObjectType
+    from motionscale.synth.stats import dataset_stats
+
+    scenes = list(read_scenes([out]))
+    stats = dataset_stats(scenes)
+    vehicles = static = moving_states = rest_states = bent = lanes = 0
+    for scene in scenes:
+        t = scene.tracks
+        vehicle = t.object_type == ObjectType.VEHICLE
+        first = t.xy[np.arange(t.num_tracks), np.argmax(t.valid, axis=1)]
+        away = np.where(t.valid, np.hypot(*(t.xy - first[:, None]).transpose(2, 0, 1)), 0.0).max(axis=1)
+        vehicles += int(vehicle.sum())
+        static += int((vehicle & (away < 1.0)).sum())
+        movers = vehicle & (away >= 5.0)
+        speed = np.hypot(t.state[..., 7], t.state[..., 8])
+        moving_states += int(t.valid[movers].sum())
+        rest_states += int((t.valid[movers] & (speed[movers] < 0.5)).sum())
+        f = scene.map_features
+        for i in np.flatnonzero((f.types == MapFeatureType.LANE) & ~f.interpolating):
+            p = f.points[f.offsets[i]:f.offsets[i + 1], :2]
+            span = np.hypot(*(p[-1] - p[0]))
+            if p.shape[0] < 3 or span < 30:
+                continue
+            chord = (p[-1] - p[0]) / span
+            rel = p - p[0]
+            lanes += 1
+            bent += int(np.abs(chord[0] * rel[:, 1] - chord[1] * rel[:, 0]).max() > 1.0)
+    buckets = stats["tracks_to_predict"]["buckets"]
+    merged = {k: v for k, v in buckets.items() if k not in ("straight_left", "straight_right")}
+    merged["straight_sideways"] = buckets["straight_left"] + buckets["straight_right"]
+    types = {k: stats["agent_types"].get(k, {}).get("share", 0.0) for k in REAL_COLUMN["types"]}
+    speed = {q: stats["speed_mps"]["vehicle"][q] for q in REAL_COLUMN["vehicle_speed"]}
+    return {
+        "types": types,
+        "vehicle_speed": speed,
+        "buckets": {k: round(v, 4) for k, v in merged.items()},
+        "static_vehicle_tracks": round(static / max(1, vehicles), 4),
+        "at_rest_share_of_moving_vehicles": round(rest_states / max(1, moving_states), 4),
+        "bent_lane_share": round(bent / max(1, lanes), 4),
+        "to_real": {
+            "type_mix_points": round(100 * max(abs(types[k] - v) for k, v in REAL_COLUMN["types"].items()), 2),
+            "bucket_tv": round(0.5 * sum(abs(merged[k] - v) for k, v in REAL_COLUMN["buckets"].items()), 4),
+            "vehicle_speed_rel": round(max(abs(speed[q] - v) / v for q, v in REAL_COLUMN["vehicle_speed"].items()), 3),
+        },
+    }
+
+
+def lever_table(scenarios: int, seed: int) -> list[dict]:
+    """One row per :data:`LEVER_VARIANTS` entry (see the module docstring)."""
+    rows = []
+    for label, overrides in LEVER_VARIANTS:
+        config = SynthConfig(scenarios=scenarios, seed=seed, shard_size=4, levers=overrides)
+        out = Path(tempfile.mkdtemp(prefix="bench-synth-levers-"))
+        try:
+            start = time.perf_counter()
+            generate_dataset(config, out, show_progress=False)
+            wall = time.perf_counter() - start
+            rows.append({"variant": label, "levers": [list(o) for o in overrides], "wall_seconds": round(wall, 1),
+                         **_lever_measures(out)})
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", type=int, default=32)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--preset", default=DEFAULT_PRESET)
     parser.add_argument("--segment-seconds", type=float, default=30.0)
+    parser.add_argument("--levers", action="store_true", help="measure each urban lever's effect instead")
+    parser.add_argument("--lever-scenarios", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=12345)
     args = parser.parse_args()
+    if args.levers:
+        print(json.dumps({"benchmark": "synth-levers", "sumo_version": sumo_version(), "scenarios": args.lever_scenarios,
+                          "seed": args.seed, "real_column": REAL_COLUMN,
+                          "variants": lever_table(args.lever_scenarios, args.seed)}, indent=2))
+        return 0
 
-    config = SynthConfig(scenarios=args.scenarios, seed=12345, preset=args.preset,
+    config = SynthConfig(scenarios=args.scenarios, seed=args.seed, preset=args.preset,
                          segment_seconds=args.segment_seconds,
                          shard_size=max(1, -(-args.scenarios // args.workers)))
     out = Path(tempfile.mkdtemp(prefix="bench-synth-"))
