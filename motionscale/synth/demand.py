@@ -73,7 +73,8 @@ def parking_areas(net: Path, bay_share: float, rng: np.random.Generator) -> list
         start, end = JUNCTION_CLEARANCE, length - JUNCTION_CLEARANCE
         capacity = int((end - start) // (BAY_SPACE if bays else KERB_SPACE))
         if capacity >= 1:
-            areas.append(ParkingArea(f"pa{len(areas)}", edge, lane, start, end, capacity, bays))
+            # The id tells the map reader how far the area reaches beyond the kerb (see parking_depth).
+            areas.append(ParkingArea(f"pa{len(areas)}{'b' if bays else 'k'}", edge, lane, start, end, capacity, bays))
     return areas
 
 
@@ -157,6 +158,6 @@ def add_parking_arrivals(trips: Path, areas: list[ParkingArea], free: dict[str, 
     return changed
 
 
-def parking_depth(bays: bool) -> float:
-    """How far a parking area reaches beyond the outer edge of its lane (m)."""
-    return BAY_DEPTH if bays else KERB_DEPTH
+def parking_depth(area_id: str) -> float:
+    """How far the parking area ``area_id`` (as written by :func:`parking_areas`) reaches beyond its lane (m)."""
+    return BAY_DEPTH if area_id.endswith("b") else KERB_DEPTH

@@ -6,8 +6,8 @@
   Sidewalks and walking areas are not lanes.
 - **road lines** (``ROAD_LINE``): broken white dividers between lanes of one edge and a solid
   double yellow centre line between the two directions of a two-way street.
-- **road edges** (``ROAD_EDGE``): the outer (right) boundary of each edge's carriageway, and its
-  left boundary on one-way edges.
+- **road edges** (``ROAD_EDGE``): the outer (right) boundary of each edge's carriageway (beyond
+  the parked cars where the street has a parking area), and its left boundary on one-way edges.
 - **crosswalks** (``CROSSWALK``): SUMO pedestrian crossings as polygons.
 - **stop signs** (``STOP_SIGN``): one per lane whose connections carry SUMO's stop / all-way-stop
   rule, at the stop line (the lane end).
@@ -25,6 +25,7 @@ from types import ModuleType
 import numpy as np
 
 from motionscale.data.scene import LaneState, LaneType, MapFeatures, MapFeatureType, RoadEdgeType, RoadLineType
+from motionscale.synth.demand import parking_depth
 
 POINT_SPACING = 1.0  # metres between polyline points
 MPH_PER_MPS = 3600.0 / 1609.344
@@ -177,13 +178,15 @@ def read_road_map(ls: ModuleType) -> RoadMap:
         if not name.startswith(":"):
             edges.setdefault(edge_of[name], []).append(name)
     ends = {edge: (ls.edge.getFromJunction(edge), ls.edge.getToJunction(edge)) for edge in edges}
+    kerb_offset = {ls.parkingarea.getLaneID(area): parking_depth(area) for area in ls.parkingarea.getIDList()}
     two_way = {ends[e] for e in edges}
     for edge, names in sorted(edges.items()):
         names.sort(key=lambda n: int(n.rsplit("_", 1)[1]))
         for i, name in enumerate(names):
             centre, half = shapes[name], widths[name] / 2.0
             if i == 0:
-                add(MapFeatureType.ROAD_EDGE, RoadEdgeType.BOUNDARY, resample_polyline(offset_polyline(centre, -half)))
+                add(MapFeatureType.ROAD_EDGE, RoadEdgeType.BOUNDARY,
+                    resample_polyline(offset_polyline(centre, -half - kerb_offset.get(name, 0.0))))
             if i < len(names) - 1:
                 add(MapFeatureType.ROAD_LINE, RoadLineType.BROKEN_SINGLE_WHITE,
                     resample_polyline(offset_polyline(centre, half)))
