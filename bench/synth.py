@@ -47,7 +47,8 @@ def _readout_ms(files, params, mode: str) -> float:
     ls = load_libsumo()
     variables = (ls.constants.VAR_POSITION, ls.constants.VAR_ANGLE, ls.constants.VAR_SPEED)
     ls.start([str(sumo_binary("sumo")), "-n", str(files.network), "-r", ",".join(map(str, files.routes)),
-              "-a", str(files.vehicle_types), "--step-length", "0.1", "--seed", str(params.seed),
+              "-a", ",".join(map(str, (files.vehicle_types, *files.additional))), "--step-length", "0.1",
+              "--seed", str(params.seed),
               "--no-step-log", "--no-warnings", "--xml-validation", "never"])
     try:
         ls.simulationStep(params.warmup_seconds)
@@ -198,7 +199,7 @@ def main() -> int:
     finally:
         shutil.rmtree(out, ignore_errors=True)
 
-    params = sample_run_params("city", 777)
+    params = sample_run_params(args.preset, 777)
     with tempfile.TemporaryDirectory(prefix="bench-synth-read-") as tmp:
         files = build_run_files(params, Path(tmp), params.warmup_seconds + READ_STEPS * 0.1 + 1)
         bare, subscription, per_object = (_readout_ms(files, params, m) for m in ("bare", "subscription", "per_object"))

@@ -126,13 +126,11 @@ class UrbanLevers:
 
 @dataclass(frozen=True)
 class UrbanRun:
-    """One urban run's draws beyond :class:`RunParams`: network plan, parking and routing."""
+    """One urban run's draws beyond :class:`RunParams`: its levers, network plan and parking occupancy."""
 
     levers: UrbanLevers
     plan: NetworkPlan
     parking_occupancy: float
-    via_edges: int
-    route_random_factor: float
 
 
 def lever_names() -> tuple[str, ...]:
@@ -304,8 +302,7 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
     if not any(w > 0 for w in mix.values()):
         raise ConfigError("urban levers: every vehicle class share is 0")
     vehicle_types = _vehicle_types_with(rng, mix, levers.lc_speed_gain)
-    urban = UrbanRun(levers=levers, plan=plan, parking_occupancy=_uniform(rng, *levers.parking_occupancy),
-                     via_edges=levers.via_edges, route_random_factor=levers.route_random_factor)
+    urban = UrbanRun(levers=levers, plan=plan, parking_occupancy=_uniform(rng, *levers.parking_occupancy))
     return RunParams(
         seed=int(seed), network=kind, netgenerate_args=plan.netgenerate_args, vehicle_types=vehicle_types,
         vehicle_density=_uniform(rng, *levers.vehicle_density),

@@ -96,9 +96,9 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         "--ignore-route-errors", "--xml-validation", "never", "--no-step-log", "--no-warnings",
         "--duration-log.disable", "--error-log", str(error_log),
     ]
-    if params.urban is not None and params.urban.route_random_factor > 1.0:
+    if params.urban is not None and params.urban.levers.route_random_factor > 1.0:
         # Disturbed edge weights: routes are not all shortest paths (more varied turns).
-        command += ["--weights.random-factor", f"{params.urban.route_random_factor:.2f}"]
+        command += ["--weights.random-factor", f"{params.urban.levers.route_random_factor:.2f}"]
     try:
         ls.start(command)
     except ls.TraCIException as exc:
