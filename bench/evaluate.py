@@ -19,11 +19,11 @@ from pathlib import Path
 import torch
 
 from motionscale.evaluate.evaluator import run_evaluation, stack_arrays
-from motionscale.evaluate.predictors import BaselinePredictor, ModelPredictor, rollout_bytes, rollout_chunks
+from motionscale.predict.predictors import BaselinePredictor, ModelPredictor, rollout_bytes, rollout_chunks
 from motionscale.evaluate.sources import open_eval_data
 from motionscale.examples import preset
 from motionscale.model import MotionLM
-from motionscale.train.batch import model_config_for
+from motionscale.model.inputs import model_config_for
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "womd"
 

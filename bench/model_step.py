@@ -18,7 +18,7 @@ import torch
 
 from motionscale.model import ModelConfig, MotionLM, token_loss
 from motionscale.model.accounting import dummy_batch, forward_flops_formula
-from motionscale.sample import SamplingConfig, sample_rollouts, top_p_sample
+from motionscale.predict.sampling import SamplingConfig, sample_rollouts, top_p_sample
 
 
 def _timed(fn, min_seconds: float, min_reps: int = 3) -> float:

@@ -24,7 +24,7 @@ from motionscale.cli import main as cli
 from motionscale.model.motionlm import MotionLM
 from motionscale.shards import open_shards
 from motionscale.shards.loader import ShardLoader
-from motionscale.train.batch import batch_loss_sums, model_config_for, modality_names, to_model_batch
+from motionscale.model.inputs import batch_loss_sums, model_config_for, modality_names, to_model_batch
 from motionscale.train.config import TrainConfig
 from motionscale.train.trainer import plan_run, train
 

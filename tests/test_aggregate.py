@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from motionscale.aggregate import aggregate, aggregate_marginal, aggregate_rollouts
+from motionscale.predict.aggregate import aggregate, aggregate_marginal, aggregate_rollouts
 from motionscale.errors import ConfigError, SchemaError
 
 T = 16

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from motionscale.baselines import constant_turn_rate_velocity, constant_velocity
+from motionscale.predict.baselines import constant_turn_rate_velocity, constant_velocity
 from motionscale.data.scene import Scene, Tracks
 from motionscale.errors import SchemaError
 

@@ -10,8 +10,9 @@ import pytest
 
 from motionscale import cli
 from motionscale.evaluate.evaluator import GROUPS, stack_arrays
-from motionscale.evaluate.frames import decode_rollouts, frame_to_world, future_truth
-from motionscale.evaluate.predictors import ModelPredictor, rollout_chunks
+from motionscale.evaluate.frames import future_truth
+from motionscale.predict.frames import decode_rollouts, frame_to_world
+from motionscale.predict.predictors import ModelPredictor, rollout_chunks
 from motionscale.evaluate.sources import open_eval_data
 from motionscale.metrics import womd_motion_metrics
 from motionscale.metrics.womd import METRIC_NAMES

@@ -175,7 +175,7 @@ def test_default_inputs_match_the_womd_example_preset(womd_scenario_path):
     from motionscale.data.sources import read_scenes
     from motionscale.examples import preset
     from motionscale.examples.builder import build_examples
-    from motionscale.train.batch import model_config_for
+    from motionscale.model.inputs import model_config_for
 
     example = next(build_examples(next(read_scenes(womd_scenario_path)), preset("womd"))).arrays()
     built = model_config_for(example, vocab_size=169)

@@ -6,7 +6,7 @@ import torch
 from motionscale.errors import ConfigError
 from motionscale.model import ModelConfig, MotionLM
 from motionscale.model.accounting import dummy_batch
-from motionscale.sample import SamplingConfig, sample_rollouts, top_p_sample
+from motionscale.predict.sampling import SamplingConfig, sample_rollouts, top_p_sample
 
 
 def test_top_p_keeps_the_nucleus_only():

@@ -53,7 +53,7 @@ def _load_model(args: argparse.Namespace):
     import torch
 
     from motionscale.errors import ConfigError
-    from motionscale.evaluate.predictors import ModelPredictor
+    from motionscale.predict.predictors import ModelPredictor
     from motionscale.train.trainer import load_trained_model
 
     if args.preset:
@@ -118,7 +118,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from motionscale.errors import ConfigError, DataError, check_output_dir, check_output_file
     from motionscale.evaluate.evaluator import run_evaluation, summarize
-    from motionscale.evaluate.predictors import BaselinePredictor
+    from motionscale.predict.predictors import BaselinePredictor
     from motionscale.evaluate.report import format_report
     from motionscale.evaluate.sources import open_eval_data
     from motionscale.examples import preset
@@ -177,9 +177,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Add the ``evaluate`` command."""
-    from motionscale.aggregate.nms import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
+    from motionscale.predict.aggregate import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
     from motionscale.evaluate.evaluator import AGENT_SETS
-    from motionscale.evaluate.predictors import BASELINES
+    from motionscale.predict.predictors import BASELINES
 
     parser = subparsers.add_parser(
         "evaluate", help="metrics of a trained model or a baseline (minADE/minFDE/wADE, WOMD metrics)",

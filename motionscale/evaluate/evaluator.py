@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from motionscale.aggregate import AgentModes
+from motionscale.predict.aggregate import AgentModes
 from motionscale.data.scene import AGENT_GROUPS, agent_group
 from motionscale.errors import ConfigError
 from motionscale.evaluate.frames import future_truth, womd_ground_truth
-from motionscale.evaluate.sources import EvalItem
+from motionscale.examples import SceneExample
 from motionscale.metrics import MotionMetricsAccumulator, average_displacement
 from motionscale.metrics.womd import REPORTED_OBJECT_TYPES
 
@@ -83,13 +83,13 @@ class DisplacementAccumulator:
         return out
 
 
-def stack_arrays(items: Sequence[EvalItem]) -> dict[str, np.ndarray]:
+def stack_arrays(items: Sequence[SceneExample]) -> dict[str, np.ndarray]:
     """The examples' arrays stacked on a new batch axis."""
     arrays = [item.example.arrays() for item in items]
     return {key: np.stack([a[key] for a in arrays]) for key in arrays[0]}
 
 
-def womd_inputs(items: Sequence[EvalItem], modes: AgentModes, tracks: np.ndarray,
+def womd_inputs(items: Sequence[SceneExample], modes: AgentModes, tracks: np.ndarray,
                 evaluated: np.ndarray) -> dict[str, np.ndarray]:
     """The official op's arrays for a batch: every evaluated agent ``(b, m)`` is one joint
     prediction of one object (its scene track), with the K modes as trajectories scored by
@@ -139,9 +139,9 @@ class Evaluation:
     plotted: list = field(default_factory=list)
 
 
-def batches(items: Iterable[EvalItem], size: int, limit: int | None) -> Iterator[list[EvalItem]]:
+def batches(items: Iterable[SceneExample], size: int, limit: int | None) -> Iterator[list[SceneExample]]:
     """``items`` in lists of ``size`` (the last one shorter), stopping after ``limit`` items."""
-    batch: list[EvalItem] = []
+    batch: list[SceneExample] = []
     for n, item in enumerate(items):
         if limit is not None and n >= limit:
             break
@@ -153,7 +153,7 @@ def batches(items: Iterable[EvalItem], size: int, limit: int | None) -> Iterator
         yield batch
 
 
-def run_evaluation(items: Iterable[EvalItem], predictor, *, config, modes: int = 12, womd_modes: int = 6,
+def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: int = 12, womd_modes: int = 6,
                    batch_size: int = 8, max_examples: int | None = None, agents: str = "modeled",
                    keep_for_plots: int = 0, progress=None) -> Evaluation:
     """Predict and score every item; the first ``keep_for_plots`` items are kept in

@@ -15,18 +15,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, DataError
-from motionscale.examples import Example, ExampleConfig, Skipped, build_example, build_examples
+from motionscale.examples import ExampleConfig, SceneExample, Skipped, build_example, build_examples
 from motionscale.tokens.tokenizer import VerletTokenizer
-
-
-@dataclass(frozen=True, eq=False)
-class EvalItem:
-    """One example to evaluate and the scene it was built from."""
-
-    scene: Scene
-    example: Example
 
 
 @dataclass
@@ -43,7 +34,7 @@ class EvalData:
     skipped: Counter = field(default_factory=Counter)
     _validation: dict[str, list[int]] | None = None
 
-    def items(self) -> Iterator[EvalItem]:
+    def items(self) -> Iterator[SceneExample]:
         """The examples in source order (shards: the validation ones only)."""
         from motionscale.data.sources import read_scenes
 
@@ -61,7 +52,7 @@ class EvalData:
                 if isinstance(result, Skipped):
                     self.skipped[result.reason.value] += 1
                 else:
-                    yield EvalItem(scene, result)
+                    yield SceneExample(scene, result)
 
 
 def is_shard_directory(path: str | os.PathLike) -> bool:

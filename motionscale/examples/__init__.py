@@ -8,6 +8,7 @@ are added with :func:`register_modality`.
 from motionscale.examples.builder import (
     Example,
     ModeledAgents,
+    SceneExample,
     Skipped,
     SkipReason,
     build_example,
@@ -19,6 +20,6 @@ from motionscale.examples.modalities import MODALITIES, FrameContext, Modality, 
 
 __all__ = [
     "MODALITIES", "PRESETS", "Example", "ExampleConfig", "FrameContext", "Modality", "ModeledAgents",
-    "SkipReason", "Skipped", "build_example", "build_examples", "preset", "register_modality",
+    "SceneExample", "SkipReason", "Skipped", "build_example", "build_examples", "preset", "register_modality",
     "window_currents",
 ]

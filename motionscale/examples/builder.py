@@ -116,6 +116,15 @@ class Example:
         return float(self.modeled.future_distance.sum())
 
 
+@dataclass(frozen=True, eq=False)
+class SceneExample:
+    """An example and the scene it was built from (what prediction and evaluation consume: the
+    example's arrays for the model, the scene for baselines, ground truth and pictures)."""
+
+    scene: Scene
+    example: Example
+
+
 def window_currents(scene: Scene, config: ExampleConfig) -> list[int]:
     """The current steps of the examples of ``scene`` (empty if none fits)."""
     first, last = config.history_steps - 1, scene.num_steps - 1 - config.future_span

@@ -1,25 +1,34 @@
-"""Predictors the evaluation runs: a trained model (sampled joint rollouts aggregated into modes)
-and the kinematic baselines (one mode of probability 1).
+"""Predictors: a trained model (sampled joint rollouts aggregated into modes) and the kinematic
+baselines (one mode of probability 1), behind one :class:`Predictor` protocol.
 
-Both map a batch of :class:`~motionscale.evaluate.sources.EvalItem` and its stacked example
-arrays to per-agent :class:`~motionscale.aggregate.AgentModes` in the **world** frame at the action
-rate, for each requested number of modes, so everything after prediction is shared.
+Both map a batch of :class:`~motionscale.examples.SceneExample` and its stacked example arrays to
+per-agent :class:`~motionscale.predict.aggregate.AgentModes` in the **world** frame at the action
+rate, for each requested number of modes, so everything after prediction (evaluation, and next
+the closed-loop planner) is shared.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 
-from motionscale.aggregate import AGGREGATIONS, AgentModes, aggregate
-from motionscale.aggregate.nms import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
 from motionscale.errors import ConfigError
-from motionscale.evaluate.frames import decode_rollouts
-from motionscale.evaluate.sources import EvalItem
-from motionscale.examples import ExampleConfig
+from motionscale.examples import ExampleConfig, SceneExample
+from motionscale.predict.aggregate import AGGREGATIONS, DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, AgentModes, aggregate
+from motionscale.predict.frames import decode_rollouts
 from motionscale.tokens.tokenizer import VerletTokenizer
+
+
+class Predictor(Protocol):
+    """What evaluation needs of a predictor."""
+
+    def predict(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
+                num_modes: Sequence[int]) -> list[AgentModes]:
+        """Per-agent world-frame modes of a batch, once per entry of ``num_modes``."""
 
 BASELINES = ("constant-velocity", "ctrv")
 
@@ -58,13 +67,15 @@ class ModelPredictor:
                  aggregation: str = "marginal") -> None:
         import torch
 
-        from motionscale.sample import SamplingConfig
+        from motionscale.predict.sampling import SamplingConfig
 
         if rollouts < 1:
             raise ConfigError(f"--rollouts must be >= 1, got {rollouts}")
         if not memory_mb > 0:
             raise ConfigError(f"--memory-mb must be positive, got {memory_mb}")
-        self.model = model.to(device).eval()
+        on_device = next(model.parameters()).device == torch.device(device)
+        # The caller's model stays where it is: sampling runs on a copy when devices differ.
+        self.model = model if on_device else copy.deepcopy(model).to(device)
         self.config = config
         self.tokenizer = VerletTokenizer(config.tokens)
         self.rollouts = rollouts
@@ -83,8 +94,8 @@ class ModelPredictor:
         sampled in rollout chunks that fit the memory budget."""
         import torch
 
-        from motionscale.sample import sample_rollouts
-        from motionscale.train.batch import modality_names, to_model_batch
+        from motionscale.model.inputs import modality_names, to_model_batch
+        from motionscale.predict.sampling import sample_rollouts
 
         batch = to_model_batch({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
                                modality_names(arrays), self.device)
@@ -97,7 +108,7 @@ class ModelPredictor:
         """World positions ``[B, R, M, T, 2]`` of freshly sampled rollouts."""
         return decode_rollouts(self.sample_tokens(arrays), arrays, self.tokenizer)
 
-    def predict(self, items: Sequence[EvalItem], arrays: dict[str, np.ndarray],
+    def predict(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
                 num_modes: Sequence[int]) -> list[AgentModes]:
         """One :class:`AgentModes` per entry of ``num_modes``, all from the same rollouts."""
         rollouts = self.rollouts_world(arrays)
@@ -107,7 +118,7 @@ class ModelPredictor:
 
 
 class BaselinePredictor:
-    """A kinematic baseline (:mod:`motionscale.baselines`) for the modeled agents: **one mode of
+    """A kinematic baseline (:mod:`motionscale.predict.baselines`) for the modeled agents: **one mode of
     probability 1** per example, whatever number of modes is asked for (K identical modes would
     add nothing to minADE/wADE and only tie scores in mAP)."""
 
@@ -117,10 +128,10 @@ class BaselinePredictor:
         self.name = name
         self.config = config
 
-    def predict(self, items: Sequence[EvalItem], arrays: dict[str, np.ndarray],
+    def predict(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
                 num_modes: Sequence[int]) -> list[AgentModes]:
         """The baseline's single mode, world frame, ``[B, M, 1, T, 2]``, once per ``num_modes``."""
-        from motionscale.baselines import constant_turn_rate_velocity, constant_velocity
+        from motionscale.predict.baselines import constant_turn_rate_velocity, constant_velocity
 
         predictor = constant_velocity if self.name == "constant-velocity" else constant_turn_rate_velocity
         tracks = np.asarray(arrays["modeled/track_index"], np.int64)

@@ -61,7 +61,16 @@ def sample_rollouts(
     """
     if rollouts < 1:
         raise ConfigError(f"rollouts must be >= 1, got {rollouts}")
-    model.eval()
+    was_training = model.training
+    model.eval()  # no dropout while sampling; the caller's mode is restored below
+    try:
+        return _sample(model, scene, agents, rollouts, cfg, generator)
+    finally:
+        model.train(was_training)
+
+
+def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts: int, cfg: SamplingConfig,
+            generator: torch.Generator | None) -> Tensor:
     state = model.start_decode(model.encode(scene), agents, rollouts)
     b, m, steps = agents.types.shape[0], model.cfg.num_agents, model.cfg.num_steps
     tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=agents.types.device)

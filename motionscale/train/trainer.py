@@ -39,7 +39,7 @@ from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER, count_parameter
 from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.model.motionlm import MotionLM
 from motionscale.data.scene import AGENT_GROUPS
-from motionscale.train.batch import batch_loss_sums, model_config_for, modality_names, to_model_batch
+from motionscale.model.inputs import batch_loss_sums, model_config_for, modality_names, to_model_batch
 from motionscale.train.config import WARMUP_RULE, TrainConfig, from_dict, warmup_for
 from motionscale.train.events import EventWriter
 from motionscale.train.schedule import learning_rate
