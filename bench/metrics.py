@@ -35,7 +35,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from motionscale.aggregate import aggregate_rollouts  # noqa: E402
+from motionscale.predict.aggregate import aggregate_rollouts  # noqa: E402
 from motionscale.metrics import MotionMetricsAccumulator  # noqa: E402
 
 WOMD_VALIDATION_SCENARIOS = 44_097
