@@ -1,10 +1,10 @@
-"""WOMD overlap rate: one golden case per rule of the official op.
+"""WOMD metrics: one golden case per rule of the official op (the overlap rate's above all).
 
-Every case of tests/data/womd_metrics_overlap was built by tools/womd_diff/overlap_cases.py; its
-expected values come from two sources that agree: the vehicle overlap rates worked out by hand
-from the rule (``by_hand``, with the reasoning in ``rule``) and the outputs of the official op
-(waymo-open-dataset 1.6.7, all five outputs) on the same arrays. The one case that is not worked
-out by hand (a box with a negative length and a positive width) carries the op's value only.
+Every case of tests/data/womd_metrics_rules was built by tools/womd_diff/rule_cases.py; its
+expected values come from two sources that agree: the vehicle values of the case's output worked
+out by hand from the rule (``by_hand``, with the reasoning in ``rule``) and the outputs of the
+official op (waymo-open-dataset 1.6.7, all five outputs) on the same arrays. The one case not
+worked out by hand (a box with a negative length and a positive width) carries the op's values only.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import pytest
 from motionscale.metrics import womd_motion_metrics
 from motionscale.metrics.boxes import boxes_overlap
 
-FOLDER = "womd_metrics_overlap"
+FOLDER = "womd_metrics_rules"
 INPUT_KEYS = (
     "prediction_trajectory", "prediction_score", "ground_truth_trajectory", "ground_truth_is_valid",
     "prediction_ground_truth_indices", "prediction_ground_truth_indices_mask", "object_type",
@@ -39,6 +39,10 @@ CASES = [
     "joint_object_predicted_onto_the_others_ground_truth",
     "top_trajectory_by_normalised_score_negative_sum",
     "top_trajectory_by_normalised_score_positive_sum",
+    "joint_min_ade_needs_every_object",
+    "object_without_valid_states_is_the_first_track",
+    "speed_scale_of_an_invalid_current_state",
+    "joint_map_bucket_is_the_highest_ranked_type",
 ]
 
 
@@ -52,13 +56,13 @@ def test_case_list_is_complete(expected):
 
 
 @pytest.mark.parametrize("name", CASES)
-def test_overlap_rule(data_dir, expected, name):
+def test_rule(data_dir, expected, name):
     case = expected[f"{name}.npz"]
     with np.load(data_dir / FOLDER / f"{name}.npz") as npz:
         result = womd_motion_metrics(**{key: npz[key] for key in INPUT_KEYS})
     by_hand = np.asarray(case["by_hand"], np.float64)
     if not np.isnan(by_hand).all():
-        assert result["overlap_rate"][:3] == list(by_hand), case["rule"]
+        np.testing.assert_allclose(result[case["output"]][:3], by_hand, atol=1e-9, err_msg=case["rule"])
     for output in OUTPUTS:
         np.testing.assert_allclose(result[output], case[output], atol=1e-4, err_msg=f"{output}: {case['rule']}")
 

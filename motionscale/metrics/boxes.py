@@ -25,7 +25,7 @@ def boxes_overlap(
     length and width are both negative — what a state stored as -1 in every column becomes — is
     the box of their absolute values, as the op's corner construction makes it; one with exactly
     one of them negative gets its corners clockwise there, and the op finds no overlap for it (in
-    the case pinned by tests/data/womd_metrics_overlap), so such a box never overlaps here.
+    the case pinned by tests/data/womd_metrics_rules), so such a box never overlaps here.
     Like the op, an intersection of at most 5e-11 m^2 counts as none: pairs that penetrate by
     less than 0.1 mm have their intersection area measured (:func:`intersection_area`).
     """

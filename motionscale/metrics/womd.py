@@ -8,7 +8,7 @@ computed over all of it, as the official op does when given the whole set in one
 memory stays bounded by one batch plus the per-bucket score lists.
 
 Definitions (see docs/metrics.md for the quirks reproduced; every output agrees with the op to
-1e-4 on the golden cases of tests/data/womd_metrics_golden, womd_metrics_overlap and
+1e-4 on the golden cases of tests/data/womd_metrics_golden, womd_metrics_rules and
 womd_metrics_diff):
 
 - A *joint prediction* is row ``(b, m)``: ``K`` trajectories of the ``N`` objects

@@ -1,15 +1,18 @@
-"""Golden cases pinning the official op's overlap-rate rules one by one (dev only).
+"""Golden cases pinning the official op's rules one by one (dev only).
 
-    .venv/bin/python tools/womd_diff/overlap_cases.py tests/data/womd_metrics_overlap \\
+    .venv/bin/python tools/womd_diff/rule_cases.py tests/data/womd_metrics_rules \\
         [--op-python /work/womd_venv/bin/python]
 
-Each case is a one-scenario batch built by hand so that exactly one rule of ``ComputeOverlapRate``
-/ ``PredictionToPolygon`` (waymo-open-dataset 1.6.7, ``metrics/motion_metrics.cc`` and
-``motion_metrics_utils.cc``) decides whether the vehicle's top trajectory overlaps an obstacle,
-and at which step. The script writes the cases as npz files, runs the official op on them
-(``run_op.py`` in the op's venv), checks that the op's vehicle overlap rates (3, 5, 8 s) equal
-the values worked out by hand (``expected`` below, reasoning in ``rule``), and writes both into
-``DIR/expected.json``; ``tests/test_metrics_womd_overlap.py`` then checks ours against them.
+Each case is a one-scenario batch built by hand so that exactly one rule of the op
+(waymo-open-dataset 1.6.7, ``metrics/motion_metrics.cc`` and ``motion_metrics_utils.cc``)
+decides one output: mostly the overlap rate (``ComputeOverlapRate`` / ``PredictionToPolygon``:
+whether the vehicle's top trajectory overlaps an obstacle, and at which step), plus the joint
+minADE, the mAP bucket of a joint prediction, an index to an object without valid states and the
+speed scale of an invalid current state. The script writes the cases as npz files, runs the
+official op on them (``run_op.py`` in the op's venv), checks that the op's vehicle values of the
+case's output (3, 5, 8 s) equal the values worked out by hand (``by_hand``, reasoning in
+``rule``), and writes both into ``DIR/expected.json``; ``tests/test_metrics_womd_rules.py`` then
+checks ours against them.
 """
 
 from __future__ import annotations
@@ -51,21 +54,27 @@ def line(start, step, count: int = 16) -> np.ndarray:
     return np.asarray(start, np.float32) + np.arange(count)[:, None] * np.asarray(step, np.float32)
 
 
-def scene(tracks, trajectories, scores=None, valid=None, joint=(0,), types=None) -> dict[str, np.ndarray]:
-    """One scenario in the op's layout: ``trajectories [K, N, 16, 2]`` of objects ``joint``."""
+def scene(tracks, trajectories, scores=None, valid=None, joint=(0,), types=None, mask=None) -> dict[str, np.ndarray]:
+    """One scenario in the op's layout: ``trajectories [K, N, 16, 2]`` of objects ``joint [N]``
+    (or ``[M, K, N, 16, 2]`` of ``joint [M, N]`` with ``scores [M, K]``; ``mask`` as ``joint``)."""
     gt = np.stack(tracks)[None].astype(np.float32)
     num_a = gt.shape[1]
     trajectories = np.asarray(trajectories, np.float32)
     if trajectories.ndim == 2:
         trajectories = trajectories[None, None]
-    num_k, num_n = trajectories.shape[:2]
+    if trajectories.ndim == 4:
+        trajectories = trajectories[None]
+    num_m, num_k, num_n = trajectories.shape[:3]
+    scores = np.ones((num_m, num_k)) if scores is None else np.asarray(scores).reshape(num_m, num_k)
     return {
-        "prediction_trajectory": trajectories[None, None],
-        "prediction_score": np.asarray(scores if scores is not None else [1.0] * num_k, np.float32)[None, None],
+        "prediction_trajectory": trajectories[None],
+        "prediction_score": scores.astype(np.float32)[None],
         "ground_truth_trajectory": gt,
         "ground_truth_is_valid": np.ones((1, num_a, STEPS), bool) if valid is None else np.asarray(valid)[None],
-        "prediction_ground_truth_indices": np.asarray(joint, np.int64).reshape(1, 1, num_n),
-        "prediction_ground_truth_indices_mask": np.ones((1, 1, num_n), bool),
+        "prediction_ground_truth_indices": np.asarray(joint, np.int64).reshape(1, num_m, num_n),
+        "prediction_ground_truth_indices_mask": (
+            np.ones((1, num_m, num_n), bool) if mask is None else np.asarray(mask, bool).reshape(1, num_m, num_n)
+        ),
         "object_type": np.ones((1, num_a), np.int64) if types is None else np.asarray(types, np.int64)[None],
         "object_id": np.arange(num_a, dtype=np.int64)[None] + 100,
         "scenario_id": np.array(["overlap_case"]),
@@ -76,7 +85,87 @@ def _all_valid(count: int) -> np.ndarray:
     return np.ones((count, STEPS), bool)
 
 
-def cases() -> dict[str, tuple[dict[str, np.ndarray], list[float], str]]:
+def turning_track(start, heading: float, speed: float, yaw_rate: float) -> np.ndarray:
+    """A [91, 7] vehicle track at constant speed and yaw rate, at ``start`` at the current step."""
+    t = (np.arange(STEPS) - CURRENT) * 0.1
+    h = heading + yaw_rate * t
+    x = start[0] + speed / yaw_rate * (np.sin(h) - np.sin(heading))
+    y = start[1] + speed / yaw_rate * (np.cos(heading) - np.cos(h))
+    return np.stack([x, y, np.full(STEPS, 4.0), np.full(STEPS, 2.0), h, speed * np.cos(h), speed * np.sin(h)],
+                    axis=-1).astype(np.float32)
+
+
+def future(track: np.ndarray) -> np.ndarray:
+    """The 16 predicted-step positions of a track's ground truth, ``[16, 2]``."""
+    return track[FUTURE_INDEX, :2].astype(np.float32)
+
+
+def other_cases() -> dict[str, tuple[dict[str, np.ndarray], str, list[float], str]]:
+    """name -> (arrays, output, its vehicle values at 3/5/8 s worked out by hand, the rule and why)."""
+    out = {}
+    first, second = moving_track((0.0, 0.0), (10.0, 0.0)), moving_track((0.0, 50.0), (10.0, 0.0))
+    late_valid = _all_valid(2)
+    late_valid[1, : FUTURE_INDEX[6] + 1] = False  # object 1 first valid at prediction step 7
+    pair = np.stack([future(first) + [0.0, 1.0], future(second) + [0.0, 3.0]])[None]  # [K=1, N=2, 16, 2]
+    out["joint_min_ade_needs_every_object"] = (
+        scene([first, second], pair, joint=(0, 1), valid=late_valid),
+        "min_ade",
+        [0.0, 2.0, 2.0],
+        "A joint minADE needs every object to have a valid step up to s: at 3 s (steps 0-5) object 1 "
+        "has none, so the joint prediction is left out and the empty breakdown reports 0; at 5 s and "
+        "8 s it is the mean of object 0's 1 m and object 1's 3 m errors, 2 m.",
+    )
+    ghost_valid = _all_valid(2)
+    ghost_valid[1] = False  # object 1 is never valid: the op has no track for it
+    out["object_without_valid_states_is_the_first_track"] = (
+        scene([first, static_track(30.0, 30.0)], future(first) + [0.0, 1.0], joint=(1,), valid=ghost_valid),
+        "min_ade",
+        [1.0, 1.0, 1.0],
+        "The op only makes tracks of objects valid at some step, and an index to any other object maps "
+        "to track 0 (a default map entry): the prediction for the never-valid object 1 is measured "
+        "against object 0, 1 m off its ground truth at every step.",
+    )
+    stale = moving_track((0.0, 0.0), (10.0, 0.0))
+    stale_valid = _all_valid(1)
+    stale_valid[0, CURRENT] = False
+    stale[CURRENT] = -1.0  # the current state as a tf.Example scene stores an invalid one
+    off = future(stale)
+    off[5, 1] += 0.5004
+    out["speed_scale_of_an_invalid_current_state"] = (
+        scene([stale], off, valid=stale_valid),
+        "miss_rate",
+        [0.0, 0.0, 0.0],
+        "The speed scale comes from the current state as stored, valid or not: velocity (-1, -1), "
+        "1.414 m/s, just above the 1.4 m/s bound, scales the 1 m lateral threshold at 3 s by "
+        "0.50074: a 0.5004 m lateral error is not a miss (with the 0.5 of a 0 m/s state it would be).",
+    )
+    straight_a, left_a = moving_track((0.0, 0.0), (10.0, 0.0)), turning_track((0.0, 100.0), 0.0, 8.0, 0.3)
+    straight_b, left_c = moving_track((0.0, 200.0), (10.0, 0.0)), turning_track((0.0, 300.0), 0.0, 8.0, 0.3)
+    tracks = [straight_a, left_a, straight_b, left_c]
+    hit_a = np.stack([future(straight_a), future(left_a)])
+    miss_b = np.stack([future(straight_b) + [0.0, 10.0], future(straight_b)])
+    hit_c = np.stack([future(left_c), future(left_c)])
+    groups = np.stack([hit_a, miss_b, hit_c])[:, None]  # [M=3, K=1, N=2, 16, 2]
+    out["joint_map_bucket_is_the_highest_ranked_type"] = (
+        scene(tracks, groups, scores=[[0.9], [0.8], [0.7]], joint=[[0, 1], [2, 0], [3, 0]],
+              mask=[[True, True], [True, False], [True, False]]),
+        "mean_average_precision",
+        [0.5, 0.5, 0.5],
+        "Joint prediction A (a straight and a left-turning vehicle, score 0.9) hits, B (straight, 0.8) "
+        "misses, C (left turn, 0.7) hits. A's bucket is the higher-ranked type of its objects, left "
+        "turn: left-turn AP 1 (A, C), straight AP 0 (B), mAP 0.5. With A in the straight bucket (its "
+        "first object's) it would be straight AP 0.5, left AP 1, mAP 0.75.",
+    )
+    return out
+
+
+def cases() -> dict[str, tuple[dict[str, np.ndarray], str, list[float], str]]:
+    """Every golden case: the overlap-rate ones of :func:`overlap_cases` and :func:`other_cases`."""
+    return {**{name: (arrays, "overlap_rate", by_hand, rule) for name, (arrays, by_hand, rule)
+               in overlap_cases().items()}, **other_cases()}
+
+
+def overlap_cases() -> dict[str, tuple[dict[str, np.ndarray], list[float], str]]:
     """name -> (arrays, expected vehicle overlap rate at 3/5/8 s worked out by hand, the rule and why).
 
     Boxes are length x width with the length along the heading; the obstacles are axis-aligned.
@@ -211,16 +300,16 @@ def main() -> None:
     args = parser.parse_args()
     args.folder.mkdir(parents=True, exist_ok=True)
     built = cases()
-    for name, (arrays, _, _) in built.items():
+    for name, (arrays, _, _, _) in built.items():
         np.savez_compressed(args.folder / f"{name}.npz", **arrays)
     subprocess.run([args.op_python, str(RUN_OP), str(args.folder)], check=True)
     expected, disagree = {}, []
-    for name, (_, by_hand, rule) in built.items():
+    for name, (_, output, by_hand, rule) in built.items():
         outputs = json.loads((args.folder / f"{name}.json").read_text())
-        op = outputs["overlap_rate"][:3]
-        if not np.all(np.isnan(by_hand)) and not np.allclose(op, by_hand):
+        op = outputs[output][:3]
+        if not np.all(np.isnan(by_hand)) and not np.allclose(op, by_hand, atol=1e-6):
             disagree.append(f"{name}: op {op}, by hand {by_hand}")
-        expected[f"{name}.npz"] = {"rule": rule, "by_hand": by_hand, "op_vehicle_overlap_rate": op, **outputs}
+        expected[f"{name}.npz"] = {"rule": rule, "output": output, "by_hand": by_hand, **outputs}
         (args.folder / f"{name}.json").unlink()
     (args.folder / "expected.json").write_text(json.dumps({"op": "waymo-open-dataset-tf-2-12-0 1.6.7", "cases": expected},
                                                           indent=1))
