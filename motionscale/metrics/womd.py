@@ -44,7 +44,8 @@ womd_metrics_diff):
      that step (the other objects of the joint prediction included, by their ground truth; their
      predictions are never tested against each other);
   6. the joint prediction overlaps when some box intersects an obstacle with a *positive* area
-     (:func:`~motionscale.metrics.boxes.boxes_overlap`): boxes that only touch do not count.
+     (:func:`~motionscale.metrics.boxes.boxes_overlap`; above 5e-11 m^2, where the op's polygon
+     area stops being 0): boxes that only touch do not count.
 - mAP: per (object type, step, trajectory type) bucket, every trajectory is a sample with its
   score; the best-scored non-miss of a joint prediction is a true positive and every other
   trajectory a false positive (soft mAP leaves the later non-misses out instead). The trajectory
