@@ -152,10 +152,13 @@ def _lever_measures(out: Path) -> dict:
     }
 
 
-def lever_table(scenarios: int, seed: int) -> list[dict]:
-    """One row per :data:`LEVER_VARIANTS` entry (see the module docstring)."""
+def lever_table(scenarios: int, seed: int, only: tuple[str, ...] = ()) -> list[dict]:
+    """One row per :data:`LEVER_VARIANTS` entry (see the module docstring); ``only``: labels to run
+    (all when empty). Each row is also printed to stderr as it is done."""
     rows = []
     for label, overrides in LEVER_VARIANTS:
+        if only and label not in only:
+            continue
         config = SynthConfig(scenarios=scenarios, seed=seed, shard_size=4, levers=overrides)
         out = Path(tempfile.mkdtemp(prefix="bench-synth-levers-"))
         try:
@@ -179,11 +182,13 @@ def main() -> int:
     parser.add_argument("--levers", action="store_true", help="measure each urban lever's effect instead")
     parser.add_argument("--lever-scenarios", type=int, default=64)
     parser.add_argument("--seed", type=int, default=12345)
+    parser.add_argument("--variant", action="append", default=[], metavar="LABEL",
+                        help="with --levers: run only this variant (repeatable; labels as in LEVER_VARIANTS)")
     args = parser.parse_args()
     if args.levers:
         print(json.dumps({"benchmark": "synth-levers", "sumo_version": sumo_version(), "scenarios": args.lever_scenarios,
                           "seed": args.seed, "real_column": REAL_COLUMN,
-                          "variants": lever_table(args.lever_scenarios, args.seed)}, indent=2))
+                          "variants": lever_table(args.lever_scenarios, args.seed, tuple(args.variant))}, indent=2))
         return 0
 
     config = SynthConfig(scenarios=args.scenarios, seed=args.seed, preset=args.preset,
