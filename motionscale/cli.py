@@ -29,6 +29,7 @@ COMMAND_GROUPS = (
     "motionscale.tokens.commands",
     "motionscale.scaling.commands",
     "motionscale.evaluate.commands",
+    "motionscale.study.commands",
     "motionscale.demo",
 )
 

@@ -243,3 +243,39 @@ def plot_crossovers(result: CrossoverResult, directory: str | os.PathLike, *, mo
     ax.legend(fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     return [_save(fig, Path(directory) / f"crossovers_{result.metric}.png")]
+
+
+def plot_optimal_x_by_metric(results: dict[str, IsoflopResult], path: str | os.PathLike) -> Path:
+    """The optimal x per band of several iso-FLOP analyses of the same runs (say loss-, minADE-
+    and wADE-optimal sizes) against compute, ±3 sigma bars, with each one's power law when fitted;
+    flagged bands drawn hollow."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    names = list(results)
+    spread = np.linspace(-0.04, 0.04, len(names)) if len(names) > 1 else np.zeros(1)
+    for (name, result), color, shift in zip(results.items(), _colors(len(names)), spread):
+        bands = [b for b in result.bands if b.x_opt is not None and np.isfinite(b.x_opt_sigma_ln)]
+        for included in (True, False):
+            group = [b for b in bands if (b.label in result.included) == included]
+            if not group:
+                continue
+            c = np.array([b.compute for b in group]) * np.exp(shift)  # side by side, not on top
+            x = np.array([b.x_opt for b in group])
+            s = np.array([b.x_opt_sigma_ln for b in group])
+            ax.errorbar(c, x, yerr=[x - x * np.exp(-3 * s), x * np.exp(3 * s) - x], fmt="o", color=color,
+                        mfc=color if included else "none", capsize=3,
+                        label=f"{result.y_name}-optimal" + ("" if included else " (flagged)"))
+        if result.power_law is not None:
+            grid = _compute_grid(np.array([b.compute for b in bands]))
+            mean, _ = result.power_law.predict_ln(grid)
+            ax.plot(grid, np.exp(mean), color=color, lw=1,
+                    label=f"{result.y_name}: C^({result.power_law.exponent:.2f} ± {result.power_law.exponent_sigma:.2f})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(_label("compute"))
+    first = next(iter(results.values()))
+    ax.set_ylabel(f"optimal {_label(first.x_name)}")
+    ax.set_title(f"Optimal {first.x_name} by metric (±3σ)")
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    return _save(fig, Path(path))

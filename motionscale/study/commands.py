@@ -1,0 +1,180 @@
+"""``motionscale study plan|run|collect|report``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from motionscale.errors import ConfigError
+
+
+def _spec(args: argparse.Namespace):
+    from motionscale.study.spec import load_spec, preset_spec
+
+    if bool(args.spec) == bool(args.preset):
+        raise ConfigError("give a study spec file or --preset NAME (exactly one)")
+    return load_spec(args.spec) if args.spec else preset_spec(args.preset)
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from motionscale.study.data import data_ready, shards_path, split_sizes
+    from motionscale.study.plan import (calibrate, choose_precision, estimate_seconds, estimated_unique_examples,
+                                        plan_study)
+    from motionscale.study.runner import CALIBRATION_FILE, WIDENINGS_FILE, read_json
+
+    spec = _spec(args)
+    study_dir = Path(args.out) if args.out else None
+    widenings = read_json(study_dir / WIDENINGS_FILE, {}) if study_dir else {}
+    runs = plan_study(spec, widenings=widenings)
+    sizes, source = None, "none"
+    if study_dir and data_ready(spec, study_dir):
+        sizes, source = split_sizes(shards_path(spec, study_dir)), "measured"
+    elif spec.data.shards and data_ready(spec, Path(".")):
+        sizes, source = split_sizes(Path(spec.data.shards)), "measured"
+    else:
+        sizes = estimated_unique_examples(spec)
+        source = "estimated from the synth recipe" if sizes else "unknown until the data is prepared"
+    threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
+    timings = {} if args.no_calibration else calibrate(
+        spec, runs, threads=threads, cache=(study_dir / CALIBRATION_FILE) if study_dir and study_dir.is_dir() else None)
+    slots = max(1, (os.cpu_count() or 1) // threads)
+    warnings, rows = [], []
+    for r in runs:
+        precision = choose_precision(spec, r, timings, "cpu")
+        est = estimate_seconds(r, timings, precision, sizes[1] if sizes else 0, spec.recipe.batch)
+        epochs = r.examples / sizes[0] if sizes and sizes[0] else None
+        if epochs is not None and epochs > spec.recipe.max_epochs:
+            warnings.append(f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) would see its unique data "
+                            f"{epochs:.1f} times, more than recipe.max_epochs = {spec.recipe.max_epochs:g}")
+        rows.append({**{k: v for k, v in r.to_dict().items() if k != "train"}, "epochs": epochs,
+                     "precision": precision, "estimate_s": est})
+    total = [row["estimate_s"] for row in rows if row["estimate_s"] is not None]
+    wall = sum(total) / slots if len(total) == len(rows) and rows else None
+    payload = {"spec": spec.to_dict(), "unique_train_examples": sizes[0] if sizes else None,
+               "validation_examples": sizes[1] if sizes else None, "unique_examples_source": source,
+               "threads_per_run": threads, "parallel_runs": slots, "estimated_wall_s": wall,
+               "estimate_covers": "training + one validation pass per run (open-loop evaluation and data not included)",
+               "warnings": warnings, "runs": rows}
+    if args.json:
+        print(json.dumps(payload, indent=1))
+        return 0
+    print(f"study {spec.name}: {len(rows)} runs over {len(spec.budgets.flops)} budgets; unique train examples "
+          f"{payload['unique_train_examples']} ({source})")
+    print(f"{'id':<13}{'budget':>9}{'L':>3}{'d':>5}{'params':>10}{'FLOPs/ex':>11}{'steps':>7}{'examples':>10}"
+          f"{'epochs':>7}{'warmup':>7}{'prec':>6}{'est s':>8}")
+    for row in rows:
+        ep = f"{row['epochs']:.1f}" if row["epochs"] is not None else "-"
+        est = f"{row['estimate_s']:.0f}" if row["estimate_s"] is not None else "-"
+        print(f"{row['id']:<13}{row['budget_flops']:>9.2g}{row['layers']:>3}{row['width']:>5}{row['params']:>10}"
+              f"{row['train_flops_per_example']:>11.3g}{row['steps']:>7}{row['examples']:>10}{ep:>7}"
+              f"{row['warmup_steps']:>7}{row['precision']:>6}{est:>8}")
+    if wall is not None:
+        print(f"estimated training wall time: {wall / 60:.1f} min ({slots} runs at a time, {threads} thread(s) each; "
+              f"{payload['estimate_covers']})")
+    for warning in warnings:
+        print(f"warning: {warning}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from motionscale.errors import check_output_dir
+    from motionscale.study.runner import run_study, study_spec
+
+    out = check_output_dir(args.out, "--out")
+    if args.spec or args.preset:
+        spec = _spec(args)
+    else:
+        spec = study_spec(out)  # resuming a study folder without repeating its spec
+    result = run_study(spec, out, executor=args.executor, retry_failed=args.retry_failed, quiet=args.quiet,
+                       cluster=args.cluster)
+    print(f"study {spec.name}: {result['done']}/{result['runs']} runs done, {result['failed']} failed; "
+          f"runs table {result['csv']}")
+    for note in result["notes"]:
+        print(f"note: {note}")
+    if args.report:
+        from motionscale.study.report import write_report
+
+        paths = write_report(out)
+        print(f"report: {paths['html']}")
+    return 0
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from motionscale.study.collect import collect_study
+
+    study_dir = Path(args.dir)
+    if not study_dir.is_dir():
+        raise ConfigError(f"{study_dir}: no such study folder")
+    result = collect_study(study_dir)
+    print(f"{result['rows']} runs: {result['csv']}, {result['parquet']}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from motionscale.study.report import write_report
+
+    study_dir = Path(args.dir)
+    if not study_dir.is_dir():
+        raise ConfigError(f"{study_dir}: no such study folder")
+    paths = write_report(study_dir, bootstrap=args.bootstrap, formats=tuple(args.formats.split(",")))
+    print(f"report: {paths['html']}\nfits: {paths['fits']}\nfigures: {len(paths['figures'])} in {paths['figures_dir']}")
+    for warning in paths["warnings"]:
+        print(f"warning: {warning}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add the ``study`` command group."""
+    study = subparsers.add_parser(
+        "study", help="plan, run, collect and report an iso-FLOP scaling study",
+        description="An iso-FLOP scaling study from one spec (TOML, or a preset: cpu-mini, paper): plan the runs, "
+                    "run them (resumable; local process pool or slurm via submitit), collect the runs table, "
+                    "report the fits and figures. See docs/study.md.")
+    sub = study.add_subparsers(dest="study_command", required=True, metavar="SUBCOMMAND")
+
+    def spec_arguments(parser, required: bool) -> None:
+        parser.add_argument("spec", nargs="?", metavar="SPEC", help="study spec TOML file")
+        parser.add_argument("--preset", choices=("cpu-mini", "paper"), help="a built-in spec instead of a file")
+
+    plan = sub.add_parser("plan", help="the runs of a study, their sizes, steps, epochs and estimated time",
+                          description="Print the planned runs: id (hash of the resolved run config), layers, width, "
+                                      "params N, FLOPs per example, steps, examples D, epochs over the unique data, "
+                                      "warm-up, precision and an estimated wall time from a short calibration.")
+    spec_arguments(plan, True)
+    plan.add_argument("--out", metavar="DIR", help="a study folder: use its data sizes, widenings and calibration")
+    plan.add_argument("--json", action="store_true", help="print {runs: [...], ...} as JSON")
+    plan.add_argument("--no-calibration", action="store_true", help="skip the timing calibration (no estimates)")
+    plan.set_defaults(func=_plan)
+
+    run = sub.add_parser("run", help="execute a study (idempotent, resumable)",
+                         description="Make the data once, then train (and evaluate) every planned run; finished runs "
+                                     "are never redone, killed ones resume from their checkpoint, failed ones are "
+                                     "recorded and the study goes on. Without SPEC/--preset, continues the study in --out.")
+    spec_arguments(run, False)
+    run.add_argument("--out", required=True, metavar="DIR", help="study folder (created; resumed if present)")
+    run.add_argument("--executor", choices=("local", "slurm"), help="override execution.executor")
+    run.add_argument("--cluster", choices=("slurm", "local", "debug"), default=None,
+                     help="submitit cluster for --executor slurm (default: slurm when available; local: "
+                          "submitit's local executor)")
+    run.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+    run.add_argument("--report", action="store_true", help="write the report when the runs are done")
+    run.add_argument("--quiet", action="store_true", help="no progress lines")
+    run.set_defaults(func=_run)
+
+    collect = sub.add_parser("collect", help="the runs table (CSV + Parquet) of a study folder",
+                             description="Write DIR/runs.csv and DIR/runs.parquet: one row per planned run with its "
+                                         "config, N, D, unique examples, epochs, C, losses, open-loop metrics, wall "
+                                         "time and status.")
+    collect.add_argument("dir", metavar="DIR", help="study folder")
+    collect.set_defaults(func=_collect)
+
+    report = sub.add_parser("report", help="fits, figures and report.html of a study folder",
+                            description="Fit the runs table (iso-FLOP bands, N_opt/D_opt power laws, L(C) with and "
+                                        "without L_inf, per agent group, open-loop metrics, approach-3 parametric "
+                                        "fit with bootstrap) and write DIR/report/report.html, fits.json and figures.")
+    report.add_argument("dir", metavar="DIR", help="study folder (with runs.csv from study collect / run)")
+    report.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples of the parametric fit (200)")
+    report.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
+    report.set_defaults(func=_report)

@@ -1,0 +1,341 @@
+"""From a study spec to its runs: model shapes per budget, the TrainConfig of every run, its id,
+steps, examples, epochs, and a wall-time estimate from a short measured calibration.
+
+A run's id is the hash of its resolved TrainConfig (without the paths and the thread count, which
+say where and how it runs, not what it computes) and of the data spec: the same spec plans the
+same ids on any machine, so a finished run is recognised and never redone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from motionscale.study.spec import StudySpec
+
+RUNS_DIR = "runs"
+DATA_SHARDS = "data/shards"
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One training run of the study."""
+
+    id: str
+    budget_flops: float
+    seed: int
+    layers: int
+    width: int
+    params: int
+    forward_flops_per_example: int
+    train_flops_per_example: int
+    steps: int
+    examples: int
+    warmup_steps: int
+    warmup_reference_steps: int
+    widening: int
+    """0: in the planned window; k: added by the k-th widening of its band."""
+    open_loop: bool
+    train: dict[str, Any] = field(repr=False)
+    """TrainConfig fields except ``data``, ``out`` and ``threads`` (filled at run time)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return asdict(self)
+
+
+def example_config(spec: StudySpec):
+    """The ExampleConfig the study's data is prepared with."""
+    from motionscale.examples.config import preset
+
+    d = spec.data
+    changes = {name: getattr(d, name) for name in ("max_agents", "max_roadgraph_segments", "max_traffic_lights")
+               if getattr(d, name)}
+    changes["window_stride_s"] = d.window_stride_s or None
+    return preset(d.example_preset, **changes)
+
+
+def model_config(examples, layers: int, width: int, heads: int = 0):
+    """The ModelConfig of a ``layers`` x ``width`` model for examples built by ``examples``."""
+    from motionscale.model.config import ModelConfig
+
+    return ModelConfig(layers=layers, width=width, heads=heads, vocab_size=examples.tokens.vocab_size,
+                       num_agents=examples.num_modeled_agents, num_steps=examples.future_steps,
+                       modalities=examples.model_inputs())
+
+
+def params_of(layers: int, width: int) -> int:
+    """Non-embedding parameters of a symmetric model (Appendix A, ``28 L d^2``)."""
+    from motionscale.model.accounting import params_formula
+
+    return params_formula(layers, layers, width)
+
+
+def shape_for(target: float, spec: StudySpec, taken: set[tuple[int, int]] = frozenset()) -> tuple[int, int]:
+    """``(layers, width)`` nearest ``target`` params at the grid's width/depth ratio, not in ``taken``.
+
+    Layers come from the ratio (``N = 28 r^2 L^3``), then the width multiple nearest the target;
+    when that shape is taken (two targets rounding alike), the nearest free width in log N.
+    """
+    g = spec.grid
+    layers = min(g.max_layers, max(g.min_layers, round((target / (28 * g.ratio**2)) ** (1 / 3))))
+    ideal = math.sqrt(target / (28 * layers))
+    widths = sorted({max(g.width_multiple, g.width_multiple * k)
+                     for k in range(1, max(2, int(4 * ideal / g.width_multiple) + 3))},
+                    key=lambda w: abs(math.log(params_of(layers, w) / target)))
+    if g.heads:
+        widths = [w for w in widths if w % g.heads == 0]
+    for width in widths:
+        if (layers, width) not in taken:
+            return layers, width
+    raise ValueError(f"no free shape near {target:.3g} params")
+
+
+def guessed_optimum(spec: StudySpec, budget: float) -> float:
+    """``N_guess(C)`` of the window spec."""
+    w = spec.window
+    return w.guess_params * (budget / w.guess_compute) ** w.guess_exponent
+
+
+def window_targets(spec: StudySpec, budget: float) -> list[float]:
+    """Log-uniform target sizes of a budget's window, smallest first."""
+    n = spec.grid.sizes_per_budget
+    centre = math.log10(guessed_optimum(spec, budget))
+    half = spec.window.half_width_decades
+    return [10 ** (centre - half + 2 * half * i / (n - 1)) for i in range(n)]
+
+
+def log_step(spec: StudySpec) -> float:
+    """Spacing of the window's sizes in decades (a widening continues it past the edge)."""
+    return 2 * spec.window.half_width_decades / (spec.grid.sizes_per_budget - 1)
+
+
+def _run_id(train: dict[str, Any], data_digest: str) -> str:
+    payload = json.dumps({"train": train, "data": data_digest}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+def data_digest(spec: StudySpec) -> str:
+    """Hash of the data section: runs on other data are other runs."""
+    return hashlib.sha256(json.dumps(asdict(spec.data), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _train_fields(spec: StudySpec, budget: float, seed: int, layers: int, width: int, reference: int,
+                  steps: int) -> dict[str, Any]:
+    r = spec.recipe
+    return {
+        "layers": layers, "width": width, "heads": spec.grid.heads, "budget_flops": float(budget),
+        "batch": r.batch, "seed": seed, "peak_lr": r.peak_lr, "min_lr": r.min_lr,
+        "warmup_steps": r.warmup_steps, "warmup_cap": r.warmup_cap, "warmup_reference_steps": reference,
+        "weight_decay": r.weight_decay, "grad_clip": r.grad_clip,
+        # The validation split is measured once, at the end: intermediate evaluations would cost
+        # as much as a small run's training and the study only uses final losses.
+        "eval_every": steps, "eval_batches": r.eval_batches, "log_every": r.log_every,
+        "precision": r.precision,
+    }
+
+
+def _steps(spec: StudySpec, examples, budget: float, layers: int, width: int) -> tuple[int, int]:
+    """``(train FLOPs per example, planned steps)`` as the trainer plans them."""
+    from motionscale.train.config import TrainConfig
+    from motionscale.train.trainer import plan_run
+
+    plan = plan_run(TrainConfig(layers=layers, width=width, batch=spec.recipe.batch, budget_flops=float(budget)),
+                    model_config(examples, layers, width, spec.grid.heads))
+    return plan.train_flops_per_example, plan.steps
+
+
+def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]], examples=None,
+              reference: int | None = None) -> list[PlannedRun]:
+    """The runs of one budget for ``(layers, width, widening)`` shapes, every seed.
+
+    ``reference`` (the band's warm-up reference) defaults to the planned steps of the largest model
+    of the band's window (widening 0), its shortest run.
+    """
+    from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER
+    from motionscale.train.config import TrainConfig, warmup_for
+
+    examples = examples or example_config(spec)
+    steps_of = {(l, w): _steps(spec, examples, budget, l, w) for l, w, _ in shapes}
+    if reference is None:
+        reference = min(steps_of[(l, w)][1] for l, w, k in shapes if k == 0)
+    digest = data_digest(spec)
+    open_loop = spec.evaluation.open_loop == "all" or (
+        spec.evaluation.open_loop == "largest-budget" and budget == max(spec.budgets.flops))
+    runs = []
+    for layers, width, widening in shapes:
+        per_example, steps = steps_of[(layers, width)]
+        for seed in spec.seeds.seeds:
+            train = _train_fields(spec, budget, seed, layers, width, reference, steps)
+            warmup = warmup_for(TrainConfig(**train), steps)
+            runs.append(PlannedRun(
+                id=_run_id(train, digest), budget_flops=float(budget), seed=seed, layers=layers, width=width,
+                params=params_of(layers, width), forward_flops_per_example=per_example // TRAIN_FLOPS_MULTIPLIER,
+                train_flops_per_example=per_example, steps=steps, examples=steps * spec.recipe.batch,
+                warmup_steps=warmup, warmup_reference_steps=reference, widening=widening, open_loop=open_loop,
+                train=train))
+    return runs
+
+
+def window_shapes(spec: StudySpec, budget: float) -> list[tuple[int, int, int]]:
+    """``(layers, width, 0)`` of a budget's planned window, smallest first."""
+    taken: set[tuple[int, int]] = set()
+    shapes = []
+    for target in window_targets(spec, budget):
+        shape = shape_for(target, spec, taken)
+        taken.add(shape)
+        shapes.append((*shape, 0))
+    return sorted(shapes, key=lambda s: params_of(s[0], s[1]))
+
+
+def widened_shapes(spec: StudySpec, budget: float, existing: list[tuple[int, int, int]], side: str,
+                   widening: int) -> list[tuple[int, int, int]]:
+    """``widen_sizes`` new shapes past the ``side`` ("small" or "large") edge of ``existing``."""
+    taken = {(l, w) for l, w, _ in existing}
+    sizes = [params_of(l, w) for l, w, _ in existing]
+    edge = math.log10(min(sizes) if side == "small" else max(sizes))
+    sign = -1 if side == "small" else 1
+    out = []
+    for k in range(1, spec.window.widen_sizes + 1):
+        target = 10 ** (edge + sign * k * log_step(spec))
+        if target < params_of(spec.grid.min_layers, spec.grid.width_multiple):
+            break
+        shape = shape_for(target, spec, taken)
+        taken.add(shape)
+        out.append((*shape, widening))
+    return out
+
+
+def plan_study(spec: StudySpec, examples=None, widenings: dict[str, list[list[int]]] | None = None) -> list[PlannedRun]:
+    """Every run of the study: each budget's window, plus the widenings recorded so far
+    (``{str(budget): [[layers, width, widening], ...]}``, written by ``study run``)."""
+    examples = examples or example_config(spec)
+    runs = []
+    for budget in sorted(spec.budgets.flops):
+        shapes = window_shapes(spec, budget)
+        reference = min(_steps(spec, examples, budget, l, w)[1] for l, w, _ in shapes)
+        extra = [tuple(s) for s in (widenings or {}).get(repr(float(budget)), [])]
+        runs += plan_band(spec, budget, shapes + extra, examples, reference)
+    return runs
+
+
+# ---------------------------------------------------------------------------------------------
+# Calibration: a few measured training steps per shape and precision.
+
+
+def _step_seconds(examples, layers: int, width: int, heads: int, batch: int, threads: int, bf16: bool,
+                  min_seconds: float) -> float:
+    import torch
+
+    from motionscale.model.accounting import dummy_batch
+    from motionscale.model.loss import token_loss
+    from motionscale.model.motionlm import MotionLM
+
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    cfg = model_config(examples, layers, width, heads)
+    model = MotionLM(cfg)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    scene, agents, tokens = dummy_batch(cfg, batch)
+    valid = torch.ones_like(tokens, dtype=torch.bool)
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = token_loss(model(scene, agents, tokens), tokens, valid)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    step()
+    reps, start = 0, time.perf_counter()
+    while reps < 2 or time.perf_counter() - start < min_seconds:
+        step()
+        reps += 1
+    return (time.perf_counter() - start) / reps
+
+
+def calibrate(spec: StudySpec, runs: list[PlannedRun], *, threads: int, cache: Path | None = None,
+              min_seconds: float = 0.3, device: str = "cpu") -> dict[str, dict[str, float]]:
+    """Seconds per training step of every shape of ``runs`` in fp32 and bf16 autocast on this
+    machine (``"LxD" -> {"fp32": s, "bf16": s}``), cached in ``cache`` across calls.
+
+    On a GPU no calibration is made (bf16 is the report's and always faster there).
+    """
+    from motionscale.io import atomic_write
+
+    key = f"batch{spec.recipe.batch}_threads{threads}_{device}"
+    table: dict[str, Any] = {}
+    if cache is not None and cache.exists():
+        try:
+            table = json.loads(cache.read_text())
+        except json.JSONDecodeError:
+            table = {}
+    found = table.setdefault(key, {})
+    examples = example_config(spec)
+    wanted = ("fp32", "bf16") if spec.recipe.precision == "auto" else (spec.recipe.precision,)
+    changed = False
+    for layers, width in sorted({(r.layers, r.width) for r in runs}):
+        shape = f"{layers}x{width}"
+        for precision in wanted:
+            if precision in found.get(shape, {}) or device != "cpu":
+                continue
+            seconds = _step_seconds(examples, layers, width, spec.grid.heads, spec.recipe.batch, threads,
+                                    precision == "bf16", min_seconds)
+            found.setdefault(shape, {})[precision] = seconds
+            changed = True
+    if cache is not None and changed:
+        with atomic_write(cache, "w") as handle:
+            json.dump(table, handle, indent=1)
+    return found
+
+
+BF16_MARGIN = 0.9
+"""bf16 is chosen for a shape only when its measured step takes under 90 % of fp32's: the
+measurement is noisy on a shared machine and fp32 is the reference arithmetic."""
+
+
+def choose_precision(spec: StudySpec, run: PlannedRun, timings: dict[str, dict[str, float]], device: str) -> str:
+    """The precision a run trains in: the spec's, or for ``auto`` the faster one measured."""
+    if spec.recipe.precision != "auto":
+        return spec.recipe.precision
+    if device != "cpu":
+        return "bf16"
+    t = timings.get(f"{run.layers}x{run.width}", {})
+    if "bf16" in t and "fp32" in t and t["bf16"] < BF16_MARGIN * t["fp32"]:
+        return "bf16"
+    return "fp32"
+
+
+def estimate_seconds(run: PlannedRun, timings: dict[str, dict[str, float]], precision: str,
+                     validation_examples: int | None, batch: int) -> float | None:
+    """Training time of ``run`` from the calibration, plus one pass over the validation split at a
+    third of a training step per batch (forward only); None without a timing."""
+    step = timings.get(f"{run.layers}x{run.width}", {}).get(precision)
+    if step is None:
+        return None
+    val_batches = math.ceil((validation_examples or 0) / batch)
+    return run.steps * step + val_batches * step / 3
+
+
+def estimated_unique_examples(spec: StudySpec) -> tuple[int, int] | None:
+    """``(train, validation)`` examples a synth recipe yields: windows per scenario x scenarios,
+    split by ``val_fraction`` (an upper bound: windows without a valid AV state are skipped).
+    None when the data is not a synth recipe."""
+    d = spec.data
+    if d.shards or d.sources:
+        return None
+    ex = example_config(spec)
+    steps = round(d.synth_segment_seconds * ex.scene_steps_per_second)
+    span = steps - 1 - (ex.history_steps - 1) - ex.future_span
+    if span < 0:
+        return (0, 0)
+    windows = span // max(1, round(d.window_stride_s * ex.scene_steps_per_second)) + 1 if d.window_stride_s else 1
+    total = windows * d.synth_scenarios
+    val = round(total * d.val_fraction)
+    return total - val, val

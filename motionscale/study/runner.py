@@ -1,0 +1,311 @@
+"""``study run``: the study folder, its lock, and the loop that executes the plan.
+
+Study folder layout::
+
+    spec.toml            the resolved spec (a later run with another spec is refused)
+    plan.json            the current plan (the window runs plus any widening)
+    widenings.json       sizes added to bands whose vertex fell outside their sizes
+    calibration.json     measured seconds per training step per shape and precision
+    data/                the shared data (``data/shards``), made once
+    runs/<id>/           one run directory per planned run (job.json, the trainer's files,
+                         evaluation.json, log.txt, error.json when it failed)
+    runs.csv, runs.parquet   the runs table (``study collect``)
+    .lock                held by the ``study run`` working on the folder
+
+A finished run (``summary.json``, plus ``evaluation.json`` when it has open-loop metrics) is
+never redone; a run with a checkpoint resumes from it; a failed run is recorded in its
+``error.json`` and skipped by later runs of the study unless ``retry_failed``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import socket
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from motionscale.errors import ConfigError, MotionscaleError
+from motionscale.io import atomic_write
+from motionscale.study.executors import Job, Outcome, make_executor
+from motionscale.study.plan import (RUNS_DIR, PlannedRun, calibrate, choose_precision, estimate_seconds,
+                                    plan_study, widened_shapes)
+from motionscale.study.spec import StudySpec, load_spec
+
+SPEC_FILE = "spec.toml"
+PLAN_FILE = "plan.json"
+WIDENINGS_FILE = "widenings.json"
+CALIBRATION_FILE = "calibration.json"
+LOCK_FILE = ".lock"
+
+
+class StudyLocked(MotionscaleError):
+    """Another ``study run`` holds the folder."""
+
+
+@contextmanager
+def study_lock(study_dir: Path) -> Iterator[None]:
+    """Hold ``DIR/.lock`` (an advisory ``flock``, released by the kernel when the holder dies);
+    a second holder gets :class:`StudyLocked` naming the first."""
+    study_dir.mkdir(parents=True, exist_ok=True)
+    path = study_dir / LOCK_FILE
+    handle = open(path, "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "another process"
+        handle.close()
+        raise StudyLocked(f"{study_dir}: another `motionscale study run` is working on this folder ({holder})") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    handle.flush()
+    try:
+        yield
+    finally:
+        handle.close()
+
+
+def write_json(path: Path, value) -> None:
+    """Indented JSON, written atomically."""
+    with atomic_write(path, "w") as handle:
+        json.dump(value, handle, indent=1)
+        handle.write("\n")
+
+
+def read_json(path: Path, default):
+    """A JSON file's value, or ``default`` when it is absent."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return default
+    except json.JSONDecodeError as exc:
+        raise MotionscaleError(f"{path}: not valid JSON ({exc}); it was not written by motionscale") from None
+
+
+def bind_spec(spec: StudySpec, study_dir: Path) -> None:
+    """Record the spec in the folder, or refuse a spec other than the one recorded."""
+    path = study_dir / SPEC_FILE
+    if path.exists():
+        recorded = load_spec(path)
+        if recorded.digest() != spec.digest():
+            raise ConfigError(f"{path}: this folder holds a study of another spec; give that spec (or "
+                              f"`--spec {path}`) or a new --out")
+        return
+    with atomic_write(path, "w") as handle:
+        handle.write(spec.to_toml())
+
+
+def study_spec(study_dir: Path) -> StudySpec:
+    """The spec recorded in a study folder."""
+    path = study_dir / SPEC_FILE
+    if not path.exists():
+        raise ConfigError(f"{study_dir}: not a study folder (no {SPEC_FILE}; `motionscale study run` makes one)")
+    return load_spec(path)
+
+
+def run_state(run: PlannedRun, study_dir: Path) -> str:
+    """``done``, ``failed``, ``partial`` (a checkpoint to resume), ``pending``."""
+    root = study_dir / RUNS_DIR / run.id
+    if (root / "error.json").exists():
+        return "failed"
+    if (root / "summary.json").exists() and (not run.open_loop or (root / "evaluation.json").exists()):
+        return "done"
+    if (root / "checkpoint.pt").exists() or (root / "summary.json").exists():
+        return "partial"
+    return "pending"
+
+
+def current_plan(spec: StudySpec, study_dir: Path) -> list[PlannedRun]:
+    """The plan with the widenings recorded in the folder."""
+    return plan_study(spec, widenings=read_json(study_dir / WIDENINGS_FILE, {}))
+
+
+class ProgressLine:
+    """Runs done / running / failed and an ETA, printed as runs start and end and every
+    ``every_s`` seconds. The ETA is the calibrated estimate of what is left, spread over the
+    slots and corrected by the ratio of measured to estimated time of the runs finished so far."""
+
+    def __init__(self, total: int, done: int, failed: int, slots: int, quiet: bool, every_s: float = 30.0) -> None:
+        self.total, self.done, self.failed, self.slots = total, done, failed, max(1, slots)
+        self.quiet, self.every_s = quiet, every_s
+        self.running: dict[str, tuple[Job, float]] = {}
+        self.left_estimate = 0.0
+        self.measured = self.estimated = 0.0
+        self.last = 0.0
+
+    def queue(self, jobs: list[Job]) -> None:
+        """The jobs about to be executed."""
+        self.left_estimate = sum(j.estimate_s for j in jobs)
+
+    def eta_s(self) -> float:
+        """Seconds until every queued run is done, by the (corrected) estimates."""
+        ratio = self.measured / self.estimated if self.estimated else 1.0
+        now = time.perf_counter()
+        running_left = sum(max(0.0, j.estimate_s * ratio - (now - t)) for j, t in self.running.values())
+        queued = self.left_estimate - sum(j.estimate_s for j, _ in self.running.values())
+        return (queued * ratio + running_left) / self.slots
+
+    def line(self) -> str:
+        """The progress line."""
+        eta = self.eta_s()
+        return (f"study: {self.done}/{self.total} done, {len(self.running)} running, {self.failed} failed; "
+                f"ETA {int(eta // 60)}m{int(eta % 60):02d}s")
+
+    def show(self, note: str = "") -> None:
+        """Print the line (and a note)."""
+        self.last = time.perf_counter()
+        if not self.quiet:
+            print(self.line() + (f"  [{note}]" if note else ""), flush=True)
+
+    def started(self, job: Job) -> None:
+        """A run started."""
+        self.running[job.id] = (job, time.perf_counter())
+        self.show(f"started {job.id}")
+
+    def finished(self, job: Job, outcome: Outcome) -> None:
+        """A run ended."""
+        self.running.pop(job.id, None)
+        self.left_estimate -= job.estimate_s
+        if outcome.ok:
+            self.done += 1
+            if job.estimate_s > 0:
+                self.measured += outcome.wall_s
+                self.estimated += job.estimate_s
+            self.show(f"finished {job.id} in {outcome.wall_s:.0f}s")
+        else:
+            self.failed += 1
+            self.show(f"FAILED {job.id}: {outcome.error}")
+
+    def tick(self) -> None:
+        """Called while waiting."""
+        if time.perf_counter() - self.last >= self.every_s:
+            self.show()
+
+
+def _job(spec: StudySpec, run: PlannedRun, study_dir: Path, shards: Path, threads: int, precision: str,
+         estimate: float | None) -> Job:
+    root = study_dir / RUNS_DIR / run.id
+    root.mkdir(parents=True, exist_ok=True)
+    train = {**run.train, "data": str(shards.resolve()), "out": str(root.resolve()), "threads": threads,
+             "precision": precision}
+    e = spec.evaluation
+    evaluate = ({"rollouts": e.rollouts, "modes": e.modes, "max_examples": e.max_examples,
+                 "plot_examples": e.plot_examples} if run.open_loop else None)
+    write_json(root / "job.json", {"id": run.id, "train": train, "evaluate": evaluate, "plan": run.to_dict()})
+    return Job(run.id, root, threads, estimate or 0.0)
+
+
+def _widen(spec: StudySpec, study_dir: Path, runs: list[PlannedRun]) -> list[str]:
+    """Add sizes to bands whose loss minimum is not inside their sizes; returns notes."""
+    import numpy as np
+
+    from motionscale.scaling.isoflop import VERTEX_OUTSIDE_RANGE, fit_band
+
+    widenings = read_json(study_dir / WIDENINGS_FILE, {})
+    notes = []
+    for budget in sorted(spec.budgets.flops):
+        band = [r for r in runs if r.budget_flops == budget]
+        key = repr(float(budget))
+        done_so_far = max([r.widening for r in band], default=0)
+        if done_so_far >= spec.window.max_widenings or spec.window.widen_sizes == 0:
+            continue
+        finished = [r for r in band if run_state(r, study_dir) == "done"]
+        if len(finished) < len(band) or len(finished) < 3:
+            continue  # a band with failed runs is not widened: its missing sizes are the problem
+        losses = {}
+        for r in finished:
+            losses.setdefault(r.params, []).append(json.loads((study_dir / RUNS_DIR / r.id / "summary.json").read_text())["val_loss"])
+        params = np.array(sorted(losses), dtype=float)
+        loss = np.array([np.mean(losses[p]) for p in sorted(losses)])
+        fit = fit_band(key, budget, np.arange(len(params)), params, loss, band_errors="gaussian")
+        best = int(np.argmin(loss))
+        side = None
+        if VERTEX_OUTSIDE_RANGE in fit.flags and fit.x_opt is not None:
+            side = "small" if fit.x_opt < params.min() else "large"
+        elif best in (0, len(params) - 1):
+            side = "small" if best == 0 else "large"
+        if side is None:
+            continue
+        shapes = [(r.layers, r.width, r.widening) for r in band]
+        new = widened_shapes(spec, budget, list(dict.fromkeys(shapes)), side, done_so_far + 1)
+        if not new:
+            continue
+        widenings.setdefault(key, []).extend([list(s) for s in new])
+        notes.append(f"budget {budget:.3g}: loss minimum at the {side} edge of the sizes; adding "
+                     + ", ".join(f"L{l} d{w}" for l, w, _ in new))
+    if notes:
+        write_json(study_dir / WIDENINGS_FILE, widenings)
+    return notes
+
+
+def run_study(spec: StudySpec, study_dir: Path, *, executor: str | None = None, retry_failed: bool = False,
+              quiet: bool = False, cluster: str | None = None) -> dict:
+    """Execute (or finish) the study in ``study_dir``; returns the counts and the table paths."""
+    from motionscale.study.collect import collect_study
+    from motionscale.study.data import prepare_data, split_sizes
+
+    executor = executor or spec.execution.executor
+    with study_lock(study_dir):
+        bind_spec(spec, study_dir)
+        if not quiet:
+            print("== data ==", flush=True)
+        shards = prepare_data(spec, study_dir, quiet=quiet)
+        unique, validation = split_sizes(shards)
+        threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
+        device = "cuda" if _has_cuda() and executor == "local" else "cpu"
+        runner = make_executor(executor, spec, study_dir, threads=threads, cluster=cluster)
+        slots = getattr(runner, "slots", 1)
+        notes: list[str] = []
+        rounds = 0
+        while True:
+            runs = current_plan(spec, study_dir)
+            write_json(study_dir / PLAN_FILE, {"runs": [r.to_dict() for r in runs], "unique_train_examples": unique,
+                                               "validation_examples": validation})
+            for r in runs:
+                if r.examples > spec.recipe.max_epochs * unique:
+                    notes.append(f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) sees its "
+                                 f"{unique} unique examples {r.examples / unique:.1f} times (> recipe.max_epochs "
+                                 f"{spec.recipe.max_epochs:g})")
+            states = {r.id: run_state(r, study_dir) for r in runs}
+            todo = [r for r in runs if states[r.id] in ("pending", "partial") or (retry_failed and states[r.id] == "failed")]
+            if not quiet:
+                print(f"== runs (round {rounds + 1}): {len(runs)} planned, {sum(s == 'done' for s in states.values())} "
+                      f"done, {len(todo)} to run ==", flush=True)
+            if todo:
+                timings = calibrate(spec, todo, threads=threads, cache=study_dir / CALIBRATION_FILE, device=device)
+                jobs = []
+                for r in todo:
+                    (study_dir / RUNS_DIR / r.id / "error.json").unlink(missing_ok=True)
+                    precision = choose_precision(spec, r, timings, device)
+                    jobs.append(_job(spec, r, study_dir, shards, threads, precision,
+                                     estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
+                progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()),
+                                        sum(s == "failed" for s in states.values()) - (sum(s == "failed" for s in states.values()) if retry_failed else 0),
+                                        slots, quiet)
+                progress.queue(jobs)
+                progress.show("calibrated; starting")
+                runner.execute(jobs, progress)
+            rounds += 1
+            widen_notes = _widen(spec, study_dir, runs)
+            notes += widen_notes
+            if not quiet:
+                for note in widen_notes:
+                    print(f"widening: {note}", flush=True)
+            if not widen_notes:
+                break
+        table = collect_study(study_dir)
+    final = {r.id: run_state(r, study_dir) for r in current_plan(spec, study_dir)}
+    summary = {"runs": len(final), "done": sum(s == "done" for s in final.values()),
+               "failed": sum(s == "failed" for s in final.values()), "notes": list(dict.fromkeys(notes)), **table}
+    return summary
+
+
+def _has_cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()

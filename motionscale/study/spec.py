@@ -1,0 +1,389 @@
+"""The study spec: a TOML file with one table per section, each read into a frozen dataclass.
+
+Sections (every field optional, defaults below; an unknown section or field is refused by name):
+
+- ``[data]``: where the examples come from — a prepared shards folder, scenario sources to
+  prepare, or (neither given) a SUMO synth recipe run inside the study — and the example preset;
+- ``[grid]``: model shapes — width/depth ratio, width granularity, layer limits, sizes per budget;
+- ``[budgets]``: the training compute budgets (FLOPs, Appendix A count);
+- ``[window]``: the per-budget size window, centred on a guessed optimum
+  ``N_guess(C) = guess_params (C / guess_compute)^guess_exponent`` and spanning ``±half_width_decades``
+  decades, widened by ``widen_sizes`` sizes past an edge when a band's vertex falls outside it;
+- ``[recipe]``: batch, learning rate, warm-up rule, precision, epoch warning;
+- ``[evaluation]``: validation loss (always, per agent group) and the open-loop metrics of chosen runs;
+- ``[seeds]``: every run is repeated once per seed;
+- ``[execution]``: executor, threads per run, slurm settings.
+
+A section's values may also be given as ``preset = "cpu-mini"`` at the top, the file's tables then
+overriding the preset field by field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from motionscale.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Where the study's examples come from; prepared once per study into ``DIR/data``."""
+
+    shards: str = ""
+    """A prepared shards folder used as is (no synth, no prepare)."""
+    sources: tuple[str, ...] = ()
+    """Scenario sources (WOMD / AV2 / synth folders) to prepare once; empty: simulate with SUMO."""
+    synth_scenarios: int = 480
+    synth_segment_seconds: float = 20.0
+    synth_preset: str = "city"
+    synth_seed: int = 0
+    example_preset: str = "womd"
+    window_stride_s: float = 0.5
+    max_agents: int = 32
+    """Scene inputs per example (0: the preset's). Smaller inputs make CPU studies feasible."""
+    max_roadgraph_segments: int = 128
+    max_traffic_lights: int = 8
+    val_fraction: float = 0.1
+    workers: int = 0
+    """Processes for synth and prepare (0: every core)."""
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Model shapes: for a target N, layers ``L ~ (N / (28 r^2))^(1/3)`` (r = ``ratio``, the report's
+    8 or 16), then the width (a multiple of ``width_multiple``) whose ``N = 28 L d^2`` is nearest."""
+
+    ratio: int = 16
+    width_multiple: int = 8
+    min_layers: int = 1
+    max_layers: int = 48
+    sizes_per_budget: int = 5
+    heads: int = 0
+
+
+@dataclass(frozen=True)
+class BudgetsSpec:
+    """Training compute budgets, FLOPs (3 x the Appendix A forward count x examples seen)."""
+
+    flops: tuple[float, ...] = (1e12, 2e12, 4e12)
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    """The per-budget size window (see the module docstring)."""
+
+    guess_params: float = 2e4
+    guess_compute: float = 1e12
+    guess_exponent: float = 0.63
+    half_width_decades: float = 0.6
+    widen_sizes: int = 2
+    """Sizes added past the edge when a band's vertex lies outside its sizes (0: never widen)."""
+    max_widenings: int = 1
+    """How many times one band may be widened."""
+
+
+@dataclass(frozen=True)
+class RecipeSpec:
+    """Optimiser and schedule shared by every run (the report's: batch 512, AdamW, cosine, 3000
+    warm-up steps capped at 10 % of the band's shortest run)."""
+
+    batch: int = 512
+    peak_lr: float = 2e-4
+    min_lr: float = 2e-5
+    warmup_steps: int = 3000
+    warmup_cap: float = 0.1
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    precision: str = "auto"
+    """auto: per model size, bf16 autocast where a measured step is faster, else fp32."""
+    max_epochs: float = 4.0
+    """Plan warns when a run would see its unique training data more often than this."""
+    eval_batches: int = 0
+    log_every: int = 10
+
+
+@dataclass(frozen=True)
+class EvaluationSpec:
+    """Validation loss (overall and per agent group) is always measured at the end of a run;
+    ``open_loop`` picks the runs also evaluated with rollouts (``motionscale evaluate``)."""
+
+    open_loop: str = "all"
+    """all: every run (needed for minADE-/wADE-optimal sizes); none; or largest-budget (the runs
+    of the largest budget only)."""
+    rollouts: int = 16
+    modes: int = 6
+    max_examples: int = 64
+    plot_examples: int = 1
+
+
+@dataclass(frozen=True)
+class SeedsSpec:
+    """Seeds; every planned run is trained once per seed."""
+
+    seeds: tuple[int, ...] = (0,)
+
+
+@dataclass(frozen=True)
+class ExecutionSpec:
+    """How runs are executed (``study run --executor`` overrides ``executor``)."""
+
+    executor: str = "local"
+    threads_per_run: int = 1
+    """torch threads per run (0: every core for one run at a time); the local executor runs
+    ``cores // threads_per_run`` runs at once, or one per GPU."""
+    slurm_partition: str = ""
+    slurm_account: str = ""
+    slurm_timeout_min: int = 240
+    slurm_cpus_per_run: int = 8
+    slurm_gpus_per_run: int = 1
+    slurm_array_parallelism: int = 64
+    slurm_max_requeues: int = 3
+
+
+SECTIONS: dict[str, type] = {
+    "data": DataSpec, "grid": GridSpec, "budgets": BudgetsSpec, "window": WindowSpec, "recipe": RecipeSpec,
+    "evaluation": EvaluationSpec, "seeds": SeedsSpec, "execution": ExecutionSpec,
+}
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """A whole study: one dataclass per section, plus the preset it started from and its name."""
+
+    name: str = "study"
+    preset: str = ""
+    data: DataSpec = field(default_factory=DataSpec)
+    grid: GridSpec = field(default_factory=GridSpec)
+    budgets: BudgetsSpec = field(default_factory=BudgetsSpec)
+    window: WindowSpec = field(default_factory=WindowSpec)
+    recipe: RecipeSpec = field(default_factory=RecipeSpec)
+    evaluation: EvaluationSpec = field(default_factory=EvaluationSpec)
+    seeds: SeedsSpec = field(default_factory=SeedsSpec)
+    execution: ExecutionSpec = field(default_factory=ExecutionSpec)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every field, sections as tables (JSON-ready)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def to_toml(self) -> str:
+        """The resolved spec as TOML that :func:`load_spec` reads back to an equal spec."""
+        values = self.to_dict()
+        lines = [f"name = {_toml_value(values.pop('name'))}", f"preset = {_toml_value(values.pop('preset'))}"]
+        for section, table in values.items():
+            lines.append(f"\n[{section}]")
+            lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+        return "\n".join(lines) + "\n"
+
+    def digest(self) -> str:
+        """Hash of the resolved spec (sections only: renaming a study changes nothing)."""
+        values = {k: v for k, v in self.to_dict().items() if k not in ("name", "preset")}
+        return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    return json.dumps(str(value))
+
+
+def _coerce(section: str, cls: type, values: dict[str, Any], source: str) -> Any:
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(f"{source}: unknown field(s) {', '.join(f'{section}.{u}' for u in unknown)}; "
+                          f"[{section}] has {', '.join(known)}")
+    out = {}
+    for name, value in values.items():
+        kind = known[name].type
+        where = f"{source}: {section}.{name}"
+        if kind.startswith("tuple"):
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{where} must be a list, got {value!r}")
+            inner = kind[len("tuple["):-len(", ...]")]
+            value = tuple(_scalar(where, inner, v) for v in value)
+        else:
+            value = _scalar(where, kind, value)
+        out[name] = value
+    return cls(**out)
+
+
+def _scalar(where: str, kind: str, value: Any) -> Any:
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+        return float(value)
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    raise AssertionError(f"spec field type {kind} not handled")
+
+
+def _check(spec: StudySpec, source: str) -> StudySpec:
+    """Range checks, each naming its field."""
+    def bad(name: str, why: str) -> ConfigError:
+        return ConfigError(f"{source}: {name} {why}")
+
+    d, g, b, w, r, e, x = spec.data, spec.grid, spec.budgets, spec.window, spec.recipe, spec.evaluation, spec.execution
+    if d.shards and d.sources:
+        raise bad("data.shards", "and data.sources are exclusive: give prepared shards or sources to prepare")
+    for name in ("synth_scenarios",):
+        if getattr(d, name) < 1:
+            raise bad(f"data.{name}", f"must be >= 1, got {getattr(d, name)}")
+    for name in ("max_agents", "max_roadgraph_segments", "max_traffic_lights", "workers", "synth_seed"):
+        if getattr(d, name) < 0:
+            raise bad(f"data.{name}", f"must be >= 0, got {getattr(d, name)}")
+    if not d.synth_segment_seconds >= 1.2:
+        raise bad("data.synth_segment_seconds", f"must be >= 1.2, got {d.synth_segment_seconds}")
+    if not d.window_stride_s >= 0:
+        raise bad("data.window_stride_s", f"must be >= 0 (0: one example per scene), got {d.window_stride_s}")
+    if not 0 < d.val_fraction < 1:
+        raise bad("data.val_fraction", f"must be in (0, 1), got {d.val_fraction}")
+    from motionscale.examples.config import PRESETS
+    if d.example_preset not in PRESETS:
+        raise bad("data.example_preset", f"must be one of {sorted(PRESETS)}, got {d.example_preset!r}")
+    for name in ("ratio", "width_multiple", "min_layers", "sizes_per_budget"):
+        if getattr(g, name) < 1:
+            raise bad(f"grid.{name}", f"must be >= 1, got {getattr(g, name)}")
+    if g.max_layers < g.min_layers:
+        raise bad("grid.max_layers", f"({g.max_layers}) must be >= grid.min_layers ({g.min_layers})")
+    if g.sizes_per_budget < 3:
+        raise bad("grid.sizes_per_budget", f"must be >= 3 (a parabola needs 3 sizes), got {g.sizes_per_budget}")
+    if g.heads < 0:
+        raise bad("grid.heads", f"must be >= 0, got {g.heads}")
+    if not b.flops:
+        raise bad("budgets.flops", "must list at least one budget")
+    if any(not c > 0 for c in b.flops) or len(set(b.flops)) != len(b.flops):
+        raise bad("budgets.flops", f"must be distinct numbers > 0, got {list(b.flops)}")
+    for name in ("guess_params", "guess_compute", "half_width_decades"):
+        if not getattr(w, name) > 0:
+            raise bad(f"window.{name}", f"must be > 0, got {getattr(w, name)}")
+    if w.widen_sizes < 0 or w.max_widenings < 0:
+        raise bad("window.widen_sizes" if w.widen_sizes < 0 else "window.max_widenings", "must be >= 0")
+    if r.batch < 1 or r.warmup_steps < 0 or r.log_every < 1 or r.eval_batches < 0:
+        raise bad("recipe.batch/warmup_steps/log_every/eval_batches", "out of range (batch, log_every >= 1; others >= 0)")
+    if not 0 < r.min_lr <= r.peak_lr:
+        raise bad("recipe.min_lr", f"({r.min_lr}) must be in (0, recipe.peak_lr = {r.peak_lr}]")
+    if not 0 <= r.warmup_cap < 1:
+        raise bad("recipe.warmup_cap", f"must be in [0, 1), got {r.warmup_cap}")
+    if r.precision not in ("auto", "fp32", "bf16"):
+        raise bad("recipe.precision", f"must be auto, fp32 or bf16, got {r.precision!r}")
+    if not r.max_epochs > 0:
+        raise bad("recipe.max_epochs", f"must be > 0, got {r.max_epochs}")
+    if e.open_loop not in OPEN_LOOP_CHOICES:
+        raise bad("evaluation.open_loop", f"must be one of {', '.join(OPEN_LOOP_CHOICES)}, got {e.open_loop!r}")
+    if e.rollouts < 1 or e.modes < 1 or e.max_examples < 1 or e.plot_examples < 0:
+        raise bad("evaluation.rollouts/modes/max_examples", "must be >= 1 (plot_examples >= 0)")
+    if e.modes > e.rollouts:
+        raise bad("evaluation.modes", f"({e.modes}) must not exceed evaluation.rollouts ({e.rollouts})")
+    if not spec.seeds.seeds or len(set(spec.seeds.seeds)) != len(spec.seeds.seeds) or min(spec.seeds.seeds) < 0:
+        raise bad("seeds.seeds", f"must be distinct integers >= 0, got {list(spec.seeds.seeds)}")
+    if x.executor not in EXECUTORS:
+        raise bad("execution.executor", f"must be one of {', '.join(EXECUTORS)}, got {x.executor!r}")
+    for name in ("threads_per_run",):
+        if getattr(x, name) < 0:
+            raise bad(f"execution.{name}", "must be >= 0")
+    for name in ("slurm_timeout_min", "slurm_cpus_per_run", "slurm_array_parallelism"):
+        if getattr(x, name) < 1:
+            raise bad(f"execution.{name}", f"must be >= 1, got {getattr(x, name)}")
+    if x.slurm_gpus_per_run < 0 or x.slurm_max_requeues < 0:
+        raise bad("execution.slurm_gpus_per_run/slurm_max_requeues", "must be >= 0")
+    return spec
+
+
+OPEN_LOOP_CHOICES = ("all", "none", "largest-budget")
+EXECUTORS = ("local", "slurm")
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # A CPU mini-study sized for <= 20 minutes on 2 cores: tiny models (2k-60k params), small scene
+    # inputs (E = 169), batch 32, three budgets an octave apart, SUMO data for <= 4 epochs.
+    "cpu-mini": {
+        "data": {"synth_scenarios": 400, "synth_segment_seconds": 20.0},
+        "grid": {"ratio": 16, "width_multiple": 4, "sizes_per_budget": 5, "max_layers": 4},
+        "budgets": {"flops": [2.5e11, 5e11, 1e12]},
+        "window": {"guess_params": 1.2e4, "guess_compute": 5e11, "guess_exponent": 0.63, "half_width_decades": 0.55,
+                   "widen_sizes": 1, "max_widenings": 1},
+        "recipe": {"batch": 32, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 4.0,
+                   "precision": "auto"},
+        "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 48, "plot_examples": 1},
+        "execution": {"threads_per_run": 1},
+    },
+    # The report's grid (§4): 7 budgets over two decades, 12 sizes each (84 models, 900k-118M
+    # params, ratio 16), batch 512, 3000 warm-up steps, peak 2e-4 -> 2e-5, the paper examples.
+    "paper": {
+        "data": {"example_preset": "paper", "window_stride_s": 1.5, "max_agents": 0, "max_roadgraph_segments": 0,
+                 "max_traffic_lights": 0, "synth_scenarios": 100000, "synth_segment_seconds": 30.0},
+        "grid": {"ratio": 16, "width_multiple": 64, "sizes_per_budget": 12, "max_layers": 48},
+        "budgets": {"flops": [2e17, 5e17, 1e18, 2e18, 5e18, 1e19, 3e19]},
+        "window": {"guess_params": 1e7, "guess_compute": 2e18, "guess_exponent": 0.63, "half_width_decades": 0.9,
+                   "widen_sizes": 2, "max_widenings": 2},
+        "recipe": {"batch": 512, "peak_lr": 2e-4, "min_lr": 2e-5, "warmup_steps": 3000, "max_epochs": 4.0,
+                   "precision": "bf16"},
+        "evaluation": {"open_loop": "all", "rollouts": 64, "modes": 12, "max_examples": 2000, "plot_examples": 2},
+        "execution": {"executor": "slurm", "threads_per_run": 0, "slurm_gpus_per_run": 1},
+    },
+}
+
+
+def build_spec(values: dict[str, Any], source: str = "spec") -> StudySpec:
+    """A checked spec from a parsed TOML table (``preset`` first, then the tables field by field)."""
+    values = dict(values)
+    name = values.pop("name", "study")
+    preset = values.pop("preset", "")
+    if not isinstance(name, str) or not isinstance(preset, str):
+        raise ConfigError(f"{source}: name and preset must be strings")
+    unknown = sorted(set(values) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown section(s) or field(s) {', '.join(unknown)}; "
+                          f"sections are name, preset, {', '.join(f'[{s}]' for s in SECTIONS)}")
+    base: dict[str, dict[str, Any]] = {}
+    if preset:
+        if preset not in PRESETS:
+            raise ConfigError(f"{source}: preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+        base = {k: dict(v) for k, v in PRESETS[preset].items()}
+    sections = {}
+    for section, cls in SECTIONS.items():
+        table = values.get(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: [{section}] must be a table")
+        sections[section] = _coerce(section, cls, {**base.get(section, {}), **table}, source)
+    return _check(StudySpec(name=name, preset=preset, **sections), source)
+
+
+def load_spec(path: str | os.PathLike) -> StudySpec:
+    """Read and check a study spec TOML file (:class:`ConfigError` naming the file and field)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the study spec: {getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        values = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return build_spec(values, str(path))
+
+
+def preset_spec(name: str) -> StudySpec:
+    """The preset ``name`` as a spec."""
+    if name not in PRESETS:
+        raise ConfigError(f"--preset must be one of {', '.join(PRESETS)}, got {name!r}")
+    return build_spec({"name": name, "preset": name}, f"preset {name}")
