@@ -61,6 +61,10 @@ class ConfigError(MotionscaleError):
     """An unknown or out-of-range configuration setting; the message names the field."""
 
 
+class LockedError(MotionscaleError):
+    """A folder another live process is writing (its lock is held); names the holder."""
+
+
 class OutputError(MotionscaleError):
     """An output path that cannot be written: a file where a folder is needed or the reverse, a
     path below a file, or a folder without write permission. Names the option and the path."""

@@ -1,4 +1,5 @@
-"""Atomic file writes: readers never see a half-written file, an interrupted write leaves none."""
+"""Atomic file writes (readers never see a half-written file, an interrupted write leaves none),
+JSON read/write on top of them, and folder locks."""
 
 from __future__ import annotations
 
@@ -34,3 +35,57 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def write_json(path: str | os.PathLike, value) -> None:
+    """Write ``value`` as indented JSON (with a final newline), atomically."""
+    import json
+
+    with atomic_write(path, "w") as handle:
+        json.dump(value, handle, indent=2)
+        handle.write("\n")
+
+
+def read_json(path: str | os.PathLike, what: str):
+    """The JSON value in ``path``, or a :class:`~motionscale.errors.DataError` naming the file
+    and what it should have been (``what``, e.g. "the run's config")."""
+    import json
+
+    from motionscale.errors import DataError
+
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"cannot read {what}: {getattr(exc, 'strerror', None) or exc}", path=path) from None
+
+
+@contextlib.contextmanager
+def exclusive_lock(folder: str | os.PathLike, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on ``folder`` (a ``.lock`` file in it, flock'd) while the block
+    runs, so that two processes cannot write one run, study or data folder at once. A second
+    process gets a :class:`~motionscale.errors.LockedError` naming the holder's pid and command.
+    The lock goes with the process: a killed holder leaves no stale lock."""
+    import fcntl
+    import sys
+
+    from motionscale.errors import LockedError
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / ".lock"
+    handle = open(path, "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "another process"
+        handle.close()
+        raise LockedError(f"{what} {folder} is in use by {holder}; wait for it or use another folder") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"pid {os.getpid()} ({' '.join(sys.argv)[:200]})\n")
+    handle.flush()
+    try:
+        yield
+    finally:
+        handle.close()  # releases the flock

@@ -157,7 +157,7 @@ def test_model_evaluation_is_deterministic_for_a_seed(model_result):
 
 
 def test_modes_are_sane(sumo_run):
-    from motionscale.train.trainer import load_trained_model
+    from motionscale.train.checkpoint import load_trained_model
 
     model, config = load_trained_model(sumo_run["run"])
     data = open_eval_data([str(sumo_run["shards"])], config)
@@ -183,7 +183,7 @@ def test_modes_are_sane(sumo_run):
 
 
 def test_sampling_in_memory_bounded_chunks_is_reproducible(sumo_run):
-    from motionscale.train.trainer import load_trained_model
+    from motionscale.train.checkpoint import load_trained_model
 
     assert rollout_chunks(4, 64, 1000, 40_000) == [10] * 6 + [4]
     assert rollout_chunks(4, 8, 1000, 10**9) == [8]

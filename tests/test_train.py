@@ -3,6 +3,7 @@ equivalence, divergence handling, run-directory rules."""
 
 import json
 import os
+from dataclasses import dataclass
 import signal
 import subprocess
 import sys
@@ -14,9 +15,10 @@ import torch
 
 from motionscale.cli import main
 from motionscale.errors import MotionscaleError
-from motionscale.train import trainer as trainer_module
+from motionscale.train import step as step_module
 from motionscale.train.config import TrainConfig
-from motionscale.train.trainer import TrainingDiverged, load_trained_model, train
+from motionscale.train.checkpoint import load_trained_model
+from motionscale.train.trainer import TrainingDiverged, train
 
 CLI = [sys.executable, "-m", "motionscale.cli"]
 
@@ -129,7 +131,7 @@ def test_two_ddp_ranks_match_one(shards, tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(shards, tmp_path, monkeypatch):
-    real = trainer_module.batch_loss_sums
+    real = step_module.batch_loss_sums
     calls = {"n": 0}
 
     def poisoned(logits, batch):
@@ -139,9 +141,135 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(shards, tmp_path, mon
             sums["all"] = sums["all"] * float("nan")
         return sums
 
-    monkeypatch.setattr(trainer_module, "batch_loss_sums", poisoned)
+    monkeypatch.setattr(step_module, "batch_loss_sums", poisoned)
     with pytest.raises(TrainingDiverged, match="step 4"):
         train(tiny(shards, tmp_path / "run", checkpoint_every=2, eval_every=100), progress=False)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert state["step"] == 4
     assert all(torch.isfinite(p).all() for p in state["model"].values())
+
+
+# -- what a run guarantees (issue 13): nothing lost, nothing silently wrong ------------------------
+
+@dataclass
+class Done:
+    returncode: int
+    stderr: str
+
+
+@pytest.fixture()
+def cli(capsys):
+    """Run a motionscale command in this process (no interpreter start-up per call)."""
+    def run(*argv):
+        capsys.readouterr()
+        code = main([str(a) for a in argv])
+        return Done(code, capsys.readouterr().err)
+    return run
+
+
+def _tiny_args(shards, out, *extra):
+    return ["train", "--data", shards, "--out", out, "--layers", 1, "--width", 16, "--batch", 4, "--budget-flops", 1e15,
+            "--max-steps", 6, "--warmup-steps", 2, "--log-every", 1, "--eval-every", 3, "--checkpoint-every", 3,
+            "--threads", 1, "--quiet", *extra]
+
+
+def test_resuming_a_finished_run_changes_nothing(shards, tmp_path):
+    run = tmp_path / "run"
+    train(tiny(shards, run, max_steps=6), progress=False)
+    before = {name: (run / name).read_bytes() for name in ("summary.json", "metrics.jsonl", "checkpoint.pt")}
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0
+    assert {name: (run / name).read_bytes() for name in before} == before
+
+
+def test_a_run_killed_before_its_summary_gets_the_same_summary(shards, tmp_path):
+    run = tmp_path / "run"
+    original = train(tiny(shards, run, max_steps=6), progress=False)
+    (run / "summary.json").unlink()  # as if killed between the last checkpoint and the summary
+    recomputed = train(load_run_config_for(run), resume=True, progress=False)
+    def comparable(summary):  # NaN (a group without tokens) compares equal as JSON text
+        return json.dumps({k: v for k, v in summary.items() if k not in ("wall_time_s", "examples_per_s")},
+                          sort_keys=True)
+
+    assert comparable(recomputed) == comparable(original)
+    assert recomputed["wall_time_s"] <= original["wall_time_s"]  # the finished attempt's time, not grown
+
+
+def load_run_config_for(run):
+    from motionscale.train.checkpoint import load_run_config
+
+    return load_run_config(run).replace(out=str(run))
+
+
+def test_a_second_process_on_the_same_run_directory_is_refused(shards, tmp_path, cli):
+    from motionscale.io import exclusive_lock
+
+    run = tmp_path / "run"
+    with exclusive_lock(run, "run directory"):  # flock is per open file: this holds it like another process
+        done = cli(*_tiny_args(shards, run))
+    assert done.returncode == 2, done.stderr
+    assert "in use by pid" in done.stderr and str(os.getpid()) in done.stderr
+    assert not (run / "config.json").exists()
+
+
+def test_settings_edited_after_the_start_are_refused_by_name(shards, tmp_path, cli):
+    run = tmp_path / "run"
+    assert cli(*_tiny_args(shards, run)).returncode == 0
+    saved = json.loads((run / "config.json").read_text())
+    for section, key, value, field in (("examples", "tokens", None, "examples.tokens.num_bins"),
+                                       ("train", "budget_flops", 2e15, "train.budget_flops"),
+                                       ("model", "width", 32, "model.width")):
+        edited = json.loads(json.dumps(saved))
+        if key == "tokens":
+            edited["examples"]["tokens"]["num_bins"] = 64
+        else:
+            edited[section][key] = value
+        (run / "config.json").write_text(json.dumps(edited))
+        for argv in (["train", "--resume", run, "--quiet"],
+                     ["evaluate", "--checkpoint", run, "--data", shards, "--rollouts", 2, "--max-examples", 1]):
+            done = cli(*argv)
+            assert done.returncode == 2 and field in done.stderr, (argv[0], field, done.stderr[-500:])
+    (run / "config.json").write_text(json.dumps(saved))
+    assert cli("train", "--resume", run, "--quiet").returncode == 0
+
+
+@pytest.mark.parametrize("content", [b"", b"\x80\x02garbage", None])
+def test_a_damaged_checkpoint_is_one_line(shards, tmp_path, content, cli):
+    run = tmp_path / "run"
+    assert cli(*_tiny_args(shards, run, "--max-steps", 3)).returncode == 0
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2] if content is None else content)
+    for argv in (["train", "--resume", run, "--quiet"], ["evaluate", "--checkpoint", run, "--data", shards]):
+        done = cli(*argv)
+        assert done.returncode == 2 and "checkpoint.pt" in done.stderr and len(done.stderr.splitlines()) == 1, done.stderr
+
+
+@pytest.mark.parametrize("budget, message", [(1e30, "more than 1e+08"), (1.0, "less than half of one step")])
+def test_absurd_budgets_are_refused(shards, tmp_path, budget, message, cli):
+    done = cli("train", "--data", shards, "--out", tmp_path / "run", "--layers", 1, "--width", 16,
+                "--budget-flops", budget, "--quiet")
+    assert done.returncode == 2 and message in done.stderr and "train.budget_flops" in done.stderr
+
+
+def test_sigint_saves_a_checkpoint_and_the_run_resumes_to_the_same_metrics(shards, tmp_path):
+    args = ["--data", str(shards), "--layers", "1", "--width", "16", "--batch", "4", "--budget-flops", "1e15",
+            "--max-steps", "40", "--warmup-steps", "2", "--log-every", "1", "--eval-every", "10",
+            "--checkpoint-every", "1000", "--threads", "1", "--quiet"]
+    reference, stopped = tmp_path / "reference", tmp_path / "stopped"
+    subprocess.run(CLI + ["train", *args, "--out", str(reference)], check=True, capture_output=True)
+    proc = subprocess.Popen(CLI + ["train", *args, "--out", str(stopped)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(train_losses(stopped) if (stopped / "metrics.jsonl").exists() else []) < 12:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "checkpoint saved" in err, err
+    state = torch.load(stopped / "checkpoint.pt", weights_only=False)
+    assert 12 <= state["step"] < 40  # saved where it stopped, not at a step cadence (every 1000)
+    subprocess.run(CLI + ["train", "--resume", str(stopped), "--quiet"], check=True, capture_output=True)
+
+    def lines(run):  # every field but the wall-clock throughput
+        return [{k: v for k, v in json.loads(line).items() if k != "examples_per_s"}
+                for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+    assert lines(stopped) == lines(reference)

@@ -54,7 +54,7 @@ def _load_model(args: argparse.Namespace):
 
     from motionscale.errors import ConfigError
     from motionscale.predict.predictors import ModelPredictor
-    from motionscale.train.trainer import load_trained_model
+    from motionscale.train.checkpoint import load_trained_model
 
     if args.preset:
         raise ConfigError("--preset is for baselines; a model is evaluated with its run's example config")

@@ -29,6 +29,7 @@ HELP = {
     "eval_every": "steps between validation passes (0: 5 per run)",
     "eval_batches": "validation batches per pass (0: the whole split)",
     "checkpoint_every": "steps between checkpoints (0: 10 per run)",
+    "checkpoint_every_s": "also checkpoint when this many seconds passed since the last one (0: off)",
     "log_every": "steps between metric lines",
     "num_workers": "DataLoader worker processes",
     "device": "auto, cpu or cuda",
@@ -43,7 +44,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Plan the run from the budget, train, evaluate, checkpoint, and print the summary."""
     from motionscale.errors import ConfigError
     from motionscale.train.config import from_dict, load_config_file
-    from motionscale.train.trainer import load_run_config, train
+    from motionscale.train.checkpoint import load_run_config
+    from motionscale.train.trainer import train
 
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                  if getattr(args, f.name) is not None}

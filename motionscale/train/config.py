@@ -53,6 +53,7 @@ class TrainConfig:
     eval_every: int = 0
     eval_batches: int = 0
     checkpoint_every: int = 0
+    checkpoint_every_s: float = 900.0
     log_every: int = 10
     num_workers: int = 0
     device: str = "auto"
@@ -71,7 +72,8 @@ class TrainConfig:
                 raise ConfigError(f"train.{name} must be an integer, got {value!r}")
             if value < (1 if name in positive else 0):
                 raise ConfigError(f"train.{name} must be {'>= 1' if name in positive else '>= 0'}, got {value}")
-        for name in ("budget_flops", "peak_lr", "min_lr", "weight_decay", "grad_clip", "beta1", "beta2", "warmup_cap"):
+        for name in ("budget_flops", "peak_lr", "min_lr", "weight_decay", "grad_clip", "beta1", "beta2", "warmup_cap",
+                     "checkpoint_every_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"train.{name} must be a finite number, got {value!r}")
@@ -81,6 +83,8 @@ class TrainConfig:
             raise ConfigError(f"train.min_lr ({self.min_lr}) must be in (0, peak_lr = {self.peak_lr}]")
         if not 0 <= self.warmup_cap < 1:
             raise ConfigError(f"train.warmup_cap must be in [0, 1) (0: no cap), got {self.warmup_cap}")
+        if self.checkpoint_every_s < 0:
+            raise ConfigError(f"train.checkpoint_every_s must be >= 0 (0: by steps only), got {self.checkpoint_every_s}")
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ConfigError("train.weight_decay and train.grad_clip must be >= 0")
         if not (0 <= self.beta1 < 1 and 0 <= self.beta2 < 1):

@@ -1,0 +1,194 @@
+"""A run directory and its checkpoint: what is saved, how it is read back, and what is refused.
+
+    config.json      the resolved settings: train, examples, model, plan (written once)
+    metrics.jsonl    one JSON object per logged step / validation pass
+    tb/              TensorBoard event files with the same scalars
+    checkpoint.pt    the last good state, written atomically
+    summary.json     written when the run is complete
+    .lock            held by the process training the run
+
+The checkpoint stores model, optimiser, loader position, RNG state, the loss window, the last
+logged losses and a copy of the settings that decide the result. Reading a run compares that copy
+with config.json, so an edited config (token bins, model size, budget) is refused by field name
+instead of silently giving other numbers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from motionscale.errors import MotionscaleError
+from motionscale.io import atomic_write, read_json, write_json
+from motionscale.model.config import ModalitySpec, ModelConfig
+from motionscale.train.config import TrainConfig, from_dict
+from motionscale.train.events import EventWriter
+
+RUNTIME_SETTINGS = ("data", "out", "threads", "num_workers", "device", "compile", "log_every", "eval_every",
+                    "eval_batches", "checkpoint_every", "checkpoint_every_s")
+"""Train settings that may change between attempts of a run without changing its result (where it
+runs, how often it logs); every other setting is part of the run's identity."""
+
+
+class RunDirectory:
+    """Paths and atomic writers of one run directory."""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self.config = self.root / "config.json"
+        self.metrics = self.root / "metrics.jsonl"
+        self.checkpoint = self.root / "checkpoint.pt"
+        self.summary = self.root / "summary.json"
+        self.tensorboard = self.root / "tb"
+
+    def write_json(self, path: Path, value: Any) -> None:
+        """Write ``value`` as indented JSON, atomically."""
+        write_json(path, value)
+
+    def saved_config(self) -> dict[str, Any]:
+        """config.json as written when the run started."""
+        return read_json(self.config, "the run's config")
+
+    def save_checkpoint(self, state: dict[str, Any]) -> None:
+        """Write the checkpoint atomically: a kill mid-write leaves the previous one intact."""
+        with atomic_write(self.checkpoint, "wb") as handle:
+            torch.save(state, handle)
+
+    def load_checkpoint(self, device: str | torch.device = "cpu") -> dict[str, Any]:
+        """The checkpoint, or one line saying why it cannot be used (missing, empty, truncated,
+        not a checkpoint, settings differing from config.json)."""
+        if not self.checkpoint.exists():
+            raise MotionscaleError(f"{self.root}: no checkpoint")
+        try:
+            state = torch.load(self.checkpoint, map_location=device, weights_only=False)
+        except Exception as exc:  # torch raises several types for damaged files
+            raise MotionscaleError(f"{self.checkpoint}: not a readable checkpoint ({type(exc).__name__}: "
+                                   f"{str(exc).splitlines()[0] if str(exc) else 'empty or truncated'})") from None
+        if not isinstance(state, dict) or "model" not in state or "settings" not in state:
+            raise MotionscaleError(f"{self.checkpoint}: not a motionscale checkpoint of this version")
+        check_settings(state["settings"], run_settings(self.saved_config()), self.config)
+        return state
+
+    def truncate_metrics(self, last_step: int) -> None:
+        """Drop metric lines logged after ``last_step`` (written by a run killed past its checkpoint)."""
+        if not self.metrics.exists():
+            return
+        kept = []
+        for line in self.metrics.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a line cut short by the kill: everything after it is lost anyway
+            if record.get("step", 0) <= last_step:
+                kept.append(line)
+        with atomic_write(self.metrics, "w") as handle:
+            handle.write("".join(k + "\n" for k in kept))
+
+
+class MetricsLog:
+    """Appends JSON lines and TensorBoard scalars (rank 0 only)."""
+
+    def __init__(self, run: RunDirectory) -> None:
+        self._file = open(run.metrics, "a")
+        self._events = EventWriter(run.tensorboard)
+
+    def log(self, record: dict[str, Any]) -> None:
+        """Write one record (must hold ``step``)."""
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        scalars = {k: v for k, v in record.items() if isinstance(v, (int, float)) and k != "step"}
+        self._events.scalars(record["step"], scalars)
+
+    def close(self) -> None:
+        """Close both files."""
+        self._file.close()
+        self._events.close()
+
+
+def run_settings(saved: dict[str, Any]) -> dict[str, Any]:
+    """The settings of a config.json that decide a run's result: train settings other than
+    :data:`RUNTIME_SETTINGS`, the example config and the model config."""
+    train = {k: v for k, v in saved.get("train", {}).items() if k not in RUNTIME_SETTINGS}
+    return {"train": train, "examples": saved.get("examples"), "model": saved.get("model")}
+
+
+def settings_hash(settings: dict[str, Any]) -> str:
+    """A short stable hash of :func:`run_settings`."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _first_difference(a: Any, b: Any, where: str) -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b), key=str):
+            found = _first_difference(a.get(key), b.get(key), f"{where}.{key}" if where else str(key))
+            if found:
+                return found
+        return None
+    return None if a == b else f"{where}: checkpoint {a!r}, config.json {b!r}"
+
+
+def check_settings(checkpointed: dict[str, Any], current: dict[str, Any], config_path: Path) -> None:
+    """Refuse settings that differ from the ones the checkpoint was trained with, naming the first
+    field that differs."""
+    if settings_hash(checkpointed) == settings_hash(current):
+        return
+    difference = _first_difference(checkpointed, current, "")
+    raise MotionscaleError(f"{config_path}: the run's settings were changed after it started ({difference}); "
+                           "restore them, or start a new run")
+
+
+@dataclass(frozen=True)
+class LoadedRun:
+    """A run read back: its model (eval mode, on the requested device), example config, train
+    config and the step of its checkpoint."""
+
+    model: torch.nn.Module
+    examples: Any
+    train: TrainConfig
+    step: int
+
+
+def model_config_from_saved(saved: dict[str, Any], path: Path) -> ModelConfig:
+    """The ModelConfig stored in a run's config.json."""
+    fields = dict(saved["model"])
+    fields["modalities"] = {name: ModalitySpec(**spec) for name, spec in fields["modalities"].items()}
+    try:
+        return ModelConfig(**fields)
+    except TypeError as exc:
+        raise MotionscaleError(f"{path}: the model settings are not this version's ({exc})") from None
+
+
+def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> LoadedRun:
+    """Read a run's model from its last checkpoint, after checking the checkpoint against config.json."""
+    from motionscale.model.motionlm import MotionLM
+    from motionscale.shards.store import config_from_dict
+
+    run = RunDirectory(run_dir)
+    saved = run.saved_config()
+    model = MotionLM(model_config_from_saved(saved, run.config))
+    state = run.load_checkpoint(device)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise MotionscaleError(f"{run.checkpoint}: the weights do not fit the model of {run.config}: "
+                               f"{str(exc).strip().splitlines()[0]}") from None
+    return LoadedRun(model.to(device).eval(), config_from_dict(saved["examples"]),
+                     from_dict(saved["train"], source=str(run.config)), int(state["step"]))
+
+
+def load_trained_model(run_dir: str | os.PathLike, device: str | torch.device = "cpu"):
+    """``(model, example_config)`` of a run's last checkpoint, the model in eval mode."""
+    loaded = load_run(run_dir, device)
+    return loaded.model, loaded.examples
+
+
+def load_run_config(run_dir: str | os.PathLike) -> TrainConfig:
+    """The TrainConfig saved in a run directory."""
+    run = RunDirectory(run_dir)
+    return from_dict(run.saved_config()["train"], source=str(run.config))
