@@ -4,6 +4,7 @@ scenario files — minADE / minFDE / wADE per agent group and the WOMD motion me
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 HELP = {
     "checkpoint": "run directory of `motionscale train` (its last checkpoint and example config)",
@@ -34,33 +35,33 @@ HELP = {
 }
 
 
-def _device(name: str) -> str:
+@contextlib.contextmanager
+def _torch_threads(threads: int):
+    """torch's CPU threads set to ``threads`` (0: unchanged) for the block, then restored, so an
+    in-process caller keeps its own setting."""
+    if not threads:
+        yield
+        return
     import torch
 
-    from motionscale.errors import ConfigError
-
-    if name not in ("auto", "cpu", "cuda"):
-        raise ConfigError(f"--device must be auto, cpu or cuda, got {name!r}")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda but no CUDA device is available")
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _load_model(args: argparse.Namespace):
     """(ModelPredictor, its example config, description) of ``--checkpoint``."""
-    import torch
-
     from motionscale.errors import ConfigError
     from motionscale.predict.predictors import ModelPredictor
     from motionscale.train.checkpoint import load_trained_model
+    from motionscale.train.runtime import pick_device
 
     if args.preset:
         raise ConfigError("--preset is for baselines; a model is evaluated with its run's example config")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = _device(args.device)
+    device = str(pick_device(args.device))
     model, config = load_trained_model(args.checkpoint, device)
     predictor = ModelPredictor(model, config, rollouts=args.rollouts, top_p=args.top_p, temperature=args.temperature,
                                seed=args.seed, device=device, memory_mb=args.memory_mb, threshold=args.threshold,
@@ -142,7 +143,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     is_model = description["name"] == "model"
     total = data.total if args.max_examples is None else min(data.total or args.max_examples, args.max_examples)
     start = time.perf_counter()
-    with tqdm(total=total, unit="example", desc="evaluate", disable=args.no_progress, file=sys.stderr) as bar:
+    with tqdm(total=total, unit="example", desc="evaluate", disable=args.no_progress, file=sys.stderr) as bar, \
+            _torch_threads(args.threads if is_model else 0):
         result = run_evaluation(data.items(), predictor, config=config, modes=args.modes, womd_modes=args.womd_modes,
                                 batch_size=args.batch, max_examples=args.max_examples, agents=args.agents,
                                 keep_for_plots=args.plot_examples if args.plots else 0, progress=bar)

@@ -24,7 +24,8 @@ from motionscale.tokens.tokenizer import VerletTokenizer
 class EvalData:
     """An evaluation set: ``kind`` is ``shards`` or ``scenarios``; ``config`` the example config;
     ``total`` the number of examples when known in advance (shards), else None; ``skipped``
-    counts scene windows without an example by skip reason (filled while iterating)."""
+    counts scene windows without an example by skip reason (filled by the latest pass of
+    :meth:`items`)."""
 
     path: str
     kind: str
@@ -39,6 +40,7 @@ class EvalData:
         from motionscale.data.sources import read_scenes
 
         tokenizer = VerletTokenizer(self.config.tokens)
+        self.skipped.clear()  # each pass counts afresh
         for scene in read_scenes(self.sources):
             if self._validation is None:
                 results = build_examples(scene, self.config)

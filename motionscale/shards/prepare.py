@@ -36,13 +36,11 @@ from motionscale.shards.store import (
     UNITS_DIR,
     config_hash,
     config_to_dict,
-    read_json,
     record_dtype,
     split_of,
-    write_json,
     write_shard,
 )
-from motionscale.io import atomic_write
+from motionscale.io import atomic_write, read_json, write_json
 
 MAX_SKIP_DETAILS = 20
 """Skip detail lines kept per unit and in the manifest (the counts are always complete)."""
@@ -158,7 +156,7 @@ def _finished(unit: Unit, out: Path) -> dict | None:
     path = out / UNITS_DIR / unit.record_name
     if not path.is_file():
         return None
-    record = read_json(path)
+    record = read_json(path, "a prepare unit record")
     if record.get("sources") != list(unit.files):
         return None
     if not all((out / SHARDS_DIR / s["file"]).is_file() for s in record["shards"]):
@@ -171,7 +169,7 @@ def _check_plan(out: Path, plan: dict) -> dict | None:
     path = out / MANIFEST
     if not path.is_file():
         return None
-    old = read_json(path)
+    old = read_json(path, "the shards manifest")
     differs = [k for k in PLAN_KEYS if old.get(k) != plan[k]]
     if differs:
         shown = "; ".join(

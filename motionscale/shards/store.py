@@ -29,7 +29,7 @@ import numpy as np
 
 from motionscale.errors import ConfigError, DataError
 from motionscale.examples.config import ExampleConfig
-from motionscale.io import atomic_write
+from motionscale.io import atomic_write, read_json
 from motionscale.tokens.tokenizer import TokenizerConfig
 
 FORMAT_NAME = "motionscale-shards"
@@ -106,24 +106,6 @@ def write_shard(path: Path, examples: Sequence[Mapping[str, np.ndarray]], dtype:
         records[name] = np.stack([e[name] for e in examples])
     with atomic_write(path, "wb") as handle:
         np.lib.format.write_array(handle, records, allow_pickle=False)
-
-
-def read_json(path: Path) -> dict:
-    """A JSON object from ``path``; a typed error naming the file if it is unreadable."""
-    try:
-        with open(path) as handle:
-            return json.load(handle)
-    except FileNotFoundError:
-        raise DataError("file not found", path=path) from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(f"unreadable JSON: {exc}", path=path) from None
-
-
-def write_json(path: Path, data: Mapping[str, Any]) -> None:
-    """Write ``data`` atomically as indented JSON."""
-    with atomic_write(path, "w") as handle:
-        json.dump(data, handle, indent=2)
-        handle.write("\n")
 
 
 class ShardSet:
@@ -244,7 +226,7 @@ def open_shards(root: str | os.PathLike) -> ShardSet:
     format version this code reads.
     """
     root = Path(root)
-    manifest = read_json(root / MANIFEST)
+    manifest = read_json(root / MANIFEST, "the shards manifest")
     if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
         raise DataError(f"not a {FORMAT_NAME} v{FORMAT_VERSION} manifest (format {manifest.get('format')!r}, "
                         f"version {manifest.get('format_version')!r})", path=root / MANIFEST)
