@@ -10,7 +10,6 @@ with the same --out picks up where an interrupted one stopped.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 DEMO_INPUTS = ["--max-agents", "32", "--max-roadgraph-segments", "128", "--max-traffic-lights", "8"]
@@ -21,18 +20,18 @@ def _stage(title: str) -> None:
     print(f"\n== {title} ==", flush=True)
 
 
-def comparison_table(reports: dict[str, dict]) -> str:
-    """Side-by-side minADE / minFDE / wADE per agent group and 8 s WOMD metrics of evaluate reports."""
+def comparison_table(reports: dict) -> str:
+    """Side-by-side minADE / minFDE / wADE per agent group and 8 s WOMD metrics of
+    :class:`~motionscale.evaluate.results.EvaluationReport` s."""
     names = list(reports)
     lines = [f"{'':<22}" + "".join(f"{n:>20}" for n in names)]
-    groups = reports[names[0]]["metrics"]["displacement"]
-    for group in groups:
+    for group in reports[names[0]].metrics.displacement:
         for metric in ("min_ade", "min_fde", "wade"):
-            values = [reports[n]["metrics"]["displacement"][group].get(metric) for n in names]
+            values = [getattr(reports[n].metrics.displacement[group], metric) for n in names]
             lines.append(f"{group + ' ' + metric:<22}" + "".join(f"{v:>20.3f}" if v is not None else f"{'-':>20}" for v in values))
     for kind in ("vehicle", "pedestrian", "cyclist"):
         for metric in ("miss_rate", "mean_average_precision"):
-            values = [reports[n]["metrics"]["womd"]["by_type"][kind]["8s"][metric] for n in names]
+            values = [getattr(reports[n].metrics.womd[kind]["8s"], metric) for n in names]
             lines.append(f"{kind + ' 8s ' + metric.replace('mean_average_precision', 'mAP'):<22}"
                          + "".join(f"{v:>20.3f}" for v in values))
     return "\n".join(lines)
@@ -81,7 +80,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if status:
             return status
     _stage("model vs constant velocity (validation split)")
-    reports = {name: json.loads((evaluations / f"{file}.json").read_text())
+    from motionscale.evaluate.results import EvaluationReport
+
+    reports = {name: EvaluationReport.read(evaluations / f"{file}.json")
                for name, file in (("model", "model"), ("constant velocity", "constant_velocity"))}
     print(comparison_table(reports))
     print(f"\ndone: {out}/scene.png, {evaluations}/plots/, run directory {run} (summary.json, metrics.jsonl, tb/)")

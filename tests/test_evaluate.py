@@ -113,6 +113,13 @@ def test_constant_velocity_reproduces_the_golden_fixture_metrics(capsys, data_di
     assert pooled == pytest.approx(womd["by_type"]["vehicle"]["8s"]["min_ade"], abs=1e-6)
     assert disp["all"]["wade"] == pytest.approx(disp["all"]["min_ade"])
     assert disp["all"]["agents"] == len(golden["prediction_ground_truth_indices"][0])
+    # The typed report reads the JSON back whole, and names what the nested keys named.
+    from motionscale.evaluate.results import EvaluationReport
+
+    typed = EvaluationReport.from_dict(report)
+    assert typed.to_dict() == report
+    assert typed.metrics.womd["vehicle"]["8s"].min_ade == womd["by_type"]["vehicle"]["8s"]["min_ade"]
+    assert typed.metrics.displacement["all"].agents == disp["all"]["agents"]
 
 
 def test_baselines_on_every_real_sample_and_plots(capsys, data_dir, tmp_path):

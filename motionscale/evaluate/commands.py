@@ -119,6 +119,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from motionscale.errors import ConfigError, DataError, check_output_dir, check_output_file
     from motionscale.evaluate.evaluator import run_evaluation, summarize
+    from motionscale.evaluate.results import EvaluationReport
     from motionscale.predict.predictors import BaselinePredictor
     from motionscale.evaluate.report import format_report
     from motionscale.evaluate.sources import open_eval_data
@@ -152,10 +153,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         skipped = ", ".join(f"{reason} {n}" for reason, n in sorted(data.skipped.items())) or "no scenes"
         raise DataError(f"no example to evaluate with the {config.name!r} preset (skipped: {skipped})", path=data.path)
     metrics = summarize(result, wall_s=time.perf_counter() - start)
-    report = {
-        "predictor": description,
-        "data": {"path": data.path, "kind": data.kind, "split": "validation" if data.kind == "shards" else None},
-        "settings": {
+    report = EvaluationReport(
+        predictor=description,
+        data={"path": data.path, "kind": data.kind, "split": "validation" if data.kind == "shards" else None},
+        settings={
             "preset": config.name, "horizon_s": config.future_steps / config.tokens.steps_per_second,
             "agents": args.agents, "modes": args.modes if is_model else 1, "womd_modes": args.womd_modes if is_model else 1,
             "rollouts": args.rollouts if is_model else None, "top_p": args.top_p if is_model else None,
@@ -164,12 +165,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "aggregation": args.aggregation if is_model else None,
             "batch": args.batch, "memory_mb": args.memory_mb if is_model else None, "max_examples": args.max_examples,
         },
-        "counts": {"skipped": dict(sorted(data.skipped.items()))},
-        "metrics": metrics,
-    }
-    if args.plots:
-        report["plots"] = _write_plots(args.plots, result.plotted, config)
-    text = json.dumps(report, indent=2)
+        skipped=dict(sorted(data.skipped.items())),
+        metrics=metrics,
+        plots=_write_plots(args.plots, result.plotted, config) if args.plots else [],
+    )
+    text = json.dumps(report.to_dict(), indent=2)
     if args.out:
         with atomic_write(args.out, "w") as handle:
             handle.write(text + "\n")

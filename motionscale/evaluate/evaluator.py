@@ -24,6 +24,7 @@ from motionscale.predict.aggregate import AgentModes
 from motionscale.data.scene import AGENT_GROUPS, agent_group
 from motionscale.errors import ConfigError
 from motionscale.evaluate.frames import future_truth, womd_ground_truth
+from motionscale.evaluate.results import GroupDisplacement, Metrics, WomdMetrics
 from motionscale.examples import SceneExample
 from motionscale.metrics import MotionMetricsAccumulator, average_displacement
 from motionscale.metrics.womd import REPORTED_OBJECT_TYPES
@@ -194,16 +195,13 @@ def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: i
     return result
 
 
-def summarize(result: Evaluation, *, wall_s: float) -> dict:
-    """The JSON-ready metrics of a finished evaluation."""
+def summarize(result: Evaluation, *, wall_s: float) -> Metrics:
+    """The metrics of a finished evaluation."""
     womd = result.womd.result()
-    agents = result.displacement.result()
-    return {
-        "examples": result.examples,
-        "scenes": len(result.scenes),
-        "displacement": agents,
-        "womd": {"breakdown_names": womd["breakdown_names"], "by_type": womd_by_type(womd),
-                 **{k: v for k, v in womd.items() if k != "breakdown_names"}},
-        "timing": {"wall_s": wall_s, "examples_per_s": result.examples / wall_s if wall_s > 0 else None},
-    }
-
+    return Metrics(
+        examples=result.examples, scenes=len(result.scenes),
+        displacement={group: GroupDisplacement(**values) for group, values in result.displacement.result().items()},
+        womd={kind: {h: WomdMetrics(**values) for h, values in horizons.items()}
+              for kind, horizons in womd_by_type(womd).items()},
+        womd_flat={k: [float(x) for x in v] if k != "breakdown_names" else list(v) for k, v in womd.items()},
+        wall_s=wall_s, examples_per_s=result.examples / wall_s if wall_s > 0 else None)
