@@ -17,7 +17,8 @@ spread, with random scores. Prints one JSON object:
 - ``aggregation``: examples/s of NMS + k-means for 1024 rollouts x 8 agents x 16 steps -> 6 modes.
 
 Usage: ``.venv/bin/python bench/metrics.py [--scenarios 44097] [--batch 256]`` (about a minute).
-On a shared machine the numbers are noisy.
+On a shared machine the wall-clock numbers are noisy; ``cpu_seconds`` (the process's CPU time
+for the same pass, one thread) depends much less on the other load, so compare that.
 """
 
 from __future__ import annotations
@@ -73,15 +74,15 @@ def synthetic_batch(rng: np.random.Generator, batch: int) -> dict[str, np.ndarra
     }
 
 
-def run_metrics(batches: list[dict[str, np.ndarray]], num_batches: int) -> tuple[float, dict]:
-    """Seconds to accumulate ``num_batches`` batches (cycling through ``batches``) and compute the
-    result, and the result."""
+def run_metrics(batches: list[dict[str, np.ndarray]], num_batches: int) -> tuple[float, float, dict]:
+    """Wall and CPU seconds to accumulate ``num_batches`` batches (cycling through ``batches``) and
+    compute the result, and the result."""
     accumulator = MotionMetricsAccumulator()
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     for i in range(num_batches):
         accumulator.update(**batches[i % len(batches)])
     result = accumulator.result()
-    return time.perf_counter() - start, result
+    return time.perf_counter() - start, time.process_time() - start_cpu, result
 
 
 def run_per_scenario(batch: dict[str, np.ndarray]) -> float:
@@ -140,7 +141,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     num_batches = max(1, -(-args.scenarios // args.batch))
     batches = [synthetic_batch(rng, args.batch) for _ in range(min(args.distinct_batches, num_batches))]
-    seconds, result = run_metrics(batches, num_batches)
+    seconds, cpu_seconds, result = run_metrics(batches, num_batches)
     scenarios = num_batches * args.batch
     rate = scenarios / seconds
     per_scenario = run_per_scenario(batches[0])
@@ -156,6 +157,8 @@ def main() -> None:
             "scenarios": scenarios,
             "batch": args.batch,
             "seconds": round(seconds, 3),
+            "cpu_seconds": round(cpu_seconds, 3),
+            "scenarios_per_cpu_second": round(scenarios / cpu_seconds, 1),
             "scenarios_per_second": round(rate, 1),
             "womd_validation_seconds": round(WOMD_VALIDATION_SCENARIOS / rate, 1),
             "goal_seconds": 30,
