@@ -217,7 +217,10 @@ def test_recorded_map_has_curved_lanes(urban_run):
         if p.shape[0] < 3 or np.hypot(*(p[-1] - p[0])) < 30:
             continue
         bent.append(_sag(p))
-    assert len(bent) > 20 and np.mean(np.array(bent) > 1.0) > 0.3
+    # Sags are drawn up to 2.5% of a street's length (plus junction jitter): most lanes bend by
+    # decimetres, long ones by metres; netgenerate's own lanes deviate by nothing (~1e-14 m).
+    bent = np.array(bent)
+    assert len(bent) > 20 and np.mean(bent > 0.3) > 0.3 and bent.max() > 1.5
 
 
 @needs_sumo

@@ -88,8 +88,8 @@ class UrbanLevers:
     corridor_share: float = 0.06  # runs on a fast multi-lane road with side-road junctions (as ``highway``)
     grid_share: float = 0.6  # of the other runs on an irregular grid (else random planar 70%, spider 30%)
     block_length: tuple[float, float] = (80.0, 180.0)  # m between grid junctions
-    node_jitter: float = 4.0  # m, standard deviation of the junction offsets
-    curvature: float = 0.05  # largest sideways sag of a street as a share of its length
+    node_jitter: float = 2.0  # m, standard deviation of the junction offsets
+    curvature: float = 0.025  # largest sideways sag of a street as a share of its length
     roundabout_share: float = 0.25  # of the interior 4-arm grid junctions (at most 2 per run)
     street_speed: tuple[float, float] = (11.1, 15.6)  # m/s (40-56 km/h, 25-35 mph)
     arterial_speed: tuple[float, float] = (19.4, 25.0)  # m/s (70-90 km/h), one row and column of a grid
@@ -121,7 +121,7 @@ class UrbanLevers:
     pedestrian_density: tuple[float, float] = (60.0, 150.0)  # departures per hour per km of road
     warmup_seconds: tuple[float, float] = (45.0, 90.0)  # before recording: parked cars are in place by then
     # Scene cutting
-    predict_parked_max: int = 1  # parked cars among the tracks_to_predict (WOMD picks moving ones)
+    predict_parked_max: int = 2  # parked cars among the tracks_to_predict (WOMD picks moving ones)
 
 
 @dataclass(frozen=True)
