@@ -39,7 +39,8 @@ womd_metrics_diff):
      along the last, interior steps the circular mean of the two segment angles; a zero-length
      segment has angle 0);
   4. its length and width are the object's ground-truth values *at that step's track step* as
-     stored: at an invalid step, -1 values (tf.Example) give a 1 m x 1 m box, zeros give no box;
+     stored: at an invalid step, -1 values (tf.Example) give a 1 m x 1 m box, zeros give no box
+     (nor do a length and width of opposite signs);
   5. obstacles are the ground-truth boxes of every other object valid at the current step and at
      that step (the other objects of the joint prediction included, by their ground truth; their
      predictions are never tested against each other);
