@@ -1,6 +1,6 @@
 """WOMD ``Scenario`` protobuf records <-> :class:`~motionscale.data.scene.Scene`.
 
-The interchange format of the toolkit (SPEC §1) is WOMD ``Scenario`` records in TFRecord files;
+The interchange format of the toolkit (docs/formats.md) is WOMD ``Scenario`` records in TFRecord files;
 this module converts one record payload (the bytes inside a TFRecord frame) to a scene and back.
 The round trip is lossless for every field the scene model holds: positions, timestamps, speed
 limits and map points are doubles in WOMD and in the scene; box sizes, heading and velocity are

@@ -1,6 +1,6 @@
 """The evaluation loop: batches of examples -> predicted modes (world frame) -> metrics.
 
-Two populations of modes come from the same prediction (SPEC §5): ``modes`` (K = 12) for minADE,
+Two populations of modes come from the same prediction (docs/evaluate.md): ``modes`` (K = 12) for minADE,
 minFDE and wADE, ``womd_modes`` (K = 6) for the WOMD motion metrics. Both are evaluated for the
 *evaluated agents* of every example: its modeled agents (``modeled/valid``), or only those that
 are also in the scene's ``tracks_to_predict`` (``agents="tracks-to-predict"``, WOMD's challenge

@@ -14,7 +14,7 @@ DEFAULT_MODALITIES: tuple[str, ...] = ("agents", "roadgraph", "traffic_lights")
 
 @dataclass(frozen=True)
 class ExampleConfig:
-    """How a scene and a current step become one fixed-size example (SPEC §1 "Examples")."""
+    """How a scene and a current step become one fixed-size example (docs/examples.md)."""
 
     name: str = "womd"
     """Preset name, recorded for tracing."""
@@ -80,18 +80,6 @@ class ExampleConfig:
     def future_span(self) -> int:
         """Scene steps from the current step to the last target."""
         return self.future_steps * self.action_stride
-
-    def model_inputs(self) -> dict:
-        """The :class:`~motionscale.model.config.ModalitySpec` of every scene input this config
-        builds (rows, steps, feature width), in order: what a model for its examples takes."""
-        from motionscale.examples.modalities import MODALITIES
-        from motionscale.model.config import ModalitySpec
-
-        rows = {"agents": self.max_agents, "roadgraph": self.max_roadgraph_segments,
-                "traffic_lights": self.max_traffic_lights}
-        steps = {"agents": self.history_steps, "roadgraph": 1, "traffic_lights": self.history_steps}
-        return {name: ModalitySpec(feature_dim=len(MODALITIES[name].feature_names), num_elements=rows[name],
-                                   num_steps=steps[name]) for name in self.modalities}
 
     def replace(self, **changes: Any) -> ExampleConfig:
         """A copy with some fields changed (validated again)."""

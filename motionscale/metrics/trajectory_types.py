@@ -1,7 +1,7 @@
 """WOMD trajectory-type buckets (the classes mAP is averaged over), vectorised.
 
 The rule is the one of the official ``ClassifyTrack`` (waymo-open-dataset 1.6.7,
-``metrics/motion_metrics_utils.cc``; SPEC §5): a track is compared between its state at the
+``metrics/motion_metrics_utils.cc``; docs/metrics.md): a track is compared between its state at the
 current step (the *start*) and its last valid future state (the *end*), with the displacement
 ``(dx, dy)`` expressed in the start heading frame (x forward, y left):
 

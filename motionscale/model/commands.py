@@ -11,8 +11,9 @@ def _config_from_args(args: argparse.Namespace):
     from motionscale.model.config import ModalitySpec, ModelConfig
 
     from motionscale.examples.config import preset
+    from motionscale.model.inputs import modalities_for
 
-    overrides = {"modalities": preset(args.preset).model_inputs()}
+    overrides = {"modalities": modalities_for(preset(args.preset))}
     if args.scene_tokens is not None:
         if args.scene_tokens < max(args.agents, 1) + 1:
             raise ConfigError(f"--scene-tokens must be at least --agents + 1 = {args.agents + 1} "

@@ -15,6 +15,7 @@ from torch import Tensor
 
 from motionscale.data.scene import agent_group
 from motionscale.errors import SchemaError
+from motionscale.examples.config import ExampleConfig
 from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.model.loss import loss_sums
 from motionscale.model.motionlm import ModeledInputs, SceneInputs, modeled_state
@@ -38,6 +39,18 @@ def model_config_for(example: Mapping[str, object], *, vocab_size: int, **sizes)
     agents, steps = tuple(example["modeled/tokens"].shape)
     return ModelConfig(vocab_size=vocab_size, num_agents=int(agents), num_steps=int(steps),
                        modalities=modalities, **sizes)
+
+
+def modalities_for(config: ExampleConfig) -> dict[str, ModalitySpec]:
+    """The scene inputs (rows, steps, feature width) that examples built with ``config`` hold, in
+    order: what a model for them takes, without building an example."""
+    from motionscale.examples.modalities import MODALITIES
+
+    rows = {"agents": config.max_agents, "roadgraph": config.max_roadgraph_segments,
+            "traffic_lights": config.max_traffic_lights}
+    steps = {"agents": config.history_steps, "roadgraph": 1, "traffic_lights": config.history_steps}
+    return {name: ModalitySpec(feature_dim=len(MODALITIES[name].feature_names), num_elements=rows[name],
+                               num_steps=steps[name]) for name in config.modalities}
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Rollout aggregation: R sampled joint rollouts -> K modes with probabilities (SPEC §5).
+"""Rollout aggregation: R sampled joint rollouts -> K modes with probabilities (docs/evaluate.md).
 
 Two questions, two aggregations of the same rollouts:
 

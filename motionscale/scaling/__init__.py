@@ -1,4 +1,4 @@
-"""Scaling-law analysis of tables of runs (report §4, §7, §8 and Appendix B; SPEC §6).
+"""Scaling-law analysis of tables of runs (report §4, §7, §8 and Appendix B; docs/scaling.md).
 
 - :mod:`~motionscale.scaling.table`: reading and validating runs tables, the compute convention;
 - :mod:`~motionscale.scaling.isoflop`: iso-FLOP parabolas, vertices with errors, flags;

@@ -1,4 +1,4 @@
-"""Iso-FLOP analysis (report §4.1, SPEC §6): per-budget parabolas, their vertices, and the power laws
+"""Iso-FLOP analysis (report §4.1, docs/scaling.md): per-budget parabolas, their vertices, and the power laws
 the vertices follow.
 
 Each compute band is fitted with ``L = c2 t^2 + c1 t + c0`` in ``t = ln x - shift`` (``x`` = params
@@ -59,7 +59,7 @@ class Parabola:
         return float(-c1 / (2 * c2) + self.shift), float(c0 - c1**2 / (4 * c2))
 
     def vertex_jacobians(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(d t*/d c, d y*/d c)`` with ``c = (c2, c1, c0)`` (SPEC §6)."""
+        """``(d t*/d c, d y*/d c)`` with ``c = (c2, c1, c0)`` (docs/scaling.md, Method)."""
         c2, c1, _ = self.coef
         j_x = np.array([c1 / (2 * c2**2), -1 / (2 * c2), 0.0])
         j_l = np.array([c1**2 / (4 * c2**2), -c1 / (2 * c2), 1.0])

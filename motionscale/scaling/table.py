@@ -25,7 +25,7 @@ import numpy as np
 
 from motionscale.errors import SchemaError
 
-# The project's convention (SPEC §3): training compute = 3 x forward FLOPs per example x examples.
+# The project's convention (docs/scaling.md, Compute convention): training compute = 3 x forward FLOPs per example x examples.
 COMPUTE_FROM_COLUMN = "compute column"
 COMPUTE_FROM_FORWARD = "C = 3 * forward_flops * examples (3 x forward FLOPs per example x examples seen)"
 COMPUTE_FROM_TOKENS = (
@@ -167,7 +167,7 @@ def training_compute(table: RunsTable) -> tuple[np.ndarray, str]:
     """Training FLOPs per run and the rule used to get them.
 
     In order of preference: the ``compute`` column; ``3 * forward_flops * examples`` (the project
-    convention, SPEC §3, with ``forward_flops`` the report's Appendix A FLOPs per example);
+    convention of docs/scaling.md, with ``forward_flops`` the report's Appendix A FLOPs per example);
     ``6 * params * tokens_per_example * examples``; and, last, ``6 * params * examples``, which
     treats an example as one token. The last two are approximations
     (:data:`APPROXIMATE_COMPUTE_RULES`): the ratio of forward FLOPs to 2N changes with the model

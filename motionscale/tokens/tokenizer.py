@@ -39,7 +39,7 @@ FRAMES = ("agent", "input")
 
 @dataclass(frozen=True)
 class TokenizerConfig:
-    """Settings of the Verlet delta tokenizer (defaults: MotionLM / SPEC §2)."""
+    """Settings of the Verlet delta tokenizer (defaults: MotionLM's, docs/tokens.md)."""
 
     num_bins: int = 128
     """Grid values per axis for one step's displacement."""
