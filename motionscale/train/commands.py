@@ -6,39 +6,7 @@ import argparse
 import dataclasses
 import json
 
-from motionscale.train.config import TrainConfig
-
-HELP = {
-    "data": "prepared shard directory (motionscale data prepare)",
-    "out": "run directory to create",
-    "layers": "layers per stack L (n = m = L)",
-    "width": "hidden width d",
-    "heads": "attention heads (0: heads of size 64, see ModelConfig)",
-    "latent_queries": "compress the scene to this many latent queries (0: off)",
-    "budget_flops": "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)",
-    "batch": "global batch size (split across ranks)",
-    "seed": "random seed (model init, shuffling)",
-    "peak_lr": "peak learning rate after warm-up",
-    "min_lr": "learning rate at the last planned step",
-    "warmup_steps": "warm-up steps before the cap (the report's 3000)",
-    "warmup_cap": "cap the warm-up at this fraction of the reference steps (0: no cap)",
-    "warmup_reference_steps": "steps the cap refers to: the shortest run of the study band (0: this run's own)",
-    "weight_decay": "AdamW weight decay on matrices",
-    "beta1": "AdamW beta1", "beta2": "AdamW beta2",
-    "grad_clip": "clip the global gradient norm to this (0: off)",
-    "eval_every": "steps between validation passes (0: 5 per run)",
-    "eval_batches": "validation batches per pass (0: the whole split)",
-    "checkpoint_every": "steps between checkpoints (0: 10 per run)",
-    "checkpoint_every_s": "also checkpoint when this many seconds passed since the last one (0: off)",
-    "log_every": "steps between metric lines",
-    "num_workers": "DataLoader worker processes",
-    "device": "auto, cpu or cuda",
-    "precision": "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16",
-    "compile": "torch.compile the model",
-    "threads": "torch CPU threads (0: torch's default)",
-    "max_steps": "stop after this many steps even if the budget allows more (0: no cap)",
-}
-
+from motionscale.train.config import TrainConfig, field_help
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Plan the run from the budget, train, evaluate, checkpoint, and print the summary."""
@@ -78,8 +46,8 @@ def register(subparsers) -> None:
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         if f.type == "bool":
-            parser.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=HELP[f.name])
+            parser.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=field_help(f))
         else:
             kind = {"int": int, "float": float, "str": str}[f.type]
-            parser.add_argument(flag, dest=f.name, type=kind, default=None, help=f"{HELP[f.name]} (default {f.default})")
+            parser.add_argument(flag, dest=f.name, type=kind, default=None, help=f"{field_help(f)} (default {f.default})")
     parser.set_defaults(func=cmd_train)

@@ -11,11 +11,16 @@ import json
 import math
 import os
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from motionscale.errors import ConfigError
+
+
+def _setting(default: Any, help: str) -> Any:
+    """A TrainConfig field with its help text (shown by ``motionscale train --help``)."""
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass(frozen=True)
@@ -32,35 +37,35 @@ class TrainConfig:
     same number of steps — or of this run's own planned steps when that is 0.
     """
 
-    data: str = ""
-    out: str = "runs/run"
-    layers: int = 2
-    width: int = 64
-    heads: int = 0
-    latent_queries: int = 0
-    budget_flops: float = 1e13
-    batch: int = 512
-    seed: int = 0
-    peak_lr: float = 2e-4
-    min_lr: float = 2e-5
-    warmup_steps: int = 3000
-    warmup_cap: float = 0.1
-    warmup_reference_steps: int = 0
-    weight_decay: float = 0.01
-    beta1: float = 0.9
-    beta2: float = 0.95
-    grad_clip: float = 1.0
-    eval_every: int = 0
-    eval_batches: int = 0
-    checkpoint_every: int = 0
-    checkpoint_every_s: float = 900.0
-    log_every: int = 10
-    num_workers: int = 0
-    device: str = "auto"
-    precision: str = "auto"
-    compile: bool = False
-    threads: int = 0
-    max_steps: int = 0
+    data: str = _setting("", "prepared shard directory (motionscale data prepare)")
+    out: str = _setting("runs/run", "run directory to create")
+    layers: int = _setting(2, "layers per stack L (n = m = L)")
+    width: int = _setting(64, "hidden width d")
+    heads: int = _setting(0, "attention heads (0: heads of size 64, see ModelConfig)")
+    latent_queries: int = _setting(0, "compress the scene to this many latent queries (0: off)")
+    budget_flops: float = _setting(1e13, "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)")
+    batch: int = _setting(512, "global batch size (split across ranks)")
+    seed: int = _setting(0, "random seed (model init, shuffling)")
+    peak_lr: float = _setting(2e-4, "peak learning rate after warm-up")
+    min_lr: float = _setting(2e-5, "learning rate at the last planned step")
+    warmup_steps: int = _setting(3000, "warm-up steps before the cap (the report's 3000)")
+    warmup_cap: float = _setting(0.1, "cap the warm-up at this fraction of the reference steps (0: no cap)")
+    warmup_reference_steps: int = _setting(0, "steps the cap refers to: the shortest run of the study band (0: this run's own)")
+    weight_decay: float = _setting(0.01, "AdamW weight decay on matrices")
+    beta1: float = _setting(0.9, "AdamW beta1")
+    beta2: float = _setting(0.95, "AdamW beta2")
+    grad_clip: float = _setting(1.0, "clip the global gradient norm to this (0: off)")
+    eval_every: int = _setting(0, "steps between validation passes (0: 5 per run)")
+    eval_batches: int = _setting(0, "validation batches per pass (0: the whole split)")
+    checkpoint_every: int = _setting(0, "steps between checkpoints (0: 10 per run)")
+    checkpoint_every_s: float = _setting(900.0, "also checkpoint when this many seconds passed since the last one (0: off)")
+    log_every: int = _setting(10, "steps between metric lines")
+    num_workers: int = _setting(0, "DataLoader worker processes")
+    device: str = _setting("auto", "auto, cpu or cuda")
+    precision: str = _setting("auto", "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16")
+    compile: bool = _setting(False, "torch.compile the model")
+    threads: int = _setting(0, "torch CPU threads (0: torch's default)")
+    max_steps: int = _setting(0, "stop after this many steps even if the budget allows more (0: no cap)")
 
     def __post_init__(self) -> None:
         positive = ("layers", "width", "batch", "log_every")
@@ -101,6 +106,11 @@ class TrainConfig:
     def replace(self, **changes: Any) -> "TrainConfig":
         """A copy with ``changes`` applied (validated; unknown names refused)."""
         return from_dict({**self.to_dict(), **changes})
+
+
+def field_help(f: dataclasses.Field) -> str:
+    """The help text of a TrainConfig field (its ``metadata["help"]``), for the CLI and docs."""
+    return f.metadata["help"].replace("%", "%%")  # argparse formats help with %
 
 
 def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
