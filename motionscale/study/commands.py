@@ -98,7 +98,7 @@ def _run(args: argparse.Namespace) -> int:
 
         paths = write_report(out)
         print(f"report: {paths['html']}")
-    return 0
+    return 1 if result["failed"] else 0
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -134,7 +134,7 @@ def register(subparsers) -> None:
                     "report the fits and figures. See docs/study.md.")
     sub = study.add_subparsers(dest="study_command", required=True, metavar="SUBCOMMAND")
 
-    def spec_arguments(parser, required: bool) -> None:
+    def spec_arguments(parser) -> None:
         parser.add_argument("spec", nargs="?", metavar="SPEC", help="study spec TOML file")
         parser.add_argument("--preset", choices=("cpu-mini", "paper"), help="a built-in spec instead of a file")
 
@@ -142,7 +142,7 @@ def register(subparsers) -> None:
                           description="Print the planned runs: id (hash of the resolved run config), layers, width, "
                                       "params N, FLOPs per example, steps, examples D, epochs over the unique data, "
                                       "warm-up, precision and an estimated wall time from a short calibration.")
-    spec_arguments(plan, True)
+    spec_arguments(plan)
     plan.add_argument("--out", metavar="DIR", help="a study folder: use its data sizes, widenings and calibration")
     plan.add_argument("--json", action="store_true", help="print {runs: [...], ...} as JSON")
     plan.add_argument("--no-calibration", action="store_true", help="skip the timing calibration (no estimates)")
@@ -152,7 +152,7 @@ def register(subparsers) -> None:
                          description="Make the data once, then train (and evaluate) every planned run; finished runs "
                                      "are never redone, killed ones resume from their checkpoint, failed ones are "
                                      "recorded and the study goes on. Without SPEC/--preset, continues the study in --out.")
-    spec_arguments(run, False)
+    spec_arguments(run)
     run.add_argument("--out", required=True, metavar="DIR", help="study folder (created; resumed if present)")
     run.add_argument("--executor", choices=("local", "slurm"), help="override execution.executor")
     run.add_argument("--cluster", choices=("slurm", "local", "debug"), default=None,

@@ -25,7 +25,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 
 @dataclass(frozen=True)
@@ -243,5 +243,3 @@ def _gpus() -> list[int]:
     except ImportError:
         return []
 
-
-ProgressCallback = Callable[[str], None]

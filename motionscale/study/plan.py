@@ -63,10 +63,11 @@ def example_config(spec: StudySpec):
 def model_config(examples, layers: int, width: int, heads: int = 0):
     """The ModelConfig of a ``layers`` x ``width`` model for examples built by ``examples``."""
     from motionscale.model.config import ModelConfig
+    from motionscale.model.inputs import modalities_for
 
     return ModelConfig(layers=layers, width=width, heads=heads, vocab_size=examples.tokens.vocab_size,
                        num_agents=examples.num_modeled_agents, num_steps=examples.future_steps,
-                       modalities=examples.model_inputs())
+                       modalities=modalities_for(examples))
 
 
 def params_of(layers: int, width: int) -> int:
@@ -136,6 +137,9 @@ def _train_fields(spec: StudySpec, budget: float, seed: int, layers: int, width:
         # The validation split is measured once, at the end: intermediate evaluations would cost
         # as much as a small run's training and the study only uses final losses.
         "eval_every": steps, "eval_batches": r.eval_batches, "log_every": r.log_every,
+        # Five checkpoints, not the trainer's ten: each is an fsync'd write, a visible cost next to
+        # a small model's steps, and a killed run loses at most a fifth of its work.
+        "checkpoint_every": max(1, steps // 5),
         "precision": r.precision,
     }
 

@@ -6,6 +6,7 @@ Study folder layout::
     plan.json            the current plan (the window runs plus any widening)
     widenings.json       sizes added to bands whose vertex fell outside their sizes
     calibration.json     measured seconds per training step per shape and precision
+    timing.json          wall time of every `study run` session (data, total) and the load average
     data/                the shared data (``data/shards``), made once
     runs/<id>/           one run directory per planned run (job.json, the trainer's files,
                          evaluation.json, log.txt, error.json when it failed)
@@ -19,17 +20,14 @@ never redone; a run with a checkpoint resumes from it; a failed run is recorded 
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
-import socket
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
-from motionscale.errors import ConfigError, MotionscaleError
-from motionscale.io import atomic_write
+from motionscale.errors import ConfigError
+from motionscale.io import atomic_write, exclusive_lock, write_json
+from motionscale.io import read_json as io_read_json
 from motionscale.study.executors import Job, Outcome, make_executor
 from motionscale.study.plan import (RUNS_DIR, PlannedRun, calibrate, choose_precision, estimate_seconds,
                                     plan_study, widened_shapes)
@@ -40,51 +38,21 @@ PLAN_FILE = "plan.json"
 WIDENINGS_FILE = "widenings.json"
 CALIBRATION_FILE = "calibration.json"
 LOCK_FILE = ".lock"
+TIMING_FILE = "timing.json"
 
 
-class StudyLocked(MotionscaleError):
-    """Another ``study run`` holds the folder."""
-
-
-@contextmanager
-def study_lock(study_dir: Path) -> Iterator[None]:
-    """Hold ``DIR/.lock`` (an advisory ``flock``, released by the kernel when the holder dies);
-    a second holder gets :class:`StudyLocked` naming the first."""
-    study_dir.mkdir(parents=True, exist_ok=True)
-    path = study_dir / LOCK_FILE
-    handle = open(path, "a+")
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.seek(0)
-        holder = handle.read().strip() or "another process"
-        handle.close()
-        raise StudyLocked(f"{study_dir}: another `motionscale study run` is working on this folder ({holder})") from None
-    handle.seek(0)
-    handle.truncate()
-    handle.write(f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
-    handle.flush()
-    try:
-        yield
-    finally:
-        handle.close()
-
-
-def write_json(path: Path, value) -> None:
-    """Indented JSON, written atomically."""
-    with atomic_write(path, "w") as handle:
-        json.dump(value, handle, indent=1)
-        handle.write("\n")
+def study_lock(study_dir: Path):
+    """Hold the study folder's lock (:func:`motionscale.io.exclusive_lock`): a second ``study run``
+    on it gets a one-line :class:`~motionscale.errors.LockedError` naming the holder; a killed
+    holder leaves no stale lock."""
+    return exclusive_lock(study_dir, "study folder")
 
 
 def read_json(path: Path, default):
-    """A JSON file's value, or ``default`` when it is absent."""
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
+    """A JSON file's value, or ``default`` when it is absent (a damaged one is a DataError)."""
+    if not path.exists():
         return default
-    except json.JSONDecodeError as exc:
-        raise MotionscaleError(f"{path}: not valid JSON ({exc}); it was not written by motionscale") from None
+    return io_read_json(path, f"the study's {path.name}")
 
 
 def bind_spec(spec: StudySpec, study_dir: Path) -> None:
@@ -225,7 +193,9 @@ def _widen(spec: StudySpec, study_dir: Path, runs: list[PlannedRun]) -> list[str
         fit = fit_band(key, budget, np.arange(len(params)), params, loss, band_errors="gaussian")
         best = int(np.argmin(loss))
         side = None
-        if VERTEX_OUTSIDE_RANGE in fit.flags and fit.x_opt is not None:
+        # A parabola opening downwards has a maximum for vertex: then the best run says where to go.
+        curved_up = fit.parabola is not None and fit.parabola.coef[0] > 0
+        if curved_up and VERTEX_OUTSIDE_RANGE in fit.flags and fit.x_opt is not None:
             side = "small" if fit.x_opt < params.min() else "large"
         elif best in (0, len(params) - 1):
             side = "small" if best == 0 else "large"
@@ -251,10 +221,12 @@ def run_study(spec: StudySpec, study_dir: Path, *, executor: str | None = None, 
 
     executor = executor or spec.execution.executor
     with study_lock(study_dir):
+        started = time.time()
         bind_spec(spec, study_dir)
         if not quiet:
             print("== data ==", flush=True)
         shards = prepare_data(spec, study_dir, quiet=quiet)
+        data_s = time.time() - started
         unique, validation = split_sizes(shards)
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
         device = "cuda" if _has_cuda() and executor == "local" else "cpu"
@@ -284,9 +256,8 @@ def run_study(spec: StudySpec, study_dir: Path, *, executor: str | None = None, 
                     precision = choose_precision(spec, r, timings, device)
                     jobs.append(_job(spec, r, study_dir, shards, threads, precision,
                                      estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
-                progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()),
-                                        sum(s == "failed" for s in states.values()) - (sum(s == "failed" for s in states.values()) if retry_failed else 0),
-                                        slots, quiet)
+                failed_before = 0 if retry_failed else sum(s == "failed" for s in states.values())
+                progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()), failed_before, slots, quiet)
                 progress.queue(jobs)
                 progress.show("calibrated; starting")
                 runner.execute(jobs, progress)
@@ -299,6 +270,11 @@ def run_study(spec: StudySpec, study_dir: Path, *, executor: str | None = None, 
             if not widen_notes:
                 break
         table = collect_study(study_dir)
+        sessions = read_json(study_dir / TIMING_FILE, [])
+        sessions.append({"started": started, "total_s": time.time() - started, "data_s": data_s, "rounds": rounds,
+                         "executor": executor, "parallel_runs": slots, "threads_per_run": threads,
+                         "cpu_count": os.cpu_count(), "load_average_at_end": list(os.getloadavg())})
+        write_json(study_dir / TIMING_FILE, sessions)
     final = {r.id: run_state(r, study_dir) for r in current_plan(spec, study_dir)}
     summary = {"runs": len(final), "done": sum(s == "done" for s in final.values()),
                "failed": sum(s == "failed" for s in final.values()), "notes": list(dict.fromkeys(notes)), **table}

@@ -313,17 +313,17 @@ OPEN_LOOP_CHOICES = ("all", "none", "largest-budget")
 EXECUTORS = ("local", "slurm")
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # A CPU mini-study sized for <= 20 minutes on 2 cores: tiny models (2k-60k params), small scene
+    # A CPU mini-study sized for <= 20 minutes on 2 cores: tiny models (2k-40k params), small scene
     # inputs (E = 169), batch 32, three budgets an octave apart, SUMO data for <= 4 epochs.
     "cpu-mini": {
-        "data": {"synth_scenarios": 400, "synth_segment_seconds": 20.0},
-        "grid": {"ratio": 16, "width_multiple": 4, "sizes_per_budget": 5, "max_layers": 4},
-        "budgets": {"flops": [2.5e11, 5e11, 1e12]},
-        "window": {"guess_params": 1.2e4, "guess_compute": 5e11, "guess_exponent": 0.63, "half_width_decades": 0.55,
+        "data": {"synth_scenarios": 300, "synth_segment_seconds": 30.0},
+        "grid": {"ratio": 16, "width_multiple": 4, "sizes_per_budget": 6, "max_layers": 4},
+        "budgets": {"flops": [1.25e11, 2.5e11, 5e11]},
+        "window": {"guess_params": 8e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.6,
                    "widen_sizes": 1, "max_widenings": 1},
         "recipe": {"batch": 32, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 4.0,
                    "precision": "auto"},
-        "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 48, "plot_examples": 1},
+        "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 32, "plot_examples": 1},
         "execution": {"threads_per_run": 1},
     },
     # The report's grid (§4): 7 budgets over two decades, 12 sizes each (84 models, 900k-118M

@@ -40,7 +40,8 @@ def run_job(run_dir: str | os.PathLike) -> dict:
     from motionscale.cli import main
     from motionscale.errors import MotionscaleError
     from motionscale.train.config import from_dict
-    from motionscale.train.trainer import RunDirectory, train
+    from motionscale.train.checkpoint import RunDirectory
+    from motionscale.train.trainer import train
 
     run_dir = Path(run_dir)
     job = json.loads((run_dir / JOB).read_text())
