@@ -90,7 +90,7 @@ class UrbanLevers:
     block_length: tuple[float, float] = (80.0, 180.0)  # m between grid junctions
     node_jitter: float = 2.0  # m, standard deviation of the junction offsets
     curvature: float = 0.025  # largest sideways sag of a street as a share of its length
-    roundabout_share: float = 0.25  # of the interior 4-arm grid junctions (at most 2 per run)
+    roundabout_share: float = 0.5  # chance of each of up to two roundabouts per grid run
     street_speed: tuple[float, float] = (11.1, 15.6)  # m/s (40-56 km/h, 25-35 mph)
     arterial_speed: tuple[float, float] = (19.4, 25.0)  # m/s (70-90 km/h), one row and column of a grid
     freeway_share: float = 0.6  # grid runs with a freeway and ramps along one side
@@ -101,7 +101,7 @@ class UrbanLevers:
     cycle_seconds: tuple[float, float] = (60.0, 110.0)
     left_green_seconds: tuple[float, float] = (0.0, 8.0)  # protected left-turn phase (0 = none)
     # Parking
-    kerb_parking_share: float = 0.5  # of the slow streets (<= 14 m/s, >= 40 m) with a parking lane
+    kerb_parking_share: float = 0.5  # of the slow streets (<= 16 m/s) with a parking lane instead of a sidewalk
     bay_share: float = 0.25  # of those parking areas laid out as perpendicular bays (a lot)
     parking_occupancy: tuple[float, float] = (0.4, 0.8)
     parking_turnover: float = 0.06  # of parked cars that pull out during the recording
@@ -285,7 +285,7 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
         curvature=levers.curvature,
         junction_types=(("traffic_light", signal), ("priority", 0.45 * rest), ("priority_stop", 0.35 * rest),
                         ("allway_stop", 0.2 * rest)),
-        roundabouts=int(rng.binomial(2, min(1.0, levers.roundabout_share * 2))) if levers.roundabout_share > 0 else 0,
+        roundabouts=int(rng.binomial(2, min(1.0, levers.roundabout_share))) if levers.roundabout_share > 0 else 0,
         roundabout_radius=_uniform(rng, 12.0, 20.0),
         arterial_speed=_uniform(rng, *levers.arterial_speed) if levers.arterial_speed[1] > 0 else 0.0,
         arterial_lanes=int(rng.integers(2, 4)),
