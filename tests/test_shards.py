@@ -320,3 +320,13 @@ def test_loader_refuses_bad_settings_and_foreign_state(prepared):
         ShardLoader(shards, "validation", 64, world_size=2)
     with pytest.raises(ConfigError, match="rank"):
         ShardLoader(shards, "train", 4, rank=2, world_size=2)
+
+
+def test_a_second_prepare_on_the_same_folder_is_refused(generated, tmp_path):
+    from motionscale.errors import LockedError
+    from motionscale.io import exclusive_lock
+
+    out = tmp_path / "shards"
+    with exclusive_lock(out, "shards folder"), pytest.raises(LockedError, match="in use by pid"):
+        prepare_shards([generated], preset("womd", **SMALL), out, progress=False)
+    assert not (out / "manifest.json").exists()

@@ -40,7 +40,7 @@ from motionscale.shards.store import (
     split_of,
     write_shard,
 )
-from motionscale.io import atomic_write, read_json, write_json
+from motionscale.io import atomic_write, exclusive_lock, read_json, write_json
 
 MAX_SKIP_DETAILS = 20
 """Skip detail lines kept per unit and in the manifest (the counts are always complete)."""
@@ -259,8 +259,6 @@ def prepare_shards(
     docstring); other settings on an existing ``out`` raise :class:`ConfigError`; an ``out`` that
     cannot be a writable folder raises :class:`~motionscale.errors.OutputError` before any work.
     """
-    from tqdm import tqdm
-
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"--workers must be a positive integer, got {workers!r}")
     if isinstance(examples_per_shard, bool) or not isinstance(examples_per_shard, int) or examples_per_shard < 1:
@@ -272,6 +270,16 @@ def prepare_shards(
     plan = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config_hash": config_hash(config),
             "val_fraction": float(val_fraction), "examples_per_shard": examples_per_shard,
             "sources": [f for u in units for f in u.files]}
+    # One writer per folder: a second prepare on it exits naming the first.
+    with exclusive_lock(out, "shards folder"):
+        return _prepare_locked(sources, config, out, units, plan, workers=workers, examples_per_shard=examples_per_shard,
+                               val_fraction=val_fraction, skip_corrupt=skip_corrupt, progress=progress)
+
+
+def _prepare_locked(sources, config: ExampleConfig, out: Path, units: list, plan: dict, *, workers: int,
+                    examples_per_shard: int, val_fraction: float, skip_corrupt: bool, progress: bool) -> dict:
+    from tqdm import tqdm
+
     for folder in (out / SHARDS_DIR, out / UNITS_DIR):
         folder.mkdir(parents=True, exist_ok=True)
     previous = _check_plan(out, plan)
