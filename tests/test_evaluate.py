@@ -152,7 +152,8 @@ def test_model_report_layout(model_result, sumo_run):
     all_agents = metrics["displacement"]["all"]
     # minADE over 12 modes can only beat the probability-weighted ADE.
     assert 0 < all_agents["min_ade"] <= all_agents["wade"]
-    assert 0 <= min(metrics["womd"]["miss_rate"]) and max(metrics["womd"]["miss_rate"]) <= 1
+    rates = [r for r in metrics["womd"]["miss_rate"] if r != -1]  # -1: no agent of that type (the op's value)
+    assert rates and 0 <= min(rates) and max(rates) <= 1
 
 
 def test_model_evaluation_is_deterministic_for_a_seed(model_result):
@@ -253,3 +254,23 @@ def test_cli_errors_exit_2_with_one_line(capsys, av2_scenario_dir, args, message
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and lines[0].startswith("motionscale: error:")
+
+
+# -- inference-compute sweeps: nested rollouts ---------------------------------------------------
+
+def test_nested_rollout_sweep_matches_separate_evaluations_and_oracle_min_ade_falls(sumo_run, capsys):
+    common = ["--checkpoint", sumo_run["run"], "--data", sumo_run["shards"], "--batch", 3, "--threads", 1,
+              "--seed", 7, "--max-examples", 6, "--modes", 8, "--womd-modes", 6]
+    sweep = _evaluate_json(capsys, *common, "--rollouts", "1,2,4,8")
+    single = _evaluate_json(capsys, *common, "--rollouts", 1)
+    by_r = sweep["metrics"]["by_rollouts"]
+    assert sorted(by_r, key=int) == ["1", "2", "4"] and sweep["settings"]["rollouts"] == 8
+    # R = 1 of the sweep is exactly the evaluation that sampled one rollout.
+    assert by_r["1"]["displacement"] == single["metrics"]["displacement"]
+    assert by_r["1"]["womd"]["by_type"] == single["metrics"]["womd"]["by_type"]
+    # With K >= R the modes are the rollouts themselves: the best of more nested rollouts is no worse.
+    ades = [by_r[r]["displacement"]["all"]["min_ade"] for r in ("1", "2", "4")] + \
+        [sweep["metrics"]["displacement"]["all"]["min_ade"]]
+    assert all(b <= a + 1e-9 for a, b in zip(ades, ades[1:])) and ades[-1] < ades[0]
+    flops = sweep["settings"]["inference_flops_per_example"]
+    assert [flops[r]["model"] for r in ("1", "2", "4", "8")] == sorted(flops[r]["model"] for r in ("1", "2", "4", "8"))

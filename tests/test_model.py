@@ -181,3 +181,14 @@ def test_default_inputs_match_the_womd_example_preset(womd_scenario_path):
     built = model_config_for(example, vocab_size=169)
     assert built.modalities == ModelConfig().modalities
     assert (built.num_agents, built.num_steps) == (ModelConfig().num_agents, ModelConfig().num_steps)
+
+
+@pytest.mark.parametrize("rollouts", [1, 5])
+def test_inference_flops_formula_equals_the_measured_count(rollouts):
+    from motionscale.model.accounting import inference_flops, measure_sampling_flops
+
+    cfg = ModelConfig(layers=2, width=32, num_steps=4, num_agents=3, modalities=SMALL.modalities)
+    flops = inference_flops(cfg, rollouts)
+    assert measure_sampling_flops(cfg, rollouts) == flops.model
+    # Encoder and scene keys/values once, the decoder per rollout.
+    assert inference_flops(cfg, 2 * rollouts).model - flops.model == rollouts * flops.decoder_per_rollout

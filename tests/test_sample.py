@@ -47,3 +47,15 @@ def test_rollouts_are_deterministic_and_shaped():
 def test_bad_sampling_config(kwargs):
     with pytest.raises(ConfigError):
         SamplingConfig(**kwargs)
+
+
+def test_rollouts_are_nested_whatever_r_and_chunks():
+    cfg = ModelConfig(layers=1, width=32, num_steps=5)
+    torch.manual_seed(0)
+    model = MotionLM(cfg)
+    scene, agents, _ = dummy_batch(cfg, batch=2)
+    run = lambda n, g: sample_rollouts(model, scene, agents, n, generator=g)  # noqa: E731
+    whole = run(7, torch.Generator().manual_seed(3))
+    assert torch.equal(run(3, torch.Generator().manual_seed(3)), whole[:, :3])
+    g = torch.Generator().manual_seed(3)
+    assert torch.equal(torch.cat([run(3, g), run(4, g)], dim=1), whole)  # as the predictor chunks them

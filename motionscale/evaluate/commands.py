@@ -11,7 +11,8 @@ HELP = {
     "baseline": "evaluate a kinematic baseline instead of a model (one mode, probability 1)",
     "data": "a prepared shard directory (its validation split, scenes re-read from the manifest's "
             "sources) or scenario files / folders of any source (every scene)",
-    "rollouts": "joint rollouts R sampled per example",
+    "rollouts": "joint rollouts R sampled per example; a list (8,16,...,1024) evaluates every R on the same "
+                "examples from one sample of the largest (its first R rollouts), with per-R results in the JSON",
     "modes": "modes K for minADE / minFDE / wADE",
     "womd_modes": "modes K for the WOMD metrics (at most 6: the official config scores 6 predictions)",
     "top_p": "nucleus sampling mass",
@@ -33,6 +34,29 @@ HELP = {
     "plot_examples": "how many examples (the first ones) --plots draws",
     "no_progress": "no progress bar",
 }
+
+
+def _rollout_counts(text: str) -> list[int]:
+    """``--rollouts 64`` or ``--rollouts 8,16,32``: sorted distinct positive counts."""
+    try:
+        counts = sorted({int(part) for part in text.split(",") if part.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a count or a comma-separated list of counts, got {text!r}") from None
+    if not counts or counts[0] < 1:
+        raise argparse.ArgumentTypeError(f"rollout counts must be >= 1, got {text!r}")
+    return counts
+
+
+def _inference_flops(predictor, args) -> dict[str, dict[str, int]]:
+    """Per R: the model's and the aggregation's FLOPs per example (docs/evaluate.md)."""
+    from motionscale.model.accounting import inference_flops
+
+    out = {}
+    for r in args.rollouts:
+        flops = inference_flops(predictor.model.cfg, r, args.womd_modes, iterations=args.iterations,
+                                marginal=args.aggregation == "marginal")
+        out[str(r)] = {"model": flops.model, "aggregation": flops.aggregation, "total": flops.total}
+    return out
 
 
 @contextlib.contextmanager
@@ -63,7 +87,7 @@ def _load_model(args: argparse.Namespace):
         raise ConfigError("--preset is for baselines; a model is evaluated with its run's example config")
     device = str(pick_device(args.device))
     model, config = load_trained_model(args.checkpoint, device)
-    predictor = ModelPredictor(model, config, rollouts=args.rollouts, top_p=args.top_p, temperature=args.temperature,
+    predictor = ModelPredictor(model, config, rollouts=max(args.rollouts), top_p=args.top_p, temperature=args.temperature,
                                seed=args.seed, device=device, memory_mb=args.memory_mb, threshold=args.threshold,
                                iterations=args.iterations, aggregation=args.aggregation)
     description = {"name": "model", "checkpoint": str(args.checkpoint), "layers": model.cfg.layers,
@@ -148,7 +172,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             _torch_threads(args.threads if is_model else 0):
         result = run_evaluation(data.items(), predictor, config=config, modes=args.modes, womd_modes=args.womd_modes,
                                 batch_size=args.batch, max_examples=args.max_examples, agents=args.agents,
-                                keep_for_plots=args.plot_examples if args.plots else 0, progress=bar)
+                                keep_for_plots=args.plot_examples if args.plots else 0, progress=bar,
+                                rollout_counts=args.rollouts if is_model and len(args.rollouts) > 1 else None)
     if result.examples == 0:
         skipped = ", ".join(f"{reason} {n}" for reason, n in sorted(data.skipped.items())) or "no scenes"
         raise DataError(f"no example to evaluate with the {config.name!r} preset (skipped: {skipped})", path=data.path)
@@ -159,7 +184,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         settings={
             "preset": config.name, "horizon_s": config.future_steps / config.tokens.steps_per_second,
             "agents": args.agents, "modes": args.modes if is_model else 1, "womd_modes": args.womd_modes if is_model else 1,
-            "rollouts": args.rollouts if is_model else None, "top_p": args.top_p if is_model else None,
+            "rollouts": max(args.rollouts) if is_model else None,
+            "rollout_counts": args.rollouts if is_model and len(args.rollouts) > 1 else None,
+            "inference_flops_per_example": _inference_flops(predictor, args) if is_model else None, "top_p": args.top_p if is_model else None,
             "temperature": args.temperature if is_model else None, "seed": args.seed if is_model else None,
             "threshold": args.threshold if is_model else None, "iterations": args.iterations if is_model else None,
             "aggregation": args.aggregation if is_model else None,
@@ -195,7 +222,7 @@ def register(subparsers) -> None:
     predictor.add_argument("--checkpoint", metavar="RUN", help=HELP["checkpoint"])
     predictor.add_argument("--baseline", choices=BASELINES, help=HELP["baseline"])
     parser.add_argument("--data", nargs="+", required=True, metavar="PATH", help=HELP["data"])
-    parser.add_argument("--rollouts", type=int, default=64, help=HELP["rollouts"])
+    parser.add_argument("--rollouts", type=_rollout_counts, default=[64], help=HELP["rollouts"])
     parser.add_argument("--modes", type=int, default=12, help=HELP["modes"])
     parser.add_argument("--womd-modes", type=int, default=6, help=HELP["womd_modes"])
     parser.add_argument("--top-p", type=float, default=0.95, help=HELP["top_p"])

@@ -15,6 +15,7 @@ rate, mAP and overlap are the standard per-agent WOMD Motion Prediction numbers.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -138,6 +139,9 @@ class Evaluation:
     examples: int = 0
     scenes: set = field(default_factory=set)
     plotted: list = field(default_factory=list)
+    by_rollouts: dict = field(default_factory=dict)
+    """R -> :class:`Evaluation` of the modes from the first R rollouts (a nested sweep), for
+    every R of ``rollout_counts`` but the largest, which is this evaluation itself."""
 
 
 def batches(items: Iterable[SceneExample], size: int, limit: int | None) -> Iterator[list[SceneExample]]:
@@ -156,10 +160,12 @@ def batches(items: Iterable[SceneExample], size: int, limit: int | None) -> Iter
 
 def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: int = 12, womd_modes: int = 6,
                    batch_size: int = 8, max_examples: int | None = None, agents: str = "modeled",
-                   keep_for_plots: int = 0, progress=None) -> Evaluation:
+                   keep_for_plots: int = 0, progress=None, rollout_counts: Sequence[int] | None = None) -> Evaluation:
     """Predict and score every item; the first ``keep_for_plots`` items are kept in
     :attr:`Evaluation.plotted` as ``(item, womd_modes_of_its_batch, row_in_batch, evaluated [M])``. ``progress`` (a tqdm bar or
-    None) is advanced per example."""
+    None) is advanced per example. ``rollout_counts`` (a model predictor's ``predict_nested``)
+    also scores the modes of the first R rollouts for each R, from the same samples, in
+    :attr:`Evaluation.by_rollouts`; the largest R is the main result."""
     if agents not in AGENT_SETS:
         raise ConfigError(f"--agents must be one of {', '.join(AGENT_SETS)}, got {agents!r}")
     if modes < 1 or womd_modes < 1 or batch_size < 1:
@@ -171,6 +177,8 @@ def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: i
         raise ConfigError(f"the WOMD metrics need >= {needed} action steps at 2 Hz on 10 Hz scenes; the example config "
                           f"{config.name!r} has {config.future_steps} at {config.tokens.steps_per_second:g} Hz")
     result = Evaluation()
+    nested = sorted(set(rollout_counts)) if rollout_counts else []
+    result.by_rollouts = {r: Evaluation() for r in nested[:-1]}
     stride = config.action_stride
     for batch in batches(items, batch_size, max_examples):
         arrays = stack_arrays(batch)
@@ -181,8 +189,16 @@ def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: i
         truth = [future_truth(item.scene, item.example.current_index, tracks[b], config.future_steps, stride)
                  for b, item in enumerate(batch)]
         truth_xy, truth_valid = np.stack([t[0] for t in truth]), np.stack([t[1] for t in truth])
-        ade_modes, metric_modes = predictor.predict(batch, arrays, (modes, womd_modes))
         groups = agent_group(arrays["modeled/is_av"], arrays["modeled/object_type"])
+        if nested:
+            predictions = predictor.predict_nested(batch, arrays, (modes, womd_modes), nested)
+            for r, sub in result.by_rollouts.items():
+                sub.displacement.update(predictions[r][0], truth_xy, truth_valid, groups, evaluated)
+                sub.womd.update(**womd_inputs(batch, predictions[r][1], tracks, evaluated))
+                sub.examples += len(batch)
+            ade_modes, metric_modes = predictions[nested[-1]]
+        else:
+            ade_modes, metric_modes = predictor.predict(batch, arrays, (modes, womd_modes))
         result.displacement.update(ade_modes, truth_xy, truth_valid, groups, evaluated)
         result.womd.update(**womd_inputs(batch, metric_modes, tracks, evaluated))
         for b, item in enumerate(batch):
@@ -196,9 +212,11 @@ def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: i
 
 
 def summarize(result: Evaluation, *, wall_s: float) -> Metrics:
-    """The metrics of a finished evaluation."""
+    """The metrics of a finished evaluation (and of each R of a nested rollout sweep)."""
     womd = result.womd.result()
-    return Metrics(
+    by_rollouts = {str(r): summarize(dataclasses.replace(sub, scenes=result.scenes), wall_s=wall_s)
+                   for r, sub in sorted(result.by_rollouts.items())}
+    return Metrics(by_rollouts=by_rollouts,
         examples=result.examples, scenes=len(result.scenes),
         displacement={group: GroupDisplacement(**values) for group, values in result.displacement.result().items()},
         womd={kind: {h: WomdMetrics(**values) for h, values in horizons.items()}

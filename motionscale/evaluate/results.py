@@ -53,10 +53,13 @@ class Metrics:
     womd_flat: dict[str, list]
     wall_s: float
     examples_per_s: float | None
+    by_rollouts: dict[str, "Metrics"] = field(default_factory=dict)
+    """R -> the metrics of the modes from the first R rollouts, in a nested sweep (``evaluate
+    --rollouts 8,16,...``; the largest R is this object itself)."""
 
     def to_dict(self) -> dict[str, Any]:
         """The ``metrics`` object of the report JSON."""
-        return {
+        out = {
             "examples": self.examples, "scenes": self.scenes,
             "displacement": {g: dataclasses.asdict(d) for g, d in self.displacement.items()},
             "womd": {**{"breakdown_names": self.womd_flat["breakdown_names"]},
@@ -64,6 +67,9 @@ class Metrics:
                      **{k: v for k, v in self.womd_flat.items() if k != "breakdown_names"}},
             "timing": {"wall_s": self.wall_s, "examples_per_s": self.examples_per_s},
         }
+        if self.by_rollouts:
+            out["by_rollouts"] = {r: m.to_dict() for r, m in self.by_rollouts.items()}
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Metrics":
@@ -74,7 +80,8 @@ class Metrics:
             examples=data["examples"], scenes=data["scenes"],
             displacement={g: GroupDisplacement(**d) for g, d in data["displacement"].items()},
             womd={t: {h: WomdMetrics(**m) for h, m in hs.items()} for t, hs in by_type.items()},
-            womd_flat=womd, wall_s=data["timing"]["wall_s"], examples_per_s=data["timing"]["examples_per_s"])
+            womd_flat=womd, wall_s=data["timing"]["wall_s"], examples_per_s=data["timing"]["examples_per_s"],
+            by_rollouts={r: cls.from_dict(m) for r, m in data.get("by_rollouts", {}).items()})
 
 
 @dataclass(frozen=True)

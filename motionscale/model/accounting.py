@@ -55,6 +55,93 @@ def attention_flops(cfg: ModelConfig) -> int:
     return cfg.layers * (4 * d * e * e) + cfg.layers * (4 * d * dd * dd + 4 * d * dd * e)
 
 
+@dataclass(frozen=True)
+class InferenceFlops:
+    """FLOPs of sampling R rollouts of one example as the sampler spends them (Appendix A
+    conventions: stack matrices and attention products; a multiply-add is 2).
+
+    ``encoder``: the scene encoder, once per example; ``cross_kv``: the decoder layers'
+    cross-attention keys and values of the scene tokens, once per example (shared by the
+    rollouts); ``decoder_per_rollout``: one KV-cached rollout, per step t (M new positions)
+    ``28 M d^2`` of projections and FFN, ``4 d M (t+1) M`` of self-attention and ``4 d M E`` of
+    cross-attention scores/values, per layer; ``aggregation``: the NMS + k-means of the modes
+    (:func:`aggregation_flops`).
+    """
+
+    rollouts: int
+    encoder: int
+    cross_kv: int
+    decoder_per_rollout: int
+    aggregation: int
+
+    @property
+    def model(self) -> int:
+        """What the model spends: encoder and cross K/V once, the decoder per rollout."""
+        return self.encoder + self.cross_kv + self.rollouts * self.decoder_per_rollout
+
+    @property
+    def total(self) -> int:
+        """Model plus aggregation."""
+        return self.model + self.aggregation
+
+
+def aggregation_flops(rollouts: int, modes: int, agents: int, steps: int, iterations: int = 3,
+                      marginal: bool = True) -> int:
+    """Arithmetic of aggregating R rollouts into K modes: endpoint distances (``8 R^2`` per
+    agent: two differences, two squares, a sum, a max), greedy NMS coverage (``2 R^2`` per centre
+    per group) and the k-means rounds (``4 R K F`` for the distances and ``2 R K F`` for the means,
+    F = 2 T coordinates per agent of a group). Marginal aggregation clusters each agent alone (M
+    groups of one agent), joint clusters one group of M agents."""
+    groups, per_group = (agents, 1) if marginal else (1, agents)
+    r, k = rollouts, min(modes, rollouts)
+    features = 2 * steps * per_group
+    distances = 8 * r * r * per_group
+    nms = k * 2 * r * r
+    kmeans = (iterations + 1) * 4 * r * k * features + iterations * 2 * r * k * features
+    return groups * (distances + nms + kmeans)
+
+
+def inference_flops(cfg: ModelConfig, rollouts: int, modes: int = 6, *, iterations: int = 3,
+                    marginal: bool = True) -> InferenceFlops:
+    """The :class:`InferenceFlops` of ``rollouts`` samples of one example, aggregated into ``modes``."""
+    n = m = cfg.layers
+    d, e, agents = cfg.width, cfg.scene_tokens, cfg.num_agents
+    decoder = m * sum(28 * agents * d * d + 4 * d * agents * (t + 1) * agents + 4 * d * agents * e
+                      for t in range(cfg.num_steps))
+    return InferenceFlops(rollouts=rollouts, encoder=n * (24 * e * d * d + 4 * d * e * e), cross_kv=m * 4 * e * d * d,
+                          decoder_per_rollout=decoder,
+                          aggregation=aggregation_flops(rollouts, modes, agents, cfg.num_steps, iterations, marginal))
+
+
+def measure_sampling_flops(cfg: ModelConfig, rollouts: int) -> int:
+    """The model FLOPs of sampling ``rollouts`` rollouts of one example, measured: every call of a
+    stack matrix while :func:`sample_rollouts` runs is counted from its real input shape by a
+    forward hook (``2 x rows x in x out``; the sampler runs without autograd, where the FLOP
+    counter cannot attribute modules), plus the attention products as the cached decode computes
+    them (analytic, as for training). Comparable with :attr:`InferenceFlops.model`."""
+    from motionscale.predict.sampling import sample_rollouts
+
+    model = MotionLM(cfg).eval()
+    scene, agents, _ = dummy_batch(cfg)
+    counted = [0]
+
+    def count(module, inputs, output):
+        counted[0] += 2 * inputs[0].numel() * module.out_features
+
+    hooks = [module.register_forward_hook(count) for name, module in model.named_modules()
+             if isinstance(module, torch.nn.Linear) and name.startswith(("encoder.", "decoder."))]
+    try:
+        sample_rollouts(model, scene, agents, rollouts, generator=torch.Generator().manual_seed(0))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    stack = counted[0]
+    d, e, agents_m = cfg.width, cfg.scene_tokens, cfg.num_agents
+    attention = cfg.layers * 4 * d * e * e + rollouts * cfg.layers * sum(
+        4 * d * agents_m * (t + 1) * agents_m + 4 * d * agents_m * e for t in range(cfg.num_steps))
+    return int(stack + attention)
+
+
 def _is_stack_matrix(name: str, model: MotionLM) -> bool:
     module_name, _, leaf = name.rpartition(".")
     module = model.get_submodule(module_name) if module_name else model
@@ -163,6 +250,7 @@ def model_info(cfg: ModelConfig, *, measure: bool = True) -> dict[str, int | flo
         "train_flops_per_example": TRAIN_FLOPS_MULTIPLIER * forward,
         "train_flops_convention": "3 x forward FLOPs per example (forward + backward = 2 x forward)",
         "sample_flops_per_rollout": sample_flops_per_rollout(cfg),
+        "inference_flops_per_example": {str(r): inference_flops(cfg, r).total for r in (1, 16, 64, 1024)},
     }
     if measure:
         measured = measure_forward_flops(cfg)

@@ -33,6 +33,11 @@ class Predictor(Protocol):
 BASELINES = ("constant-velocity", "ctrv")
 
 
+def example_seed(seed: int, example: int) -> int:
+    """The sampling seed of the ``example``-th predicted example of a run seeded ``seed``."""
+    return (seed * 1_000_003 + example) % (2**63)
+
+
 def rollout_bytes(model_cfg) -> int:
     """Estimated memory of one rollout row while sampling: the per-layer self-attention K/V cache
     plus one step's attention scores, float32. (The cross-attention K/V are stored once per
@@ -56,9 +61,10 @@ class ModelPredictor:
     to the world frame and aggregated (NMS + k-means) into modes, per agent (``aggregation =
     "marginal"``, the default) or per joint future (``"joint"``).
 
-    One ``torch.Generator`` seeded with ``seed`` draws every sample in call order, so a run is
-    deterministic for a seed, the same batch size and the same memory budget (which fix the
-    chunking) on one device.
+    Every example gets its own ``torch.Generator``, seeded from ``seed`` and the example's
+    position in the order examples are predicted, so a run is deterministic for a seed on one
+    device whatever the batch size and memory budget (which sets the rollout chunks), and the
+    first R rollouts of an example are the same for every larger R (nested sweeps).
     """
 
     def __init__(self, model, config: ExampleConfig, *, rollouts: int = 64, top_p: float = 0.95,
@@ -81,7 +87,8 @@ class ModelPredictor:
         self.rollouts = rollouts
         self.sampling = SamplingConfig(top_p=top_p, temperature=temperature)
         self.device = torch.device(device)
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.seed = seed
+        self.examples_drawn = 0
         self.memory_bytes = memory_mb * 2**20
         self.threshold = threshold
         self.iterations = iterations
@@ -89,9 +96,10 @@ class ModelPredictor:
             raise ConfigError(f"--aggregation must be one of {', '.join(AGGREGATIONS)}, got {aggregation!r}")
         self.aggregation = aggregation
 
-    def sample_tokens(self, arrays: dict[str, np.ndarray]):
+    def sample_tokens(self, arrays: dict[str, np.ndarray], rollouts: int | None = None):
         """Rollout tokens ``[B, R, M, T]`` (torch, on the device) for stacked example arrays,
-        sampled in rollout chunks that fit the memory budget."""
+        ``rollouts`` of them (default: the predictor's), sampled in rollout chunks that fit the
+        memory budget."""
         import torch
 
         from motionscale.model.inputs import modality_names, to_model_batch
@@ -99,22 +107,35 @@ class ModelPredictor:
 
         batch = to_model_batch({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
                                modality_names(arrays), self.device)
-        chunks = rollout_chunks(batch.size, self.rollouts, rollout_bytes(self.model.cfg), self.memory_bytes)
-        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n,
-                                 self.sampling, self.generator) for n in chunks]
+        chunks = rollout_chunks(batch.size, rollouts or self.rollouts, rollout_bytes(self.model.cfg), self.memory_bytes)
+        first, self.examples_drawn = self.examples_drawn, self.examples_drawn + batch.size
+        generators = [torch.Generator(device=self.device).manual_seed(example_seed(self.seed, first + b))
+                      for b in range(batch.size)]
+        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n, self.sampling, generators) for n in chunks]
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
-    def rollouts_world(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
-        """World positions ``[B, R, M, T, 2]`` of freshly sampled rollouts."""
-        return decode_rollouts(self.sample_tokens(arrays), arrays, self.tokenizer)
+    def rollouts_world(self, arrays: dict[str, np.ndarray], rollouts: int | None = None) -> np.ndarray:
+        """World positions ``[B, R, M, T, 2]`` of freshly sampled rollouts (``rollouts`` of them,
+        default the predictor's)."""
+        return decode_rollouts(self.sample_tokens(arrays, rollouts), arrays, self.tokenizer)
 
     def predict(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
                 num_modes: Sequence[int]) -> list[AgentModes]:
         """One :class:`AgentModes` per entry of ``num_modes``, all from the same rollouts."""
-        rollouts = self.rollouts_world(arrays)
+        return self.predict_nested(items, arrays, num_modes, [self.rollouts])[self.rollouts]
+
+    def predict_nested(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
+                       num_modes: Sequence[int], rollout_counts: Sequence[int]) -> dict[int, list[AgentModes]]:
+        """Modes from the first R rollouts for every R of ``rollout_counts`` (each at most
+        ``self.rollouts``), all from one sample of ``max(rollout_counts)``: the sampler's rollouts
+        are nested, so the first R are exactly what a sample of R would have drawn."""
+        counts = sorted(set(int(r) for r in rollout_counts))
+        if not counts or counts[0] < 1 or counts[-1] > self.rollouts:
+            raise ConfigError(f"rollout counts must lie in 1..{self.rollouts}, got {list(rollout_counts)}")
+        rollouts = self.rollouts_world(arrays, counts[-1])
         valid = np.asarray(arrays["modeled/valid"], bool)
-        return [aggregate(rollouts, valid, k, kind=self.aggregation, threshold=self.threshold,
-                          iterations=self.iterations) for k in num_modes]
+        return {r: [aggregate(rollouts[:, :r], valid, k, kind=self.aggregation, threshold=self.threshold,
+                              iterations=self.iterations) for k in num_modes] for r in counts}
 
 
 class BaselinePredictor:

@@ -25,11 +25,13 @@ class SamplingConfig:
             raise ConfigError(f"sampling.temperature must be > 0, got {self.temperature}")
 
 
-def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator | None = None) -> Tensor:
+def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator | None = None,
+                 uniform: Tensor | None = None) -> Tensor:
     """One token per row of ``logits [..., V]`` from the smallest set whose probability >= top_p.
 
     Sampled by inverting the cumulative distribution with one uniform number per row (cheaper on
-    CPU than ``torch.multinomial``, which draws an exponential per vocabulary entry).
+    CPU than ``torch.multinomial``, which draws an exponential per vocabulary entry): ``uniform
+    [...]`` when given, else drawn from ``generator``.
     """
     flat = logits.reshape(-1, logits.shape[-1]).float() / cfg.temperature
     probs = torch.softmax(flat, dim=-1)
@@ -39,7 +41,9 @@ def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator
         # Keep a token when the mass before it is below top_p (the most likely token always stays).
         probs = probs * ((probs.cumsum(dim=-1) - probs) < cfg.top_p)
     cdf = probs.cumsum(dim=-1)
-    u = torch.rand(cdf.shape[0], 1, generator=generator, device=cdf.device) * cdf[:, -1:]
+    if uniform is None:
+        uniform = torch.rand(cdf.shape[0], generator=generator, device=cdf.device)
+    u = uniform.reshape(-1, 1).to(cdf.dtype) * cdf[:, -1:]
     index = torch.searchsorted(cdf, u, right=True).clamp_max(cdf.shape[-1] - 1)
     tokens = index if order is None else order.gather(-1, index)
     return tokens.view(logits.shape[:-1])
@@ -52,12 +56,16 @@ def sample_rollouts(
     agents: ModeledInputs,
     rollouts: int,
     cfg: SamplingConfig = SamplingConfig(),
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | list[torch.Generator] | None = None,
 ) -> Tensor:
     """Tokens ``[B, R, M, T]`` of ``rollouts`` joint samples per example.
 
     The scene is encoded once per example; every step costs one cached decoder pass over the
-    ``B x R x M`` new positions. Deterministic for a seeded ``generator`` on a fixed device.
+    ``B x R x M`` new positions. Deterministic for a seeded ``generator`` on a fixed device, and
+    nested: with the same generator state, the first r rollouts of a call for R are the rollouts
+    of a call for r (so are those of consecutive calls for r and R - r). ``generator`` may be a
+    list of one generator per example: each example's rollouts then depend on its own generator
+    only, not on the batch it is in.
     """
     if rollouts < 1:
         raise ConfigError(f"rollouts must be >= 1, got {rollouts}")
@@ -70,12 +78,23 @@ def sample_rollouts(
 
 
 def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts: int, cfg: SamplingConfig,
-            generator: torch.Generator | None) -> Tensor:
+            generator) -> Tensor:
     state = model.start_decode(model.encode(scene), agents, rollouts)
     b, m, steps = agents.types.shape[0], model.cfg.num_agents, model.cfg.num_steps
-    tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=agents.types.device)
+    device = agents.types.device
+    # All uniforms up front, rollout-major: rollout r of every example takes the same numbers
+    # whatever R is and however the rollouts are split into calls, so the first r rollouts of a
+    # sample of R are exactly a sample of r (nested prefixes, for inference-compute sweeps).
+    if isinstance(generator, (list, tuple)):
+        if len(generator) != b:
+            raise ConfigError(f"{len(generator)} generators for {b} examples")
+        uniform = torch.stack([torch.rand(rollouts, steps, m, generator=g, device=device) for g in generator])
+    else:
+        uniform = torch.rand(rollouts, b, steps, m, generator=generator, device=device).transpose(0, 1)
+    uniform = uniform.reshape(b * rollouts, steps, m)
+    tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=device)
     previous = None
     for t in range(steps):
-        previous = top_p_sample(model.decode_step(state, previous), cfg, generator)
+        previous = top_p_sample(model.decode_step(state, previous), cfg, uniform=uniform[:, t])
         tokens[:, :, t] = previous
     return tokens.view(b, rollouts, m, steps)
