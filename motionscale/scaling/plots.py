@@ -254,14 +254,14 @@ def plot_optimal_x_by_metric(results: dict[str, IsoflopResult], path: str | os.P
     names = list(results)
     spread = np.linspace(-0.04, 0.04, len(names)) if len(names) > 1 else np.zeros(1)
     for (name, result), color, shift in zip(results.items(), _colors(len(names)), spread):
-        bands = [b for b in result.bands if b.x_opt is not None and np.isfinite(b.x_opt_sigma_ln)]
+        bands = [b for b in result.bands if b.x_opt is not None]
         for included in (True, False):
             group = [b for b in bands if (b.label in result.included) == included]
             if not group:
                 continue
             c = np.array([b.compute for b in group]) * np.exp(shift)  # side by side, not on top
             x = np.array([b.x_opt for b in group])
-            s = np.array([b.x_opt_sigma_ln for b in group])
+            s = np.nan_to_num(np.array([b.x_opt_sigma_ln for b in group], dtype=float))  # no estimate: no bar
             ax.errorbar(c, x, yerr=[x - x * np.exp(-3 * s), x * np.exp(3 * s) - x], fmt="o", color=color,
                         mfc=color if included else "none", capsize=3,
                         label=f"{result.y_name}-optimal" + ("" if included else " (flagged)"))

@@ -180,8 +180,8 @@ class SlurmExecutor:
         self.gpus = gpus_per_run
         self.poll_s = poll_s
         self.parameters: dict = {"timeout_min": timeout_min, "cpus_per_task": cpus_per_run,
-                                 "slurm_array_parallelism": array_parallelism, "slurm_max_num_timeout": max_requeues,
-                                 "name": "motionscale-study"}
+                                 "slurm_array_parallelism": array_parallelism, "name": "motionscale-study"}
+        self.max_requeues = max_requeues
         if gpus_per_run:
             self.parameters["gpus_per_node"] = gpus_per_run
         if partition:
@@ -193,7 +193,9 @@ class SlurmExecutor:
         """Submit the array, wait for every job, return the outcomes."""
         import submitit
 
-        executor = submitit.AutoExecutor(folder=str(self.folder), cluster=self.cluster)
+        # Requeues are the slurm executor's own setting, not a job parameter.
+        executor = submitit.AutoExecutor(folder=str(self.folder), cluster=self.cluster,
+                                         slurm_max_num_timeout=self.max_requeues)
         params = dict(self.parameters)
         if executor.cluster != "slurm":
             params.pop("gpus_per_node", None)  # the local executor would demand visible GPUs

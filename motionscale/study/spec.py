@@ -328,12 +328,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
     # The report's grid (§4): 7 budgets over two decades, 12 sizes each (84 models, 900k-118M
     # params, ratio 16), batch 512, 3000 warm-up steps, peak 2e-4 -> 2e-5, the paper examples.
+    # The report lists neither its budgets nor its windows: these span its sizes with its exponent.
     "paper": {
         "data": {"example_preset": "paper", "window_stride_s": 1.5, "max_agents": 0, "max_roadgraph_segments": 0,
                  "max_traffic_lights": 0, "synth_scenarios": 100000, "synth_segment_seconds": 30.0},
-        "grid": {"ratio": 16, "width_multiple": 64, "sizes_per_budget": 12, "max_layers": 48},
-        "budgets": {"flops": [2e17, 5e17, 1e18, 2e18, 5e18, 1e19, 3e19]},
-        "window": {"guess_params": 1e7, "guess_compute": 2e18, "guess_exponent": 0.63, "half_width_decades": 0.9,
+        "grid": {"ratio": 16, "width_multiple": 16, "sizes_per_budget": 12, "max_layers": 48},
+        "budgets": {"flops": [1e17, 2.3e17, 5.4e17, 1.26e18, 2.9e18, 6.9e18, 1.6e19]},
+        "window": {"guess_params": 2.1e6, "guess_compute": 1e17, "guess_exponent": 0.63, "half_width_decades": 0.37,
                    "widen_sizes": 2, "max_widenings": 2},
         "recipe": {"batch": 512, "peak_lr": 2e-4, "min_lr": 2e-5, "warmup_steps": 3000, "max_epochs": 4.0,
                    "precision": "bf16"},
