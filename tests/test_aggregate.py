@@ -181,3 +181,14 @@ def test_marginal_leaves_invalid_agents_out():
 def test_unknown_aggregation_is_refused():
     with pytest.raises(ConfigError, match="aggregation"):
         aggregate(np.zeros((1, 3, 2, T, 2)), kind="pairs")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 3), st.integers(1, 8), st.floats(0.5, 6.0), st.integers(0, 2**31 - 1))
+def test_batched_and_incremental_nms_pick_the_same_rollouts(num_rollouts, num_agents, num_modes, threshold, seed):
+    from motionscale.predict.aggregate import _nms_batched, _nms_incremental
+
+    # Coarse grid endpoints make exact ties and exactly-at-threshold distances common.
+    endpoints = np.random.default_rng(seed).integers(-4, 5, (3, num_rollouts, num_agents, 2)).astype(np.float64)
+    k = min(num_modes, num_rollouts)
+    np.testing.assert_array_equal(_nms_batched(endpoints, threshold, k), _nms_incremental(endpoints, threshold, k))

@@ -76,29 +76,44 @@ def per_agent(modes: AggregatedModes) -> AgentModes:
                       valid=spread(modes.valid), joint=True)
 
 
-def _endpoint_distance(endpoints: np.ndarray) -> np.ndarray:
-    """``[B, R, R]``: the largest squared endpoint distance over the agents of two rollouts
-    (invalid agents must be zeroed in every rollout, so that they add nothing)."""
-    num_b, num_r, num_m, _ = endpoints.shape
+BATCHED_NMS_ENTRIES = 2**21
+"""Up to this many B x R x R distance entries NMS runs batched over the examples (small R: few
+large numpy calls); beyond, one example at a time with incremental coverage counts (large R:
+memory stays at a few R x R buffers and the work per mode drops from R^2 to what it covers)."""
+
+
+def _nms_picks(endpoints: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
+    """Indices ``[B, num_centres]`` of the rollouts chosen by greedy coverage (see module doc),
+    from ``endpoints [B, R, M, 2]`` (invalid agents zeroed in every rollout, so that they add no
+    distance). A rollout's distance to another is the largest squared endpoint distance over the
+    agents. Both ways of computing it (:data:`BATCHED_NMS_ENTRIES`) pick the same rollouts."""
+    num_b, num_r = endpoints.shape[:2]
+    if num_b * num_r * num_r <= BATCHED_NMS_ENTRIES:
+        return _nms_batched(endpoints, threshold, num_centres)
+    return _nms_incremental(endpoints, threshold, num_centres)
+
+
+def _worst_distance(x: np.ndarray, y: np.ndarray, out: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> None:
+    """``out [R, R]`` = the largest squared distance over agents between rollouts, from one
+    example's endpoint coordinates ``x, y [M, R]``; ``dx``, ``dy`` are scratch buffers."""
+    out.fill(0)
+    for m in range(x.shape[0]):
+        np.subtract(x[m, :, None], x[m, None, :], out=dx)
+        np.multiply(dx, dx, out=dx)
+        np.subtract(y[m, :, None], y[m, None, :], out=dy)
+        np.multiply(dy, dy, out=dy)
+        dx += dy
+        np.maximum(out, dx, out=out)
+
+
+def _nms_batched(endpoints: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
+    num_b, num_r = endpoints.shape[:2]
     x = np.ascontiguousarray(endpoints[..., 0].transpose(0, 2, 1))  # [B, M, R]
     y = np.ascontiguousarray(endpoints[..., 1].transpose(0, 2, 1))
-    worst = np.zeros((num_b, num_r, num_r), dtype=endpoints.dtype)
-    dx, dy = np.empty((num_r, num_r), endpoints.dtype), np.empty((num_r, num_r), endpoints.dtype)
-    # One example at a time, in place: the R x R buffers stay in cache and no temporaries are made.
+    worst = np.empty((num_b, num_r, num_r), endpoints.dtype)
+    dx, dy = np.empty_like(worst[0]), np.empty_like(worst[0])
     for b in range(num_b):
-        for m in range(num_m):
-            np.subtract(x[b, m, :, None], x[b, m, None, :], out=dx)
-            np.multiply(dx, dx, out=dx)
-            np.subtract(y[b, m, :, None], y[b, m, None, :], out=dy)
-            np.multiply(dy, dy, out=dy)
-            dx += dy
-            np.maximum(worst[b], dx, out=worst[b])
-    return worst
-
-
-def _greedy_nms(worst: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
-    """Indices ``[B, num_centres]`` of the rollouts chosen by greedy coverage (see module doc)."""
-    num_b, num_r, _ = worst.shape
+        _worst_distance(x[b], y[b], worst[b], dx, dy)
     cover = (worst <= threshold * threshold).astype(np.float32)
     density = cover.sum(axis=2) / (num_r + 1)  # in [0, 1): breaks ties of the first pick
     covered = np.zeros((num_b, num_r), np.float32)
@@ -108,17 +123,48 @@ def _greedy_nms(worst: np.ndarray, threshold: float, num_centres: int) -> np.nda
     rows = np.arange(num_b)
     for k in range(num_centres):
         fresh = np.matmul(cover, (1.0 - covered)[..., None])[..., 0]
-        if k == 0:
-            tie_break = density
-        else:
-            # Once nothing new can be covered, spread out: prefer the rollout farthest from the centres.
-            tie_break = nearest / (nearest.max(axis=1, keepdims=True) + 1.0)
+        # Once nothing new can be covered, spread out: prefer the rollout farthest from the centres.
+        tie_break = density if k == 0 else nearest / (nearest.max(axis=1, keepdims=True) + 1.0)
         key = np.where(chosen, -1.0, fresh + 0.5 * tie_break)
         pick = np.argmax(key, axis=1)
         centres[:, k] = pick
         chosen[rows, pick] = True
         np.maximum(covered, cover[rows, pick], out=covered)
         np.minimum(nearest, worst[rows, pick], out=nearest)
+    return centres
+
+
+def _nms_incremental(endpoints: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
+    num_b, num_r, num_m, _ = endpoints.shape
+    x = np.ascontiguousarray(endpoints[..., 0].transpose(0, 2, 1))  # [B, M, R]
+    y = np.ascontiguousarray(endpoints[..., 1].transpose(0, 2, 1))
+    worst = np.empty((num_r, num_r), endpoints.dtype)
+    dx, dy = np.empty_like(worst), np.empty_like(worst)
+    cover = np.empty((num_r, num_r), bool)
+    centres = np.zeros((num_b, num_centres), np.int64)
+    limit = threshold * threshold
+    for b in range(num_b):
+        _worst_distance(x[b], y[b], worst, dx, dy)
+        np.less_equal(worst, limit, out=cover)
+        # fresh[i]: rollouts i would newly cover. Coverage is symmetric, so when a pick covers the
+        # set N, fresh drops by the column counts of N = the row counts of cover[N]: each rollout
+        # is subtracted once in all, R^2 work for every mode instead of R^2 per mode.
+        fresh = cover.sum(axis=1, dtype=np.int64)
+        density = fresh / (num_r + 1)  # in [0, 1): breaks ties of the first pick
+        uncovered = np.ones(num_r, bool)
+        nearest = np.full(num_r, np.inf, dtype=worst.dtype)
+        chosen = np.zeros(num_r, bool)
+        for k in range(num_centres):
+            # Once nothing new can be covered, spread out: prefer the rollout farthest from the centres.
+            tie_break = density if k == 0 else nearest / (nearest.max() + 1.0)
+            key = np.where(chosen, -1.0, fresh + 0.5 * tie_break)
+            pick = int(np.argmax(key))
+            centres[b, k] = pick
+            chosen[pick] = True
+            newly = cover[pick] & uncovered
+            fresh -= cover[newly].sum(axis=0, dtype=np.int64)
+            uncovered &= ~newly
+            np.minimum(nearest, worst[pick], out=nearest)
     return centres
 
 
@@ -172,7 +218,7 @@ def aggregate_rollouts(
     centred = np.subtract(samples, offset, dtype=np.float64)
     num_centres = min(num_modes, num_r)
     endpoints = centred[:, :, :, -1].astype(rollouts.dtype)
-    picks = _greedy_nms(_endpoint_distance(endpoints), threshold, num_centres)
+    picks = _nms_picks(endpoints, threshold, num_centres)
 
     flat = centred.reshape(num_b, num_r, -1)
     flat_centres = flat[np.arange(num_b)[:, None], picks]  # [B, C, F]
