@@ -1,8 +1,8 @@
 """Benchmark of the SUMO data engine; prints one JSON object.
 
-1. End to end: ``generate_dataset`` for a city preset (default 32 scenarios of 30 s, one shard per
-   worker): scenario-seconds written per wall second per worker (goal >= 60 with >= 50 agents
-   per scenario), simulated seconds per wall second, agents per scenario.
+1. End to end: ``generate_dataset`` for a preset (default urban, 32 scenarios of 30 s, one shard
+   per worker): scenario-seconds written per wall second per worker and per CPU second (goal >=
+   60 per core with >= 50 agents per scenario), simulated seconds per wall second, agents per scenario.
 2. Read-out: the same recorded stretch of one run read with libsumo subscriptions vs per-object
    calls (``getPosition`` / ``getAngle`` / ``getSpeed`` for every vehicle and person), each from a
    fresh load with the same seed, minus the cost of stepping alone; the ratio is the baseline.
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -40,6 +41,13 @@ from motionscale.synth.presets import DEFAULT_PRESET, sample_run_params  # noqa:
 from motionscale.synth.runtime import load_libsumo, sumo_binary, sumo_version  # noqa: E402
 
 READ_STEPS = 300
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process and its finished children (netgenerate, randomTrips, workers): on
+    a shared machine this, not wall time, says what one core does."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _readout_ms(files, params, mode: str) -> float:
@@ -196,9 +204,11 @@ def main() -> int:
                          shard_size=max(1, -(-args.scenarios // args.workers)))
     out = Path(tempfile.mkdtemp(prefix="bench-synth-"))
     try:
+        cpu_start = _cpu_seconds()
         start = time.perf_counter()
         manifest = generate_dataset(config, out, workers=args.workers, show_progress=False)
         wall = time.perf_counter() - start
+        cpu = _cpu_seconds() - cpu_start
         agents = np.array([s.num_tracks for s in read_scenes([out])])
         size = sum(p.stat().st_size for p in out.glob("synth.tfrecord-*"))
     finally:
@@ -220,6 +230,8 @@ def main() -> int:
         "cpu_count": os.cpu_count(),
         "wall_seconds": round(wall, 2),
         "scenario_seconds_per_second_per_worker": round(scenario_seconds / wall / args.workers, 1),
+        "cpu_seconds": round(cpu, 2),
+        "scenario_seconds_per_cpu_second": round(scenario_seconds / cpu, 1),
         "simulated_seconds_per_second_per_worker": round(manifest["totals"]["simulated_seconds"] / wall / args.workers, 1),
         "goal_scenario_seconds_per_second_per_core": 60.0,
         "agents_per_scenario": {"mean": round(float(agents.mean()), 1), "min": int(agents.min()), "max": int(agents.max())},
