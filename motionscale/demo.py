@@ -13,7 +13,7 @@ import argparse
 from pathlib import Path
 
 DEMO_INPUTS = ["--max-agents", "32", "--max-roadgraph-segments", "128", "--max-traffic-lights", "8"]
-"""Smaller scene inputs than the womd preset (E = 568 tokens instead of 1392), for CPU training."""
+"""Smaller scene inputs than the womd preset (E = 169 scene tokens instead of 593), for CPU training."""
 
 
 def _stage(title: str) -> None:
@@ -101,7 +101,9 @@ def register(subparsers) -> None:
     demo.add_argument("--segment-seconds", type=float, default=20.0, help="scenario length (default 20 s)")
     demo.add_argument("--layers", type=int, default=2, help="layers per stack (default 2)")
     demo.add_argument("--width", type=int, default=64, help="model width (default 64)")
-    demo.add_argument("--budget-flops", type=float, default=1.2e13, help="training compute budget (default 1.2e13)")
+    # 5e12 FLOPs: ~1000 steps of batch 16 at E = 169, ~19 epochs of the 836 training windows of
+    # the default data, where the validation loss of the L2 d64 model is near its best.
+    demo.add_argument("--budget-flops", type=float, default=5e12, help="training compute budget (default 5e12)")
     demo.add_argument("--rollouts", type=int, default=32, help="rollouts per example in the evaluation (default 32)")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
