@@ -45,9 +45,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     sumo, shards, run = out / "sumo", out / "shards", out / "run"
     quiet = ["--quiet"] if args.quiet else []
     stages = [
-        (f"simulate {args.scenarios} SUMO scenarios of {args.segment_seconds:g} s",
-         ["data", "synth", "--out", str(sumo), "--scenarios", str(args.scenarios), "--seed", str(args.seed),
-          "--segment-seconds", str(args.segment_seconds), *quiet]),
+        (f"simulate {args.scenarios} SUMO scenarios of {args.segment_seconds:g} s (urban preset)",
+         ["data", "synth", "--out", str(sumo), "--preset", "urban", "--scenarios", str(args.scenarios),
+          "--seed", str(args.seed), "--segment-seconds", str(args.segment_seconds), *quiet]),
         ("what the data holds", ["data", "stats", str(sumo)]),
         ("one scene", ["data", "show", str(sumo), "--out", str(out / "scene.png"), "--radius", "70"]),
         ("training examples (womd preset, 0.5 s window stride, CPU-sized inputs)",
