@@ -154,3 +154,9 @@ def test_encode_record_layout():
     assert length == 3 and length_crc == masked_crc32c(frame[:8])
     assert frame[12:15] == b"abc" and struct.unpack("<I", frame[15:])[0] == masked_crc32c(b"abc")
     assert gzip.decompress(gzip.compress(frame)) == frame
+
+
+def test_a_folder_read_skips_hidden_temporaries(tmp_path):
+    write_records(tmp_path / "a.tfrecord", [b"x"])
+    (tmp_path / ".a.tfrecord.abc123.tmp").write_bytes(b"half-written")  # an atomic write cut short
+    assert expand_paths([str(tmp_path)]) == [tmp_path / "a.tfrecord"]

@@ -94,7 +94,9 @@ def expand_paths(paths: Iterable[str | os.PathLike]) -> list[Path]:
         if path.is_file():
             out.append(path)
         elif path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and ".tfrecord" in p.name)
+            # A hidden ".NAME.XXXX.tmp" is an atomic write in progress or left by a kill, never data.
+            found = sorted(p for p in path.iterdir()
+                           if p.is_file() and ".tfrecord" in p.name and not p.name.startswith("."))
             if not found:
                 raise DataError("directory holds no *.tfrecord* files", path=text)
             out.extend(found)

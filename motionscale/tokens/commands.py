@@ -45,4 +45,7 @@ def run_check(args: argparse.Namespace) -> int:
         cells = ["-" if stats[k] is None else f"{stats[k]:.4f}" for k in ("mean", "p99", "max")]
         print(f"{name:>8} {stats['n']:>7} {cells[0]:>9} {cells[1]:>9} {cells[2]:>9}")
     print(f"clipped steps: {100 * report['clipped_fraction']:.3f}%")
+    if report["skipped_scenes"] or report["non_finite_agents"]:
+        print(f"not measured: {report['skipped_scenes']} scenes without a usable window, "
+              f"{report['non_finite_agents']} agents with non-finite states")
     return 0
