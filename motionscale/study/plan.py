@@ -50,10 +50,15 @@ class PlannedRun:
 
 
 def example_config(spec: StudySpec):
-    """The ExampleConfig the study's data is prepared with."""
+    """The ExampleConfig of the study's examples: that of ``data.shards`` when given (their scene
+    inputs set E and so every run's steps), else the one the study prepares its data with."""
     from motionscale.examples.config import preset
 
     d = spec.data
+    if d.shards:
+        from motionscale.shards import open_shards
+
+        return open_shards(d.shards).config
     changes = {name: getattr(d, name) for name in ("max_agents", "max_roadgraph_segments", "max_traffic_lights")
                if getattr(d, name)}
     changes["window_stride_s"] = d.window_stride_s or None
