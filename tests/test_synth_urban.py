@@ -95,9 +95,13 @@ def test_levers_parse_and_reject_bad_values():
     assert parse_lever("via_edges=3") == ("via_edges", 3)
     for bad, match in (("curvy=1", "NAME one of"), ("curvature", "NAME one of"), ("curvature=x", "not a float"),
                        ("parking_occupancy=0.5", "LOW,HIGH"), ("parking_occupancy=0.9,0.1", "LOW,HIGH"),
-                       ("uturns=maybe", "bool"), ("curvature=-1", "negative")):
+                       ("uturns=maybe", "bool")):
         with pytest.raises(ConfigError, match=match):
             parse_lever(bad)
+    for bad, match in ((("curvature", -1.0), "negative"), (("signal_share", 1.5), "at most 1"),
+                       (("parking_occupancy", (0.5, 1.2)), "at most 1"), (("curvy", 1.0), "unknown lever")):
+        with pytest.raises(ConfigError, match=match):
+            SynthConfig(scenarios=1, levers=(bad,))
     assert urban_levers((("curvature", 0.2),)).curvature == 0.2
     with pytest.raises(ConfigError, match="urban preset only"):
         SynthConfig(scenarios=1, preset="city", levers=(("curvature", 0.2),))

@@ -165,10 +165,16 @@ def parse_lever(text: str) -> tuple[str, object]:
     except ValueError:
         kind = "LOW,HIGH" if isinstance(default, tuple) else type(default).__name__
         raise ConfigError(f"--set {name}: {raw!r} is not a {kind} value") from None
-    if (isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0) or (
-            isinstance(value, tuple) and value[0] < 0):
-        raise ConfigError(f"--set {name}: {raw!r} must not be negative")
     return name, value
+
+
+def _check_lever(name: str, value: object) -> None:
+    """Range check of one lever value: nothing negative; shares and occupancies at most 1."""
+    values = value if isinstance(value, tuple) else (value,)
+    if any(not isinstance(v, bool) and v < 0 for v in values):
+        raise ConfigError(f"lever {name}: {value!r} must not be negative")
+    if (name.endswith("_share") or name == "parking_occupancy") and any(v > 1 for v in values):
+        raise ConfigError(f"lever {name}: {value!r} is a share, at most 1")
 
 
 def urban_levers(overrides: tuple[tuple[str, object], ...] = ()) -> UrbanLevers:
@@ -179,6 +185,7 @@ def urban_levers(overrides: tuple[tuple[str, object], ...] = ()) -> UrbanLevers:
             raise ConfigError(f"unknown lever {name!r}; choose one of {', '.join(lever_names())}")
         default = getattr(UrbanLevers(), name)
         values[name] = tuple(value) if isinstance(default, tuple) else value
+        _check_lever(name, values[name])
     return replace(UrbanLevers(), **values)
 
 
