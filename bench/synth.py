@@ -194,8 +194,8 @@ def main() -> int:
                         help="with --levers: run only this variant (repeatable; labels as in LEVER_VARIANTS)")
     args = parser.parse_args()
     if args.levers:
-        print(json.dumps({"benchmark": "synth-levers", "sumo_version": sumo_version(), "scenarios": args.lever_scenarios,
-                          "seed": args.seed, "real_column": REAL_COLUMN,
+        print(json.dumps({"benchmark": "synth-levers", "sumo_version": sumo_version(),
+                          "scenarios": args.lever_scenarios, "seed": args.seed, "real_column": REAL_COLUMN,
                           "variants": lever_table(args.lever_scenarios, args.seed, tuple(args.variant))}, indent=2))
         return 0
 

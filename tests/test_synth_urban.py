@@ -3,7 +3,6 @@ statistics land near real WOMD logs; ``data stats --compare``."""
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
 import tempfile

@@ -147,7 +147,8 @@ def build_run_files(params: RunParams, workdir: Path, duration: float, record_st
     write_vehicle_types(params, vtypes)
     random_trips = str(sumo_tool("randomTrips.py"))
     end = f"{duration:.1f}"
-    via = ["--intermediate", str(params.urban.levers.via_edges)] if params.urban and params.urban.levers.via_edges > 0 else []
+    via_edges = params.urban.levers.via_edges if params.urban else 0
+    via = ["--intermediate", str(via_edges)] if via_edges > 0 else []
     commands = {
         workdir / "vehicles.trips.xml": [
             "--insertion-density", f"{params.vehicle_density:.1f}", "--prefix", "v", "--fringe-factor", "5",
