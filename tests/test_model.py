@@ -185,7 +185,8 @@ def test_default_inputs_match_the_womd_example_preset(womd_scenario_path):
 
 @pytest.mark.parametrize("rollouts", [1, 5])
 def test_inference_flops_formula_equals_the_measured_count(rollouts):
-    from motionscale.model.accounting import inference_flops, measure_sampling_flops
+    from motionscale.model.accounting import inference_flops
+    from motionscale.predict.sampling import measure_sampling_flops
 
     cfg = ModelConfig(layers=2, width=32, num_steps=4, num_agents=3, modalities=SMALL.modalities)
     flops = inference_flops(cfg, rollouts)

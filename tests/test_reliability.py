@@ -130,7 +130,9 @@ def test_fit_non_utf8_csv_is_one_line(tmp_path, capsys):
 # --- item 7: killed synth folders; values no float32 shard can hold -----------------------------
 
 def _synth_folder(folder, scene, *, shards_present, num_shards=2, complete):
-    from motionscale.synth.engine import MANIFEST_FORMAT, MANIFEST_NAME, shard_path
+    from motionscale.data.sources import SYNTH_MANIFEST_FORMAT as MANIFEST_FORMAT
+    from motionscale.data.sources import SYNTH_MANIFEST_NAME as MANIFEST_NAME
+    from motionscale.data.sources import synth_shard_path as shard_path
 
     folder.mkdir()
     for k in shards_present:

@@ -18,7 +18,8 @@ from motionscale.data.sources import read_scenes
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.synth import engine, runtime
 from motionscale.synth.build import SimulationError
-from motionscale.synth.engine import SynthConfig, generate_dataset, shard_path
+from motionscale.data.sources import synth_shard_path as shard_path
+from motionscale.synth.engine import SynthConfig, generate_dataset
 from motionscale.synth.roadmap import RoadMap, offset_polyline, resample_polyline, select_features
 from motionscale.synth.scenes import build_tracks, sumo_angle_to_heading
 from motionscale.synth.simulate import Recording

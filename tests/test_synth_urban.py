@@ -18,7 +18,8 @@ from motionscale.errors import ConfigError
 from motionscale.metrics.trajectory_types import TRAJECTORY_TYPE_NAMES, classify_tracks
 from motionscale.synth.build import build_run_files
 from motionscale.synth.demand import UNTIL_NEVER
-from motionscale.synth.engine import SynthConfig, generate_dataset, shard_path
+from motionscale.data.sources import synth_shard_path as shard_path
+from motionscale.synth.engine import SynthConfig, generate_dataset
 from motionscale.synth.network import NetworkPlan, reshape_plain_network
 from motionscale.synth.presets import DEFAULT_PRESET, parse_lever, sample_run_params, urban_levers
 from motionscale.synth.scenes import build_tracks, smooth_parking

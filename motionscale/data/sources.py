@@ -30,12 +30,25 @@ and so treated like any non-finite value (the example builder skips windows that
 enough that no difference, distance or sum of such values overflows the float32 of the shards."""
 
 
+SYNTH_MANIFEST_NAME = "manifest.json"
+SYNTH_MANIFEST_FORMAT = "motionscale-synth/1"
+SYNTH_SHARD_BASENAME = "synth.tfrecord"
+"""A ``motionscale data synth`` folder: ``manifest.json`` (format ``motionscale-synth/1``, the
+settings, ``complete``) beside ``synth.tfrecord-00000-of-0000N`` Scenario shards. The layout is
+defined here, with its reader; the engine writes it."""
+
+
+def synth_shard_path(folder: str | os.PathLike, shard: int, num_shards: int) -> Path:
+    """``folder/synth.tfrecord-00003-of-00016``."""
+    from motionscale.data.tfrecord import shard_path
+
+    return shard_path(Path(folder) / SYNTH_SHARD_BASENAME, shard, num_shards)
+
+
 def synth_manifest(folder: str | os.PathLike) -> dict | None:
     """The manifest of a ``motionscale data synth`` output folder, or None when ``folder`` has no
     synth manifest (no ``manifest.json``, another kind, or one that does not parse)."""
-    from motionscale.synth.engine import MANIFEST_FORMAT, MANIFEST_NAME
-
-    path = Path(folder) / MANIFEST_NAME
+    path = Path(folder) / SYNTH_MANIFEST_NAME
     if not path.is_file():
         return None
     try:
@@ -43,7 +56,7 @@ def synth_manifest(folder: str | os.PathLike) -> dict | None:
     except (OSError, ValueError):
         return None
     settings = content.get("settings") if isinstance(content, dict) else None
-    return content if isinstance(settings, dict) and settings.get("format") == MANIFEST_FORMAT else None
+    return content if isinstance(settings, dict) and settings.get("format") == SYNTH_MANIFEST_FORMAT else None
 
 
 def synth_shards(folder: str | os.PathLike) -> list[Path] | None:
@@ -51,16 +64,14 @@ def synth_shards(folder: str | os.PathLike) -> list[Path] | None:
     a stray temporary file beside them is never read), or None when ``folder`` has no synth
     manifest. A folder a killed or failed run left incomplete — manifest not marked complete, or
     a shard missing — raises :class:`DataError`."""
-    from motionscale.synth.engine import MANIFEST_NAME, shard_path
-
     manifest = synth_manifest(folder)
     if manifest is None:
         return None
     num_shards = manifest["settings"].get("num_shards")
     if not isinstance(num_shards, int) or num_shards < 1:
-        raise DataError("synth manifest without a valid settings.num_shards", path=Path(folder) / MANIFEST_NAME,
+        raise DataError("synth manifest without a valid settings.num_shards", path=Path(folder) / SYNTH_MANIFEST_NAME,
                         field="settings.num_shards")
-    shards = [shard_path(Path(folder), k, num_shards) for k in range(num_shards)]
+    shards = [synth_shard_path(folder, k, num_shards) for k in range(num_shards)]
     missing = [p for p in shards if not p.is_file()]
     if manifest.get("complete") is not True or missing:
         what = f"{len(missing)} of {num_shards} shards missing, first {missing[0].name}" if missing else \

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from motionscale.errors import ConfigError
+from motionscale.model.config import ModelConfig
 from motionscale.model.motionlm import ModeledInputs, MotionLM, SceneInputs
 
 
@@ -98,3 +99,33 @@ def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts
         previous = top_p_sample(model.decode_step(state, previous), cfg, uniform=uniform[:, t])
         tokens[:, :, t] = previous
     return tokens.view(b, rollouts, m, steps)
+
+
+def measure_sampling_flops(cfg: ModelConfig, rollouts: int) -> int:
+    """The model FLOPs of sampling ``rollouts`` rollouts of one example, measured: every call of a
+    stack matrix while :func:`sample_rollouts` runs is counted from its real input shape by a
+    forward hook (``2 x rows x in x out``; the sampler runs without autograd, where the FLOP
+    counter cannot attribute modules), plus the attention products as the cached decode computes
+    them (analytic, as for training). Comparable with
+    :attr:`motionscale.model.accounting.InferenceFlops.model`."""
+    from motionscale.model.accounting import dummy_batch
+
+    model = MotionLM(cfg).eval()
+    scene, agents, _ = dummy_batch(cfg)
+    counted = [0]
+
+    def count(module, inputs, output):
+        counted[0] += 2 * inputs[0].numel() * module.out_features
+
+    hooks = [module.register_forward_hook(count) for name, module in model.named_modules()
+             if isinstance(module, torch.nn.Linear) and name.startswith(("encoder.", "decoder."))]
+    try:
+        sample_rollouts(model, scene, agents, rollouts, generator=torch.Generator().manual_seed(0))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    stack = counted[0]
+    d, e, agents_m = cfg.width, cfg.scene_tokens, cfg.num_agents
+    attention = cfg.layers * 4 * d * e * e + rollouts * cfg.layers * sum(
+        4 * d * agents_m * (t + 1) * agents_m + 4 * d * agents_m * e for t in range(cfg.num_steps))
+    return int(stack + attention)

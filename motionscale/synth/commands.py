@@ -8,7 +8,8 @@ import json
 
 def cmd_synth(args: argparse.Namespace) -> int:
     """Generate (or complete) a sharded SUMO dataset of WOMD Scenario TFRecords."""
-    from motionscale.synth.engine import MANIFEST_NAME, SynthConfig, generate_dataset
+    from motionscale.data.sources import SYNTH_MANIFEST_NAME
+    from motionscale.synth.engine import SynthConfig, generate_dataset
 
     from motionscale.synth.presets import parse_lever
 
@@ -19,7 +20,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     totals = manifest["totals"]
     print(f"wrote {totals['scenarios']} scenarios ({totals['agents']} tracks) in {config.num_shards} shard(s) "
           f"to {args.out}; {totals['failed_runs']} failed run(s) and {totals['rejected_scenes']} rejected "
-          f"scene(s) replaced; manifest: {args.out}/{MANIFEST_NAME}")
+          f"scene(s) replaced; manifest: {args.out}/{SYNTH_MANIFEST_NAME}")
     return 0
 
 

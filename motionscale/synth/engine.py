@@ -27,7 +27,9 @@ import numpy as np
 
 from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, MotionscaleError
-from motionscale.io import atomic_write
+from motionscale.data.sources import (SYNTH_MANIFEST_FORMAT, SYNTH_MANIFEST_NAME, SYNTH_SHARD_BASENAME,
+                                      synth_shard_path)
+from motionscale.io import write_json
 from motionscale.synth.build import SimulationError, build_run_files
 from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, sample_run_params, urban_levers
 from motionscale.synth.runtime import sumo_version
@@ -35,9 +37,6 @@ from motionscale.synth.scenes import (CURRENT_INDEX, SceneConfig, build_tracks, 
                                      smooth_parking)
 from motionscale.synth.simulate import STEP_SECONDS, simulate
 
-SHARD_BASENAME = "synth.tfrecord"
-MANIFEST_NAME = "manifest.json"
-MANIFEST_FORMAT = "motionscale-synth/1"
 
 
 @dataclass(frozen=True)
@@ -124,11 +123,6 @@ def scenario_id(seed: int, shard: int, attempt: int, segment: int, choice: int) 
     return hashlib.blake2b(key, digest_size=8).hexdigest()
 
 
-def shard_path(out_dir: Path, shard: int, num_shards: int) -> Path:
-    """``out_dir/synth.tfrecord-00003-of-00016``."""
-    return out_dir / f"{SHARD_BASENAME}-{shard:05d}-of-{num_shards:05d}"
-
-
 def simulate_scenes(config: SynthConfig, run_seed: int, num_segments: int, id_of: Callable[[int, int], str]
                     ) -> tuple[list[Scene], int, float]:
     """One simulation run: ``num_segments`` consecutive segments, up to ``avs_per_segment`` scenes each.
@@ -203,14 +197,14 @@ def generate_shard(config: SynthConfig, shard: int, out_dir: Path,
             report.agents += scene.num_tracks
         if progress is not None:
             progress(min(len(scenes), need))
-    report.scenarios = write_records(shard_path(out_dir, shard, config.num_shards), payloads)
+    report.scenarios = write_records(synth_shard_path(out_dir, shard, config.num_shards), payloads)
     report.simulated_seconds = round(report.simulated_seconds, 1)
     report.wall_seconds = round(time.perf_counter() - started, 3)
     return report
 
 
 def _settings(config: SynthConfig) -> dict:
-    settings = {"format": MANIFEST_FORMAT, **asdict(config), "num_steps": config.num_steps,
+    settings = {"format": SYNTH_MANIFEST_FORMAT, **asdict(config), "num_steps": config.num_steps,
                 "current_index": CURRENT_INDEX, "step_seconds": STEP_SECONDS, "num_shards": config.num_shards}
     if not config.levers:
         del settings["levers"]  # manifests of datasets without levers read as before they existed
@@ -219,11 +213,11 @@ def _settings(config: SynthConfig) -> dict:
 
 def _load_manifest(out_dir: Path, config: SynthConfig) -> dict:
     """The existing manifest's shard reports, after checking it was made with the same settings."""
-    path = out_dir / MANIFEST_NAME
+    path = out_dir / SYNTH_MANIFEST_NAME
     settings = _settings(config)
     if not path.is_file():
-        if any(out_dir.glob(f"{SHARD_BASENAME}-*")):
-            raise ConfigError(f"{out_dir} holds {SHARD_BASENAME} shards but no {MANIFEST_NAME}; "
+        if any(out_dir.glob(f"{SYNTH_SHARD_BASENAME}-*")):
+            raise ConfigError(f"{out_dir} holds {SYNTH_SHARD_BASENAME} shards but no {SYNTH_MANIFEST_NAME}; "
                               "remove them or choose another --out")
         return {}
     try:
@@ -250,9 +244,7 @@ def _write_manifest(out_dir: Path, config: SynthConfig, shards: dict) -> dict:
         "totals": totals,
         "shards": {k: shards[k] for k in sorted(shards)},
     }
-    with atomic_write(out_dir / MANIFEST_NAME, "w") as handle:
-        json.dump(manifest, handle, indent=2)
-        handle.write("\n")
+    write_json(out_dir / SYNTH_MANIFEST_NAME, manifest)
     return manifest
 
 
@@ -281,7 +273,7 @@ def generate_dataset(config: SynthConfig, out_dir: str | Path, *, workers: int =
     todo = []
     for shard in range(config.num_shards):
         key = f"{shard:05d}"
-        path = shard_path(out_dir, shard, config.num_shards)
+        path = synth_shard_path(out_dir, shard, config.num_shards)
         if path.is_file():
             if key not in shards:  # written, but the run stopped before the manifest was updated
                 shards[key] = asdict(ShardReport(scenarios=_count_records(path)))
