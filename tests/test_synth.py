@@ -311,3 +311,13 @@ def test_stats_buckets_of_a_hand_made_scene():
     assert stats["tracks_to_predict"]["buckets"]["straight"] == 0.5
     assert stats["tracks_to_predict"]["buckets"]["stationary"] == 0.5
     assert stats["speed_mps"]["vehicle"]["p90"] == pytest.approx(10.05)
+
+
+def test_a_second_synth_on_the_same_folder_is_refused(tmp_path):
+    from motionscale.errors import LockedError
+    from motionscale.io import exclusive_lock
+
+    out = tmp_path / "sumo"
+    with exclusive_lock(out, "synth folder"), pytest.raises(LockedError, match="in use by pid"):
+        generate_dataset(SynthConfig(scenarios=1, segment_seconds=9.1, seed=1), out, show_progress=False)
+    assert not (out / "manifest.json").exists()

@@ -29,7 +29,7 @@ from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.data.sources import (SYNTH_MANIFEST_FORMAT, SYNTH_MANIFEST_NAME, SYNTH_SHARD_BASENAME,
                                       synth_shard_path)
-from motionscale.io import write_json
+from motionscale.io import exclusive_lock, write_json
 from motionscale.synth.build import SimulationError, build_run_files
 from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, sample_run_params, urban_levers
 from motionscale.synth.runtime import sumo_version
@@ -262,13 +262,19 @@ def generate_dataset(config: SynthConfig, out_dir: str | Path, *, workers: int =
     that many (spawned) processes, so a calling script needs the usual
     ``if __name__ == "__main__":`` guard; the bytes written do not depend on ``workers``.
     """
-    from tqdm import tqdm
-
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
     sumo_version()  # fail early, with the install hint, if SUMO is missing
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # One writer per folder: a second synth on it exits naming the first.
+    with exclusive_lock(out_dir, "synth folder"):
+        return _generate_locked(config, out_dir, workers, show_progress)
+
+
+def _generate_locked(config: SynthConfig, out_dir: Path, workers: int, show_progress: bool) -> dict:
+    from tqdm import tqdm
+
     shards = _load_manifest(out_dir, config)
     todo = []
     for shard in range(config.num_shards):
