@@ -2,7 +2,7 @@
 minADE / minFDE / miss rate / mAP of a trained model against constant velocity, on the SUMO
 validation split and on real WOMD scenes. Prints one JSON object.
 
-    python bench/forecast_quality.py --work DIR [--scenarios 48] [--budget-flops 1.2e13]
+    python bench/forecast_quality.py --work DIR [--scenarios 48] [--preset urban] [--budget-flops 1.2e13]
         [--layers 2] [--width 64] [--real tests/data/womd]
 
 Every stage is the ordinary CLI (``python -m motionscale.cli``), so the same script measures
@@ -48,6 +48,7 @@ def main() -> None:
     parser.add_argument("--work", required=True, type=Path)
     parser.add_argument("--sumo", type=Path, help="scenario folder to reuse or create (default WORK/sumo)")
     parser.add_argument("--scenarios", type=int, default=48)
+    parser.add_argument("--preset", help="SUMO preset of the simulated scenarios (default: data synth's)")
     parser.add_argument("--budget-flops", type=float, default=1.2e13)
     parser.add_argument("--layers", type=int, default=2)
     parser.add_argument("--width", type=int, default=64)
@@ -61,7 +62,7 @@ def main() -> None:
     started = time.perf_counter()
     if not (sumo / "manifest.json").exists():
         cli("data", "synth", "--out", str(sumo), "--scenarios", str(args.scenarios), "--seed", str(args.seed),
-            "--segment-seconds", "20", "--quiet")
+            "--segment-seconds", "20", "--quiet", *(["--preset", args.preset] if args.preset else []))
     shards, run, evals = work / "shards", work / "run", work / "eval"
     if not (shards / "manifest.json").exists():
         cli("data", "prepare", str(sumo), "--preset", "womd", "--window-stride", "0.5", *INPUTS,
