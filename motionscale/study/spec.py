@@ -313,15 +313,16 @@ OPEN_LOOP_CHOICES = ("all", "none", "largest-budget")
 EXECUTORS = ("local", "slurm")
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # A CPU mini-study sized for <= 20 minutes on 2 cores: tiny models (2k-40k params), small scene
-    # inputs (E = 169), batch 32, three budgets an octave apart, SUMO data for <= 4 epochs.
+    # A CPU mini-study sized for <= 20 minutes on 2 cores: tiny models (1k-20k params), small scene
+    # inputs (E = 169), batch 16 (at batch 32 the larger models got too few steps: every band's
+    # minimum sat at its smallest size), three budgets an octave apart, SUMO data for <= 5 epochs.
     "cpu-mini": {
-        "data": {"synth_scenarios": 300, "synth_segment_seconds": 30.0},
-        "grid": {"ratio": 16, "width_multiple": 4, "sizes_per_budget": 6, "max_layers": 4},
+        "data": {"synth_scenarios": 360, "synth_segment_seconds": 30.0},
+        "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 6, "max_layers": 4},
         "budgets": {"flops": [1.25e11, 2.5e11, 5e11]},
-        "window": {"guess_params": 8e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.6,
+        "window": {"guess_params": 4e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.55,
                    "widen_sizes": 1, "max_widenings": 1},
-        "recipe": {"batch": 32, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 4.0,
+        "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 5.0,
                    "precision": "auto"},
         "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 32, "plot_examples": 1},
         "execution": {"threads_per_run": 1},
