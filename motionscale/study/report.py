@@ -20,6 +20,7 @@ import base64
 import html
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +104,7 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
     from motionscale.scaling.parametric import fit_parametric
 
     done = finished_runs(table)
-    warnings: list[str] = []
+    notes: list[str] = []
     results: dict = {"loss_params": _isoflop(done, "params", "loss"), "loss_examples": _isoflop(done, "examples", "loss")}
     if results["loss_params"] is None:
         raise MotionscaleError(f"{table.path}: fewer than 3 finished runs with a loss: nothing to fit")
@@ -133,25 +134,29 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
                               "loss_opt": row["loss_opt"], "loss_opt_sigma": row["loss_opt_sigma"],
                               "params_range": row["x_range"]})
         if band.flags:
-            warnings.append(f"band C = {band.compute:.3g}: " + ", ".join(band.flags) + " (left out of the power laws)")
-    warnings += iso_n.notes
+            notes.append(f"band C = {band.compute:.3g} in N: " + ", ".join(band.flags) + " (left out of the N_opt "
+                            "and L_opt fits)")
+        if bd is not None and bd.flags:
+            notes.append(f"band C = {bd.compute:.3g} in D: " + ", ".join(bd.flags) + " (left out of the D_opt fit)")
+    notes += iso_n.notes + [f"D: {note}" for note in iso_d.notes]
     for group in AGENT_GROUPS:
         result = _isoflop(done, "params", f"loss_{group}")
         results[f"loss_{group}"] = result
         if result is None:
-            warnings.append(f"agent group {group}: no validation loss in enough runs (absent from the data?)")
+            notes.append(f"agent group {group}: no validation loss in enough runs (absent from the data?)")
             continue
         fits["groups"][group] = {"loss_vs_compute": _loss_fits(result), "n_opt": _power(result.power_law),
                                  "bands": _bands(result, budgets)}
+        notes += [f"loss_{group}: {note}" for note in result.notes]
     for metric in OPEN_LOOP_METRICS:
         result = _isoflop(done, "params", metric)
         results[metric] = result
         if result is None:
-            warnings.append(f"{metric}: fewer than 3 runs with open-loop metrics (evaluation.open_loop)")
+            notes.append(f"{metric}: fewer than 3 runs with open-loop metrics (evaluation.open_loop)")
             continue
         fits["open_loop"][metric] = {"metric_vs_compute": _loss_fits(result), "n_opt": _power(result.power_law),
                                      "bands": _bands(result, budgets)}
-        warnings += [f"{metric}: {note}" for note in result.notes]
+        notes += [f"{metric}: {note}" for note in result.notes]
     for band in iso_n.bands:
         entry = {"budget": budgets.get(band.label, band.compute), "loss": band.x_opt, "loss_sigma_ln": band.x_opt_sigma_ln}
         for metric in OPEN_LOOP_METRICS:
@@ -167,13 +172,13 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
                              bootstrap=bootstrap, seed=seed)
         fits["parametric"] = fit.to_dict()
         if not fit.identified:
-            warnings.append(f"parametric fit: condition number {fit.condition_number:.3g}: parameters poorly identified")
+            notes.append(f"parametric fit: condition number {fit.condition_number:.3g}: parameters poorly identified")
         if not fit.converged:
-            warnings.append("parametric fit: the optimiser did not converge")
+            notes.append("parametric fit: the optimiser did not converge")
     except (MotionscaleError, ValueError) as exc:
         fits["parametric"] = {"error": str(exc)}
-        warnings.append(f"parametric fit not made: {exc}")
-    fits["warnings"] = warnings
+        notes.append(f"parametric fit not made: {exc}")
+    fits["warnings"] = notes
     return _clean(fits), results
 
 
@@ -294,9 +299,13 @@ def write_figures(results: dict, table: RunsTable, directory: Path, formats=("pn
     if len(by_metric) > 1:
         jobs.append(("optimal_params_by_metric", lambda p: plots.plot_optimal_x_by_metric(by_metric, p)))
     paths = []
-    for name, draw in jobs:
-        for fmt in formats:
-            paths.append(draw(directory / f"{name}.{fmt}"))
+    with warnings.catch_warnings():
+        # An empty panel (no fit for a metric) has no legend entries: not worth a warning per figure.
+        warnings.filterwarnings("ignore", message="No artists with labels found")
+        warnings.filterwarnings("ignore", message="Creating legend with loc=\"best\"")
+        for name, draw in jobs:
+            for fmt in formats:
+                paths.append(draw(directory / f"{name}.{fmt}"))
     for fmt in formats:
         made = _qualitative(table, directory / f"qualitative_sizes.{fmt}")
         if made is not None:
@@ -329,8 +338,9 @@ def render_html(fits: dict, figures: list[Path], table: RunsTable, spec_text: st
     """The self-contained page: headline exponents, warnings, band tables, figures (PNG embedded
     as data URIs), group and open-loop fits, optimal sizes, parametric fit, runs table, spec."""
     parts = [f"<h1>{html.escape(title)}</h1>",
-             f"<p>{fits['runs_finished']} of {fits['runs_total']} runs finished. Compute: "
-             f"{html.escape(fits['compute_convention'])}. Errors are 1σ; figure bands are ±3σ (Appendix B).</p>"]
+             f"<p>{fits['runs_finished']} of {fits['runs_total']} runs finished. Compute C: "
+             f"{html.escape(_convention(fits['compute_convention']))}. Errors are 1σ; figure bands are ±3σ "
+             f"(Appendix B).</p>"]
     loss = fits["loss_vs_compute"]
     parts.append("<h2>Headline</h2>" + _table(["quantity", "exponent ± 1σ", "notes"], [
         ["N_opt ∝ C^a", _exp(fits["n_opt"]), "iso-FLOP vertices in ln N, power law in log space"],
@@ -340,9 +350,9 @@ def render_html(fits: dict, figures: list[Path], table: RunsTable, spec_text: st
          "" if not loss["with_constant"] else f"L∞ = {_num(loss['with_constant']['constant'])} ± "
                                               f"{_num(loss['with_constant']['constant_error'], '.2g')}"],
     ]))
-    warnings = fits["warnings"]
-    parts.append("<h2>Flags and warnings</h2>" + ("<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in warnings)
-                                                  + "</ul>" if warnings else "<p>none</p>"))
+    flagged = fits["warnings"]
+    parts.append("<h2>Flags and warnings</h2>" + ("<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in flagged)
+                                                  + "</ul>" if flagged else "<p>none</p>"))
     parts.append("<h2>Iso-FLOP bands</h2>" + _table(
         ["budget C", "runs", "usable", "N_opt", "σ ln N", "D_opt", "σ ln D", "L_opt", "σ L", "N sampled", "flags"],
         [[b["budget"], b["runs"], "yes" if b["usable"] else "no", b["n_opt"], b["n_opt_sigma_ln"], b["d_opt"],
@@ -400,6 +410,14 @@ def render_html(fits: dict, figures: list[Path], table: RunsTable, spec_text: st
              "document.body.appendChild(p);});</script>")
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>{''.join(parts)}{check}</body></html>\n")
+
+
+def _convention(rule: str) -> str:
+    from motionscale.scaling.table import COMPUTE_FROM_COLUMN
+
+    if rule == COMPUTE_FROM_COLUMN:
+        return "the runs table's compute column (each run's FLOPs spent, 3 x Appendix A forward FLOPs x examples)"
+    return rule
 
 
 def _cell(value) -> str:
