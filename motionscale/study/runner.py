@@ -120,7 +120,7 @@ class ProgressLine:
 
     def line(self) -> str:
         """The progress line."""
-        eta = self.eta_s()
+        eta = max(0.0, self.eta_s())  # rounding leaves -1e-9 s at the end, printed as -1m59s
         return (f"study: {self.done}/{self.total} done, {len(self.running)} running, {self.failed} failed; "
                 f"ETA {int(eta // 60)}m{int(eta % 60):02d}s")
 
