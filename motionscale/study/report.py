@@ -139,24 +139,21 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
         if bd is not None and bd.flags:
             notes.append(f"band C = {bd.compute:.3g} in D: " + ", ".join(bd.flags) + " (left out of the D_opt fit)")
     notes += iso_n.notes + [f"D: {note}" for note in iso_d.notes]
-    for group in AGENT_GROUPS:
-        result = _isoflop(done, "params", f"loss_{group}")
-        results[f"loss_{group}"] = result
+    families = [("groups", group, f"loss_{group}", "loss_vs_compute",
+                 f"agent group {group}: no validation loss in enough runs (absent from the data?)")
+                for group in AGENT_GROUPS]
+    families += [("open_loop", metric, metric, "metric_vs_compute",
+                  f"{metric}: fewer than 3 runs with open-loop metrics (evaluation.open_loop)")
+                 for metric in OPEN_LOOP_METRICS]
+    for section, name, column, key, missing in families:
+        result = _isoflop(done, "params", column)
+        results[column] = result
         if result is None:
-            notes.append(f"agent group {group}: no validation loss in enough runs (absent from the data?)")
+            notes.append(missing)
             continue
-        fits["groups"][group] = {"loss_vs_compute": _loss_fits(result), "n_opt": _power(result.power_law),
-                                 "bands": _bands(result, budgets)}
-        notes += [f"loss_{group}: {note}" for note in result.notes]
-    for metric in OPEN_LOOP_METRICS:
-        result = _isoflop(done, "params", metric)
-        results[metric] = result
-        if result is None:
-            notes.append(f"{metric}: fewer than 3 runs with open-loop metrics (evaluation.open_loop)")
-            continue
-        fits["open_loop"][metric] = {"metric_vs_compute": _loss_fits(result), "n_opt": _power(result.power_law),
-                                     "bands": _bands(result, budgets)}
-        notes += [f"{metric}: {note}" for note in result.notes]
+        fits[section][name] = {key: _loss_fits(result), "n_opt": _power(result.power_law),
+                               "bands": _bands(result, budgets)}
+        notes += [f"{column}: {note}" for note in result.notes]
     for band in iso_n.bands:
         entry = {"budget": budgets.get(band.label, band.compute), "loss": band.x_opt, "loss_sigma_ln": band.x_opt_sigma_ln}
         for metric in OPEN_LOOP_METRICS:
