@@ -21,7 +21,7 @@ def _spec(args: argparse.Namespace):
 def _plan(args: argparse.Namespace) -> int:
     from motionscale.study.data import data_ready, shards_path, split_sizes
     from motionscale.study.plan import (calibrate, choose_precision, estimate_seconds, estimated_unique_examples,
-                                        plan_study)
+                                        measured_factor, plan_study)
     from motionscale.study.runner import CALIBRATION_FILE, WIDENINGS_FILE, read_json
 
     spec = _spec(args)
@@ -40,10 +40,13 @@ def _plan(args: argparse.Namespace) -> int:
     timings = {} if args.no_calibration else calibrate(
         spec, runs, threads=threads, cache=(study_dir / CALIBRATION_FILE) if study_dir and study_dir.is_dir() else None)
     slots = max(1, (os.cpu_count() or 1) // threads)
+    factor = measured_factor(study_dir, runs, timings, sizes[1] if sizes else 0, spec.recipe.batch) if study_dir else None
     warnings, rows = [], []
     for r in runs:
         precision = choose_precision(spec, r, timings, "cpu")
         est = estimate_seconds(r, timings, precision, sizes[1] if sizes else 0, spec.recipe.batch)
+        if est is not None and factor:
+            est *= factor[0]
         epochs = r.examples / sizes[0] if sizes and sizes[0] else None
         if epochs is not None and epochs > spec.recipe.max_epochs:
             warnings.append(f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) would see its unique data "
@@ -55,6 +58,7 @@ def _plan(args: argparse.Namespace) -> int:
     payload = {"spec": spec.to_dict(), "unique_train_examples": sizes[0] if sizes else None,
                "validation_examples": sizes[1] if sizes else None, "unique_examples_source": source,
                "threads_per_run": threads, "parallel_runs": slots, "estimated_wall_s": wall,
+               "measured_factor": None if not factor else {"ratio": factor[0], "finished_runs": factor[1]},
                "estimate_covers": "training + one validation pass per run (open-loop evaluation and data not included)",
                "warnings": warnings, "runs": rows}
     if args.json:
@@ -73,6 +77,11 @@ def _plan(args: argparse.Namespace) -> int:
     if wall is not None:
         print(f"estimated training wall time: {wall / 60:.1f} min ({slots} runs at a time, {threads} thread(s) each; "
               f"{payload['estimate_covers']})")
+        if factor:
+            print(f"(the calibrated step times scaled by {factor[0]:.2f}, measured over {factor[1]} finished runs "
+                  f"of this study)")
+        else:
+            print("(bare model steps: a run's loop costs more; `plan --out DIR` after some runs measures how much)")
     for warning in warnings:
         print(f"warning: {warning}")
     return 0

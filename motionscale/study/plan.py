@@ -348,3 +348,25 @@ def estimated_unique_examples(spec: StudySpec) -> tuple[int, int] | None:
     total = windows * d.synth_scenarios
     val = round(total * d.val_fraction)
     return total - val, val
+
+
+def measured_factor(study_dir: Path, runs: list[PlannedRun], timings: dict[str, dict[str, float]],
+                    validation_examples: int | None, batch: int) -> tuple[float, int] | None:
+    """``(measured / estimated training time, runs)`` over the finished runs of a study folder: the
+    bare calibrated step leaves out the loader, the loss bookkeeping and logging, which this ratio
+    brings back into later estimates. None before any run has finished."""
+    measured = estimated = 0.0
+    count = 0
+    for run in runs:
+        root = study_dir / RUNS_DIR / run.id
+        try:
+            summary = json.loads((root / "summary.json").read_text())
+            precision = json.loads((root / "job.json").read_text())["train"]["precision"]
+        except (OSError, ValueError, KeyError):
+            continue
+        estimate = estimate_seconds(run, timings, precision, validation_examples, batch)
+        if estimate:
+            measured += summary["wall_time_s"]
+            estimated += estimate
+            count += 1
+    return (measured / estimated, count) if estimated else None
