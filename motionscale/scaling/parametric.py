@@ -198,6 +198,13 @@ def condition_number(theta: np.ndarray, n: np.ndarray, d: np.ndarray) -> float:
     return float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
 
 
+def optimal_exponents(alpha: float, beta: float) -> tuple[float, float]:
+    """``(a, b)`` of the compute-optimal allocation ``N_opt ∝ C^a``, ``D_opt ∝ C^b`` of
+    ``L = E + A / N^alpha + B / D^beta`` at ``C ∝ N D``: ``a = beta / (alpha + beta)``,
+    ``b = alpha / (alpha + beta)``."""
+    return beta / (alpha + beta), alpha / (alpha + beta)
+
+
 @dataclass(frozen=True)
 class ParametricFit:
     """Fitted ``L = E + A/N^alpha + B/D^beta`` with convergence diagnostics and errors."""
@@ -244,13 +251,13 @@ class ParametricFit:
 
     @property
     def n_opt_exponent(self) -> float:
-        """``a`` in ``N_opt ∝ C^a``: ``beta / (alpha + beta)``."""
-        return self.beta / (self.alpha + self.beta)
+        """``a`` in ``N_opt ∝ C^a`` (:func:`optimal_exponents`)."""
+        return optimal_exponents(self.alpha, self.beta)[0]
 
     @property
     def d_opt_exponent(self) -> float:
-        """``b`` in ``D_opt ∝ C^b``: ``alpha / (alpha + beta)``."""
-        return self.alpha / (self.alpha + self.beta)
+        """``b`` in ``D_opt ∝ C^b`` (:func:`optimal_exponents`)."""
+        return optimal_exponents(self.alpha, self.beta)[1]
 
     def predict(self, n: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Fitted loss at ``(n, d)``."""

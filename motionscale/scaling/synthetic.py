@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from motionscale.scaling.parametric import optimal_exponents
+
 
 @dataclass(frozen=True)
 class ChinchillaLaw:
@@ -30,13 +32,13 @@ class ChinchillaLaw:
 
     @property
     def n_opt_exponent(self) -> float:
-        """``a`` in ``N_opt ∝ C^a``: ``beta / (alpha + beta)``."""
-        return self.beta / (self.alpha + self.beta)
+        """``a`` in ``N_opt ∝ C^a`` (:func:`~motionscale.scaling.parametric.optimal_exponents`)."""
+        return optimal_exponents(self.alpha, self.beta)[0]
 
     @property
     def d_opt_exponent(self) -> float:
-        """``b`` in ``D_opt ∝ C^b``: ``alpha / (alpha + beta)``."""
-        return self.alpha / (self.alpha + self.beta)
+        """``b`` in ``D_opt ∝ C^b`` (:func:`~motionscale.scaling.parametric.optimal_exponents`)."""
+        return optimal_exponents(self.alpha, self.beta)[1]
 
     @property
     def loss_exponent(self) -> float:

@@ -41,6 +41,7 @@ def run_job(run_dir: str | os.PathLike) -> dict:
     from motionscale.errors import MotionscaleError
     from motionscale.train.config import from_dict
     from motionscale.train.checkpoint import RunDirectory
+    from motionscale.train.runtime import is_main_process
     from motionscale.train.trainer import train
 
     run_dir = Path(run_dir)
@@ -57,8 +58,7 @@ def run_job(run_dir: str | os.PathLike) -> dict:
             run.config.unlink(missing_ok=True)
         train(config, resume=resume, progress=False)
     summary = json.loads(run.summary.read_text())
-    rank = int(os.environ.get("RANK", "0"))
-    if job.get("evaluate") and rank == 0 and not (run_dir / EVALUATION).exists():
+    if job.get("evaluate") and is_main_process() and not (run_dir / EVALUATION).exists():
         started = time.perf_counter()
         status = main(evaluation_argv(run_dir, job))
         if status:

@@ -13,6 +13,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from motionscale.errors import ConfigError
     from motionscale.train.config import from_dict, load_config_file
     from motionscale.train.checkpoint import load_run_config
+    from motionscale.train.runtime import is_main_process
     from motionscale.train.trainer import train
 
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
@@ -27,7 +28,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if not config.data:
             raise ConfigError("train.data is required (--data SHARDS or data = ... in the config file)")
     summary = train(config, resume=bool(args.resume), progress=not args.quiet)
-    if int(__import__("os").environ.get("RANK", "0")) == 0:
+    if is_main_process():
         print(json.dumps(summary, indent=2))
     return 0
 

@@ -37,6 +37,12 @@ class Distributed:
         return tensor
 
 
+def is_main_process() -> bool:
+    """Whether this process is rank 0 of its torchrun job (or runs alone): the one that writes
+    and prints."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def pick_device(device: str) -> torch.device:
     """``cuda`` (the local rank's GPU), ``cpu``, or ``auto`` (CUDA when available)."""
     if device == "cuda" and not torch.cuda.is_available():
@@ -56,7 +62,7 @@ def setup_distributed(device: str) -> Distributed:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if chosen.type == "cuda" else "gloo")
-    return Distributed(int(os.environ.get("RANK", "0")), world, chosen)
+    return Distributed(int(os.environ.get("RANK", "0")), world, chosen)  # RANK: set by torchrun
 
 
 def autocast(precision: str, device: torch.device):
