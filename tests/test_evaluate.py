@@ -274,3 +274,29 @@ def test_nested_rollout_sweep_matches_separate_evaluations_and_oracle_min_ade_fa
     assert all(b <= a + 1e-9 for a, b in zip(ades, ades[1:])) and ades[-1] < ades[0]
     flops = sweep["settings"]["inference_flops_per_example"]
     assert [flops[r]["model"] for r in ("1", "2", "4", "8")] == sorted(flops[r]["model"] for r in ("1", "2", "4", "8"))
+
+
+# -- the loss of a checkpoint on any shards, with ablations --------------------------------------
+
+def test_loss_of_a_checkpoint_equals_the_trainers_and_ablations_change_it(sumo_run, tmp_path):
+    from motionscale.train.loss_eval import evaluate_loss
+
+    result = evaluate_loss(sumo_run["run"], sumo_run["shards"], ablations=["scene", "roadgraph", "other_agents"],
+                           batch_size=7)
+    trained = json.loads((sumo_run["run"] / "summary.json").read_text())
+    # The same function of the same checkpoint on the same split: the trainer's last validation pass.
+    assert result["loss"]["val_loss"] == pytest.approx(trained["val_loss"], rel=1e-6)
+    assert result["loss"]["val_loss_vehicle"] == pytest.approx(trained["val_loss_vehicle"], rel=1e-6)
+    assert all(result["ablations"][name]["val_loss"] != result["loss"]["val_loss"] for name in result["ablations"])
+
+
+def test_loss_on_shards_the_model_cannot_read_is_refused_by_field(sumo_run, tmp_path, capsys):
+    data = json.loads((sumo_run["shards"] / "manifest.json").read_text())["sources"]
+    other = tmp_path / "wide"
+    assert cli.main(["data", "prepare", *data, "--preset", "womd", "--max-agents", "40", "--out", str(other),
+                     "--no-progress"]) == 0
+    capsys.readouterr()
+    code, out, err = _run(capsys, "--checkpoint", sumo_run["run"], "--data", other, "--loss")
+    assert code == 2 and "scene input 'agents'" in err
+    code, out, err = _run(capsys, "--checkpoint", sumo_run["run"], "--data", sumo_run["shards"], "--ablate", "agents")
+    assert code == 2 and "other_agents" in err

@@ -36,6 +36,39 @@ HELP = {
 }
 
 
+def _loss_only(args: argparse.Namespace) -> int:
+    """``--loss``: the checkpoint's cross-entropy on the shards, per agent group and ablation."""
+    import json
+
+    from motionscale.errors import ConfigError, check_output_file
+    from motionscale.io import write_json
+    from motionscale.train.loss_eval import evaluate_loss
+    from motionscale.train.runtime import pick_device
+
+    if args.checkpoint is None or len(args.data) != 1:
+        raise ConfigError("--loss needs --checkpoint RUN and one shard directory as --data")
+    if args.out:
+        check_output_file(args.out, "--out")
+    with _torch_threads(args.threads):
+        result = evaluate_loss(args.checkpoint, args.data[0], split=args.split,
+                               ablations=[a for a in (args.ablate or "").split(",") if a],
+                               batch_size=args.batch, device=str(pick_device(args.device)))
+    report = {"checkpoint": str(args.checkpoint), "data": args.data[0], **result}
+    if args.out:
+        write_json(args.out, report)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    rows = [("", result["loss"]), *result["ablations"].items()]
+    keys = [k for k in result["loss"]]
+    print(f"loss per token on the {result['split']} split ({result['examples']} examples)")
+    print(f"  {'inputs':<20}" + "".join(f"{k.removeprefix('val_loss').lstrip('_') or 'all':>12}" for k in keys))
+    for name, losses in rows:
+        label = "full scene" if not name else f"without {name}"
+        print(f"  {label:<20}" + "".join(f"{losses[k]:>12.4f}" for k in keys))
+    return 0
+
+
 def _rollout_counts(text: str) -> list[int]:
     """``--rollouts 64`` or ``--rollouts 8,16,32``: sorted distinct positive counts."""
     try:
@@ -152,6 +185,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     if (args.checkpoint is None) == (args.baseline is None):
         raise ConfigError("give exactly one of --checkpoint RUN and --baseline NAME")
+    if args.loss or args.ablate:
+        return _loss_only(args)
     _check_womd_modes(args.womd_modes)
     # Checked before the work, so a finished evaluation is not lost to an unwritable path.
     if args.out:
@@ -235,6 +270,15 @@ def register(subparsers) -> None:
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help=HELP["threshold"])
     parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help=HELP["iterations"])
     parser.add_argument("--aggregation", choices=("marginal", "joint"), default="marginal", help=HELP["aggregation"])
+    loss = parser.add_argument_group("loss only (no sampling)")
+    loss.add_argument("--loss", action="store_true",
+                      help="the checkpoint's cross-entropy per agent group on --data shards, which may be built with "
+                           "another example config than the run's (e.g. the AV modeled); what the model cannot read "
+                           "(token grid, horizon, input sizes) is refused by field")
+    loss.add_argument("--ablate", metavar="INPUT[,INPUT...]",
+                      help="also the loss with these inputs hidden (validity off): scene, other_agents, roadgraph, "
+                           "traffic_lights (implies --loss)")
+    loss.add_argument("--split", choices=("validation", "train"), default="validation", help="shard split for --loss")
     parser.add_argument("--preset", choices=("womd", "paper"), default=None, help=HELP["preset"])
     parser.add_argument("--device", default="auto", help=HELP["device"])
     parser.add_argument("--threads", type=int, default=0, help=HELP["threads"])

@@ -1,0 +1,105 @@
+"""The cross-entropy of any checkpoint on any shards, overall and per agent group, with and
+without parts of the scene (ablations).
+
+The shards may be built with another example config than the run's — the AV modeled when the run
+excluded it (cross-agent transfer), another window stride, other data — as long as the model can
+read them: the same token grid, horizon and modeled-agent count, and the same scene input sizes.
+Anything else is refused naming the field.
+
+An ablation hides inputs from the model by turning their validity off (never by zeroing
+features, which a model reads as "an agent at the origin"):
+
+- ``roadgraph``, ``traffic_lights`` (or any scene input by name): every element of that input;
+- ``other_agents``: the context agents that are not modeled (the modeled agents' own rows stay,
+  their decoder slots are bound to them);
+- ``scene``: all of the above at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from motionscale.errors import ConfigError
+
+OTHER_AGENTS = "other_agents"
+WHOLE_SCENE = "scene"
+
+
+def check_readable(run_examples, shard_examples, model_cfg, shard_inputs: dict) -> None:
+    """Refuse shards the model cannot read, naming the first field that differs."""
+    tokens_run, tokens_shards = dataclasses.asdict(run_examples.tokens), dataclasses.asdict(shard_examples.tokens)
+    for name in tokens_run:
+        if tokens_run[name] != tokens_shards[name]:
+            raise ConfigError(f"examples.tokens.{name}: the run has {tokens_run[name]!r}, the shards "
+                              f"{tokens_shards[name]!r}; the model predicts another token grid")
+    for name in ("future_steps", "num_modeled_agents", "scene_steps_per_second"):
+        if getattr(run_examples, name) != getattr(shard_examples, name):
+            raise ConfigError(f"examples.{name}: the run has {getattr(run_examples, name)!r}, the shards "
+                              f"{getattr(shard_examples, name)!r}")
+    if set(shard_inputs) != set(model_cfg.modalities):
+        raise ConfigError(f"examples.modalities: the model reads {sorted(model_cfg.modalities)}, the shards hold "
+                          f"{sorted(shard_inputs)}")
+    for name, spec in model_cfg.modalities.items():
+        if shard_inputs[name] != spec:
+            raise ConfigError(f"the scene input {name!r} of the shards is {shard_inputs[name]}, the model's is {spec}")
+
+
+def ablate(batch, names: list[str]):
+    """A copy of a :class:`~motionscale.model.inputs.ModelBatch` with the named inputs hidden."""
+    scene = dict(batch.scene)
+    hidden = set(names)
+    if WHOLE_SCENE in hidden:
+        hidden = (set(scene) - {"agents"}) | {OTHER_AGENTS}
+    for name in hidden - {OTHER_AGENTS}:
+        features, valid = scene[name]
+        if name == "agents":
+            raise ConfigError("ablate other_agents, not agents: the modeled agents' own rows are part of the task")
+        scene[name] = (features, valid.clone().fill_(False))
+    if OTHER_AGENTS in hidden:
+        features, valid = scene["agents"]
+        valid = valid.clone()
+        valid[:, batch.agents.valid.shape[1]:] = False
+        scene["agents"] = (features, valid)
+    return dataclasses.replace(batch, scene=scene)
+
+
+def ablation_names(model_cfg) -> list[str]:
+    """What can be ablated for this model."""
+    return [WHOLE_SCENE, OTHER_AGENTS, *(n for n in model_cfg.modalities if n != model_cfg.agent_modality)]
+
+
+def evaluate_loss(run_dir, shards_dir, *, split: str = "validation", ablations: list[str] = (), batch_size: int = 32,
+                  device: str = "cpu") -> dict[str, Any]:
+    """``{"loss": {val_loss, val_loss_<group>...}, "ablations": {name: {...}}, "examples": n}`` of the
+    run's checkpoint on ``split`` of the shards."""
+    import torch
+
+    from motionscale.data.scene import AGENT_GROUPS
+    from motionscale.model.inputs import batch_loss_sums, modalities_for, to_model_batch
+    from motionscale.shards import open_shards
+    from motionscale.shards.loader import ShardLoader
+    from motionscale.train.checkpoint import load_run
+    from motionscale.train.step import mean_losses
+
+    run = load_run(run_dir, device)
+    shards = open_shards(shards_dir)
+    check_readable(run.examples, shards.config, run.model.cfg, modalities_for(shards.config))
+    unknown = [a for a in ablations if a not in ablation_names(run.model.cfg)]
+    if unknown:
+        raise ConfigError(f"--ablate {','.join(unknown)}: choose among {', '.join(ablation_names(run.model.cfg))}")
+    loader = ShardLoader(shards, split=split, batch_size=batch_size, seed=0, shuffle=False, remainder="pad")
+    variants = {"": [], **{name: [name] for name in ablations}}
+    totals = {v: {g: torch.zeros(2, dtype=torch.float64) for g in ("all", *AGENT_GROUPS)} for v in variants}
+    examples = 0
+    with torch.no_grad():
+        for raw in loader:
+            batch = to_model_batch(raw, list(run.model.cfg.modalities), device)
+            examples += int((raw["example_index"] >= 0).sum()) if "example_index" in raw else batch.size
+            for variant, names in variants.items():
+                seen = ablate(batch, names) if names else batch
+                logits = run.model(seen.scene, seen.agents, seen.tokens)
+                for group, value in batch_loss_sums(logits, seen).items():
+                    totals[variant][group] += value.double().cpu()
+    return {"examples": examples, "split": split, "loss": mean_losses(totals[""], "val"),
+            "ablations": {name: mean_losses(totals[name], "val") for name in ablations}}
