@@ -62,6 +62,8 @@ def test_loss_goes_down_and_run_directory_is_complete(shards, tmp_path):
     unique = len(__import__("motionscale.shards", fromlist=["open_shards"]).open_shards(shards).split("train"))
     assert saved["unique_train_examples"] == unique and saved["epochs"] == pytest.approx(160 / unique)
     assert saved["warmup_steps"] == 2
+    # Miles of the modeled targets seen, the AV's (demonstrated) apart from everyone else's (observed).
+    assert saved["miles_demonstrated_seen"] > 0 and saved["miles_observed_seen"] > saved["miles_demonstrated_seen"]
     model, example_config = load_trained_model(tmp_path / "run")
     assert model.cfg.width == 16 and example_config.future_steps == 16
 

@@ -207,6 +207,7 @@ RUN_COLUMNS = {
     "loss_cyclist": "val_loss_cyclist", "unique_examples": "unique_train_examples", "epochs": "epochs",
     "layers": "layers", "width": "width", "batch": "batch", "steps": "steps", "warmup_steps": "warmup_steps",
     "scene_tokens": "scene_tokens",
+    "miles_demonstrated": "miles_demonstrated_seen", "miles_observed": "miles_observed_seen",
 }
 """Runs-table column -> ``summary.json`` field, as :func:`collect_runs` fills them."""
 

@@ -43,6 +43,8 @@ from motionscale.train.runtime import Distributed, rng_state, set_rng_state, set
 from motionscale.train.schedule import learning_rate
 from motionscale.train.step import Every, LossWindow, train_step, validation_loss
 
+METRES_PER_MILE = 1609.344
+
 MAX_PLANNED_STEPS = 100_000_000
 """A budget that plans more optimiser steps than this is refused as a typo (1e8 steps of the
 report's batch 512 is 5e10 examples)."""
@@ -132,6 +134,9 @@ class _Run:
                                       num_workers=config.num_workers, shuffle=False, remainder="pad")
         self.step, self.wall_before, self.finished_before = 0, 0.0, False
         self.window = LossWindow()
+        # Metres travelled by the modeled targets of the examples seen (this rank's share):
+        # demonstrated (the AV's own driving) and observed (everyone else's), for transfer studies.
+        self.metres = {"demonstrated": 0.0, "observed": 0.0}
         self.last_train: dict[str, float] = {}
         self.last_val: dict[str, float] = {}
         if resume:
@@ -154,6 +159,7 @@ class _Run:
         self.train_loader.load_state_dict(state["loader"])
         set_rng_state(state["rng"])
         self.window.load_state_dict(state["window"])
+        self.metres = dict(state["metres"])
         self.step, self.wall_before = int(state["step"]), float(state["wall_time_s"])
         self.finished_before = self.step >= self.plan.steps
         self.last_train, self.last_val = dict(state["last_train"]), dict(state["last_val"])
@@ -165,9 +171,18 @@ class _Run:
             self.run.save_checkpoint({
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step,
                 "loader": self.train_loader.state_dict(), "rng": rng_state(), "plan": self.plan.__dict__,
-                "window": self.window.state_dict(), "last_train": self.last_train, "last_val": self.last_val,
+                "window": self.window.state_dict(), "metres": self.metres,
+                "last_train": self.last_train, "last_val": self.last_val,
                 "settings": run_settings(self.saved), "wall_time_s": self._wall()})
         self.last_checkpoint = time.perf_counter()
+
+    def _count_miles(self, raw: dict) -> None:
+        distance = raw["modeled/future_distance"].double() * raw["modeled/valid"].bool()
+        if "example_index" in raw:
+            distance = distance * (raw["example_index"] >= 0)[:, None]
+        is_av = raw["modeled/is_av"].bool()
+        self.metres["demonstrated"] += float(distance[is_av].sum())
+        self.metres["observed"] += float(distance[~is_av].sum())
 
     def _wall(self) -> float:
         return self.wall_before + time.perf_counter() - self.started
@@ -200,7 +215,9 @@ class _Run:
             with stop_on_signals() as stop:
                 while self.step < plan.steps:
                     lr = learning_rate(self.step, plan.steps, plan.warmup_steps, config.peak_lr, config.min_lr)
-                    batch = to_model_batch(next(batches), self.modalities, self.dist.device)
+                    raw = next(batches)
+                    self._count_miles(raw)
+                    batch = to_model_batch(raw, self.modalities, self.dist.device)
                     stats = train_step(net, batch, self.optimizer, lr=lr, grad_clip=config.grad_clip,
                                        precision=config.precision, dist_info=self.dist)
                     if not stats.finite:
@@ -252,6 +269,8 @@ class _Run:
         # A run found finished keeps the wall time of the attempt that finished it.
         wall = self.wall_before if self.finished_before else self._wall()
         seen = plan.steps * config.batch
+        metres = self.dist.all_reduce(torch.tensor([self.metres["demonstrated"], self.metres["observed"]],
+                                                   dtype=torch.float64, device=self.dist.device)).tolist()
         return {
             "params": params_formula(mc.layers, mc.layers, mc.width),
             "params_counted_non_embedding": counted["non_embedding"], "params_total": counted["total"],
@@ -263,6 +282,7 @@ class _Run:
             "forward_flops_per_example": plan.train_flops_per_example // TRAIN_FLOPS_MULTIPLIER,
             "scene_tokens": mc.scene_tokens, "decoder_tokens": mc.decoder_tokens,
             "flops_spent": seen * plan.train_flops_per_example,
+            "miles_demonstrated_seen": metres[0] / METRES_PER_MILE, "miles_observed_seen": metres[1] / METRES_PER_MILE,
             "budget_used": seen * plan.train_flops_per_example / config.budget_flops,
             "train_flops_per_example": plan.train_flops_per_example,
             "flops_convention": "C = 3 x forward FLOPs per example (Appendix A) x examples seen",
