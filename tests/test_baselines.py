@@ -9,6 +9,8 @@ from motionscale.predict.baselines import constant_turn_rate_velocity, constant_
 from motionscale.data.scene import Scene, Tracks
 from motionscale.errors import SchemaError
 
+from factories import straight_state
+
 STEPS, CURRENT = 91, 10
 
 
@@ -31,12 +33,9 @@ def _circle(speed, yaw_rate, heading0=0.3):
 
 
 def _line(start, velocity):
-    t = (np.arange(STEPS) - CURRENT) * 0.1
-    xy = np.asarray(start) + np.outer(t, velocity)
-    zeros = np.zeros(STEPS)
-    heading = np.full(STEPS, np.arctan2(velocity[1], velocity[0]))
-    return np.stack([xy[:, 0], xy[:, 1], zeros, zeros + 4, zeros + 2, zeros + 1.5, heading,
-                     zeros + velocity[0], zeros + velocity[1]], -1)
+    """[91, 9] states through ``start`` at the current step with constant ``velocity``."""
+    return straight_state(STEPS, CURRENT, start, float(np.arctan2(velocity[1], velocity[0])), float(np.hypot(*velocity)),
+                          size=(4.0, 2.0, 1.5))
 
 
 def test_constant_velocity_extrapolates_at_2hz():

@@ -24,21 +24,9 @@ from motionscale.examples import (
 from motionscale.examples.modalities import ROADGRAPH_CLASSES, roadgraph_segments
 from motionscale.tokens import VerletTokenizer
 
+from factories import straight_state
+
 AV_POSE = (100.0, 50.0, 3.0, np.pi / 3)
-
-
-def straight_state(steps: int, current: int, at: tuple[float, float], heading: float, speed: float,
-                   z: float = 0.0, size: tuple[float, float, float] = (4.5, 2.0, 1.6)) -> np.ndarray:
-    """``[steps, 9]`` states at 10 Hz moving at ``speed`` along ``heading``, at ``at`` at step ``current``."""
-    t = (np.arange(steps) - current) * 0.1
-    direction = np.array([np.cos(heading), np.sin(heading)])
-    state = np.zeros((steps, 9))
-    state[:, 0:2] = np.asarray(at) + speed * t[:, None] * direction
-    state[:, 2] = z
-    state[:, 3:6] = size
-    state[:, 6] = heading
-    state[:, 7:9] = speed * direction
-    return state
 
 
 def make_scene(steps: int = 91, current: int = 10, **overrides) -> Scene:

@@ -20,6 +20,8 @@ from motionscale.shards import SPLITS, config_hash, open_shards, prepare_shards,
 from motionscale.shards.commands import register_data_commands
 from motionscale.shards.loader import ShardLoader, epoch_permutation, rank_batch_positions
 
+from factories import straight_state
+
 # Small context sizes keep building fast; the format does not care about the sizes.
 SMALL = dict(max_agents=16, max_roadgraph_segments=32, max_traffic_lights=4)
 
@@ -28,16 +30,10 @@ def tiny_scene(k: int, steps: int = 91, defect: str | None = None, agents: int =
     """Scene ``gen-k``: agents on straight lines from seeded random poses, one lane; ``defect``
     ``no_av`` (AV invalid at the current step) or ``nan`` (a NaN state of a valid agent)."""
     rng = np.random.default_rng(k)
-    t = (np.arange(steps) - 10) * 0.1
     start = rng.uniform(-30, 30, (agents, 2))
     heading = rng.uniform(-np.pi, np.pi, agents)
     speed = rng.uniform(0, 12, agents)
-    direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)
-    state = np.zeros((agents, steps, 9))
-    state[..., 0:2] = start[:, None] + speed[:, None, None] * t[None, :, None] * direction[:, None]
-    state[..., 3:6] = (4.5, 2.0, 1.6)
-    state[..., 6] = heading[:, None]
-    state[..., 7:9] = speed[:, None, None] * direction[:, None]
+    state = np.stack([straight_state(steps, 10, start[a], heading[a], speed[a]) for a in range(agents)])
     valid = np.ones((agents, steps), bool)
     if defect == "no_av":
         valid[0, 10] = False
