@@ -34,8 +34,8 @@ def _circle(speed, yaw_rate, heading0=0.3):
 
 def _line(start, velocity):
     """[91, 9] states through ``start`` at the current step with constant ``velocity``."""
-    return straight_state(STEPS, CURRENT, start, float(np.arctan2(velocity[1], velocity[0])), float(np.hypot(*velocity)),
-                          size=(4.0, 2.0, 1.5))
+    heading, speed = float(np.arctan2(velocity[1], velocity[0])), float(np.hypot(*velocity))
+    return straight_state(STEPS, CURRENT, start, heading, speed, size=(4.0, 2.0, 1.5))
 
 
 def test_constant_velocity_extrapolates_at_2hz():
