@@ -36,16 +36,10 @@ def sample_flops_per_rollout(cfg: ModelConfig, rollouts: int = 1) -> int:
 
     With ``rollouts`` samples per example the encoder and the cross-attention keys/values are
     shared, so they are divided among them; ``rollouts = 1`` charges them whole.
-    Per step t (M new positions): projections and FFN ``28 M d^2`` per layer, self-attention
-    scores/values ``4 d M (t+1) M``, cross-attention scores/values ``4 d M E``.
+    The parts are those of :func:`inference_flops`.
     """
-    n = m = cfg.layers
-    d, e, agents = cfg.width, cfg.scene_tokens, cfg.num_agents
-    encoder = n * (24 * e * d * d + 4 * d * e * e)
-    cross_kv = m * 4 * e * d * d
-    steps = sum(28 * agents * d * d + 4 * d * agents * (t + 1) * agents + 4 * d * agents * e
-                for t in range(cfg.num_steps))
-    return (encoder + cross_kv) // rollouts + m * steps
+    flops = inference_flops(cfg, rollouts)
+    return (flops.encoder + flops.cross_kv) // rollouts + flops.decoder_per_rollout
 
 
 def attention_flops(cfg: ModelConfig) -> int:

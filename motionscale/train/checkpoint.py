@@ -25,7 +25,7 @@ from typing import Any
 import torch
 
 from motionscale.errors import MotionscaleError
-from motionscale.io import atomic_write, read_json, write_json
+from motionscale.io import atomic_write, read_json
 from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.train.config import TrainConfig, from_dict
 from motionscale.train.events import EventWriter
@@ -46,10 +46,6 @@ class RunDirectory:
         self.checkpoint = self.root / "checkpoint.pt"
         self.summary = self.root / "summary.json"
         self.tensorboard = self.root / "tb"
-
-    def write_json(self, path: Path, value: Any) -> None:
-        """Write ``value`` as indented JSON, atomically."""
-        write_json(path, value)
 
     def saved_config(self) -> dict[str, Any]:
         """config.json as written when the run started."""

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from motionscale.errors import ConfigError, MotionscaleError
-from motionscale.io import exclusive_lock, read_json
+from motionscale.io import exclusive_lock, read_json, write_json
 from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER, count_parameters, forward_flops_formula, params_formula
 from motionscale.model.config import ModelConfig
 from motionscale.model.inputs import model_config_for, modality_names, to_model_batch
@@ -145,7 +145,7 @@ class _Run:
             if run.checkpoint.exists() or run.summary.exists():
                 raise MotionscaleError(f"{run.root} already holds a run; use --resume to continue it or pick another --out")
             run.root.mkdir(parents=True, exist_ok=True)
-            run.write_json(run.config, self.saved)
+            write_json(run.config, self.saved)
 
     # -- checkpoint -----------------------------------------------------------------------
     def _restore(self) -> None:
@@ -260,7 +260,7 @@ class _Run:
                 log.close()
         summary = self._summary()
         if self.dist.is_main:
-            run.write_json(run.summary, summary)
+            write_json(run.summary, summary)
         return summary
 
     def _summary(self) -> dict[str, Any]:
