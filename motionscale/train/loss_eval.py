@@ -72,15 +72,15 @@ def ablation_names(model_cfg) -> list[str]:
 def evaluate_loss(run_dir, shards_dir, *, split: str = "validation", ablations: list[str] = (), batch_size: int = 32,
                   device: str = "cpu") -> dict[str, Any]:
     """``{"loss": {val_loss, val_loss_<group>...}, "ablations": {name: {...}}, "examples": n}`` of the
-    run's checkpoint on ``split`` of the shards."""
+    run's checkpoint on ``split`` of the shards: the trainer's validation pass, once per ablation."""
     import torch
 
-    from motionscale.data.scene import AGENT_GROUPS
-    from motionscale.model.inputs import batch_loss_sums, modalities_for, to_model_batch
+    from motionscale.model.inputs import modalities_for
     from motionscale.shards import open_shards
     from motionscale.shards.loader import ShardLoader
     from motionscale.train.checkpoint import load_run
-    from motionscale.train.step import mean_losses
+    from motionscale.train.runtime import Distributed
+    from motionscale.train.step import validation_loss
 
     run = load_run(run_dir, device)
     shards = open_shards(shards_dir)
@@ -89,17 +89,11 @@ def evaluate_loss(run_dir, shards_dir, *, split: str = "validation", ablations: 
     if unknown:
         raise ConfigError(f"--ablate {','.join(unknown)}: choose among {', '.join(ablation_names(run.model.cfg))}")
     loader = ShardLoader(shards, split=split, batch_size=batch_size, seed=0, shuffle=False, remainder="pad")
-    variants = {"": [], **{name: [name] for name in ablations}}
-    totals = {v: {g: torch.zeros(2, dtype=torch.float64) for g in ("all", *AGENT_GROUPS)} for v in variants}
-    examples = 0
-    with torch.no_grad():
-        for raw in loader:
-            batch = to_model_batch(raw, list(run.model.cfg.modalities), device)
-            examples += int((raw["example_index"] >= 0).sum()) if "example_index" in raw else batch.size
-            for variant, names in variants.items():
-                seen = ablate(batch, names) if names else batch
-                logits = run.model(seen.scene, seen.agents, seen.tokens)
-                for group, value in batch_loss_sums(logits, seen).items():
-                    totals[variant][group] += value.double().cpu()
-    return {"examples": examples, "split": split, "loss": mean_losses(totals[""], "val"),
-            "ablations": {name: mean_losses(totals[name], "val") for name in ablations}}
+    alone = Distributed(rank=0, world_size=1, device=torch.device(device))
+
+    def loss(transform=None) -> dict[str, float]:
+        return validation_loss(run.model, loader, list(run.model.cfg.modalities), precision="fp32", max_batches=0,
+                               dist_info=alone, transform=transform)
+
+    return {"examples": int(shards.split(split).size), "split": split, "loss": loss(),
+            "ablations": {name: loss(lambda batch, name=name: ablate(batch, [name])) for name in ablations}}

@@ -96,9 +96,11 @@ def mean_losses(sums: dict[str, Any], prefix: str) -> dict[str, float]:
 
 @torch.no_grad()
 def validation_loss(net: torch.nn.Module, loader, modalities: list[str], *, precision: str, max_batches: int,
-                    dist_info: Distributed) -> dict[str, float]:
+                    dist_info: Distributed, transform=None) -> dict[str, float]:
     """Held-out loss per token over the loader's batches (all, or the first ``max_batches``),
-    overall and per agent group, as ``val_loss[_{group}]``; the caller's train mode is restored."""
+    overall and per agent group, as ``val_loss[_{group}]``; the caller's train mode is restored.
+    ``transform`` (a ``ModelBatch -> ModelBatch`` function) changes each batch before the model
+    sees it (e.g. hiding inputs for an ablation)."""
     was_training = net.training
     net.eval()
     totals = {name: torch.zeros(2, dtype=torch.float64, device=dist_info.device) for name in LOSS_KEYS}
@@ -106,6 +108,8 @@ def validation_loss(net: torch.nn.Module, loader, modalities: list[str], *, prec
         if max_batches and i >= max_batches:
             break
         batch = to_model_batch(raw, modalities, dist_info.device)
+        if transform is not None:
+            batch = transform(batch)
         with autocast(precision, dist_info.device):
             logits = net(batch.scene, batch.agents, batch.tokens)
         for name, value in batch_loss_sums(logits, batch).items():
