@@ -19,10 +19,11 @@ LOSS_KEYS = ("all", *AGENT_GROUPS)
 @dataclass
 class StepStats:
     """What one step measured: loss ``sums`` ``{group: [sum, count]}`` over the global batch
-    (all-reduced, float64) and the gradient norm before clipping (None without clipping)."""
+    (all-reduced, float64) and the gradient norm before clipping (None without clipping), kept as
+    tensors on the device so that a step reads nothing back it does not need."""
 
     sums: dict[str, torch.Tensor]
-    grad_norm: float | None
+    grad_norm: torch.Tensor | None
 
     @property
     def finite(self) -> bool:
@@ -48,8 +49,7 @@ def train_step(net: torch.nn.Module, batch: ModelBatch, optimizer: torch.optim.O
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), grad_clip) if grad_clip else None
-    stats = StepStats({name: dist_info.all_reduce(v.detach().double()) for name, v in sums.items()},
-                      None if grad_norm is None else float(grad_norm))
+    stats = StepStats({name: dist_info.all_reduce(v.detach().double()) for name, v in sums.items()}, grad_norm)
     if stats.finite:
         optimizer.step()
     return stats
@@ -65,9 +65,10 @@ class LossWindow:
 
     def add(self, stats: StepStats, examples: int) -> None:
         """Count one step of ``examples`` examples."""
-        for name, (total, count) in stats.sums.items():
-            self.sums[name][0] += float(total)
-            self.sums[name][1] += float(count)
+        values = torch.stack([stats.sums[name] for name in LOSS_KEYS]).tolist()  # one read-back
+        for name, (total, count) in zip(LOSS_KEYS, values):
+            self.sums[name][0] += total
+            self.sums[name][1] += count
         self.examples += examples
 
     def means(self, prefix: str) -> dict[str, float]:

@@ -233,7 +233,7 @@ class _Run:
                                   **self.last_train,
                                   "examples_per_s": self.window.examples / max(time.perf_counter() - window_started, 1e-9)}
                         if stats.grad_norm is not None:
-                            record["grad_norm"] = stats.grad_norm
+                            record["grad_norm"] = float(stats.grad_norm)
                         if log is not None:
                             log.log(record)
                         if bar is not None:
