@@ -148,6 +148,11 @@ def test_targets_decode_from_the_tokens_and_future_distance():
     np.testing.assert_allclose(m.target_xy[0, :, 0], 5.0 * np.arange(1, 17), atol=1e-4)
     assert m.future_distance[0] == pytest.approx(80.0, abs=1e-3)
     assert m.future_distance[1:7].max() == pytest.approx(0.0, abs=1e-6)
+    # The reference delta the "same delta" token repeats: the AV's last 0.5 s of history, 5 m
+    # straight ahead in its own frame (to within a grid bin); parked agents: none.
+    np.testing.assert_allclose(m.reference_delta[0], [5.0, 0.0], atol=tok.config.bin_size / 2)
+    np.testing.assert_allclose(m.reference_delta[1:7], 0.0, atol=1e-6)
+    np.testing.assert_array_equal(m.reference_delta, tok.config.bin_values()[m.initial_index])
     assert ex.total_future_distance == pytest.approx(80.0, abs=1e-3)
     assert m.tokens.shape == (8, 16) and (m.tokens[1:7] == 84).all()  # parked: "same delta" throughout
 
