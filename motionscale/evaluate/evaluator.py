@@ -7,7 +7,7 @@ are also in the scene's ``tracks_to_predict`` (``agents="tracks-to-predict"``, W
 population). The AV is its own group in the displacement metrics and a vehicle in the WOMD
 breakdowns (as in the official op, which knows no AV).
 
-Modes are per agent (:class:`~motionscale.aggregate.AgentModes`): by default each agent's own
+Modes are per agent (:class:`~motionscale.predict.aggregate.AgentModes`): by default each agent's own
 (marginal) modes; with joint aggregation, the joint modes seen per agent. The WOMD metrics see each
 evaluated agent as one prediction of one object, scored by its modes' probabilities, so their miss
 rate, mAP and overlap are the standard per-agent WOMD Motion Prediction numbers.
@@ -192,18 +192,17 @@ def run_evaluation(items: Iterable[SceneExample], predictor, *, config, modes: i
         groups = agent_group(arrays["modeled/is_av"], arrays["modeled/object_type"])
         if nested:
             predictions = predictor.predict_nested(batch, arrays, (modes, womd_modes), nested)
-            for r, sub in result.by_rollouts.items():
-                sub.displacement.update(predictions[r][0], truth_xy, truth_valid, groups, evaluated)
-                sub.womd.update(**womd_inputs(batch, predictions[r][1], tracks, evaluated))
-                sub.examples += len(batch)
-            ade_modes, metric_modes = predictions[nested[-1]]
         else:
-            ade_modes, metric_modes = predictor.predict(batch, arrays, (modes, womd_modes))
-        result.displacement.update(ade_modes, truth_xy, truth_valid, groups, evaluated)
-        result.womd.update(**womd_inputs(batch, metric_modes, tracks, evaluated))
+            predictions = {None: predictor.predict(batch, arrays, (modes, womd_modes))}
+        for r, (ade_modes, metric_modes) in predictions.items():
+            target = result.by_rollouts.get(r, result)  # the largest R (or the only one) is the result itself
+            target.displacement.update(ade_modes, truth_xy, truth_valid, groups, evaluated)
+            target.womd.update(**womd_inputs(batch, metric_modes, tracks, evaluated))
+            if target is not result:
+                target.examples += len(batch)
         for b, item in enumerate(batch):
             if len(result.plotted) < keep_for_plots:
-                result.plotted.append((item, metric_modes, b, evaluated[b]))
+                result.plotted.append((item, predictions[nested[-1] if nested else None][1], b, evaluated[b]))
             result.scenes.add(item.scene.scenario_id)
         result.examples += len(batch)
         if progress is not None:
