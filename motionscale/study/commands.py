@@ -105,9 +105,26 @@ def _run(args: argparse.Namespace) -> int:
     if args.report:
         from motionscale.study.report import write_report
 
-        paths = write_report(out)
-        print(f"report: {paths['html']}")
+        _print_report(write_report(out))
     return 1 if result["failed"] else 0
+
+
+def _print_report(paths: dict) -> None:
+    """The headline fits (compute-optimal exponents with 1-sigma errors, usable bands), where the
+    report went, and its warnings."""
+    from motionscale.io import read_json
+
+    fits = read_json(paths["fits"], "the study's fits")
+    usable = sum(1 for band in fits.get("bands", []) if band.get("usable"))
+    for name, label in (("n_opt", "N_opt ~ C^a"), ("d_opt", "D_opt ~ C^b")):
+        fit = fits.get(name)
+        if fit and fit.get("exponent") is not None:
+            error = fit.get("error")
+            print(f"{label}: {fit['exponent']:.2f}" + (f" +- {error:.2f}" if error is not None else ""))
+    print(f"usable iso-FLOP bands: {usable} of {len(fits.get('bands', []))}")
+    print(f"report: {paths['html']}\nfits: {paths['fits']}\nfigures: {len(paths['figures'])} in {paths['figures_dir']}")
+    for warning in paths["warnings"]:
+        print(f"warning: {warning}")
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -127,10 +144,7 @@ def _report(args: argparse.Namespace) -> int:
     study_dir = Path(args.dir)
     if not study_dir.is_dir():
         raise ConfigError(f"{study_dir}: no such study folder")
-    paths = write_report(study_dir, bootstrap=args.bootstrap, formats=tuple(args.formats.split(",")))
-    print(f"report: {paths['html']}\nfits: {paths['fits']}\nfigures: {len(paths['figures'])} in {paths['figures_dir']}")
-    for warning in paths["warnings"]:
-        print(f"warning: {warning}")
+    _print_report(write_report(study_dir, bootstrap=args.bootstrap, formats=tuple(args.formats.split(","))))
     return 0
 
 
