@@ -16,7 +16,6 @@ What is fitted (finished runs only):
 
 from __future__ import annotations
 
-import base64
 import html
 import json
 import math
@@ -28,6 +27,7 @@ import numpy as np
 from motionscale.data.scene import AGENT_GROUPS
 from motionscale.io import atomic_write
 from motionscale.scaling.table import RunsTable, read_runs
+from motionscale.study.sections import ReportSection, collect_sections, figure_html, section_html
 
 REPORT_DIR = "report"
 OPEN_LOOP_METRICS = ("min_ade", "wade")
@@ -331,9 +331,11 @@ def _exp(fit: dict | None) -> str:
     return "not fitted" if not fit else f"{fit['exponent']:.3f} ± {fit['error']:.3f}"
 
 
-def render_html(fits: dict, figures: list[Path], table: RunsTable, spec_text: str, title: str) -> str:
+def render_html(fits: dict, figures: list[Path], table: RunsTable, spec_text: str, title: str,
+                sections: list[ReportSection] = ()) -> str:
     """The self-contained page: headline exponents, warnings, band tables, figures (PNG embedded
-    as data URIs), group and open-loop fits, optimal sizes, parametric fit, runs table, spec."""
+    as data URIs), group and open-loop fits, optimal sizes, parametric fit, the follow-up analyses'
+    sections (``study.sections``), runs table, spec."""
     parts = [f"<h1>{html.escape(title)}</h1>",
              f"<p>{fits['runs_finished']} of {fits['runs_total']} runs finished. Compute C: "
              f"{html.escape(_convention(fits['compute_convention']))}. Errors are 1σ; figure bands are ±3σ "
@@ -382,14 +384,8 @@ def render_html(fits: dict, figures: list[Path], table: RunsTable, spec_text: st
                          [[k, p[k], p.get(f"{k}_sigma")] for k in ("E", "A", "B", "alpha", "beta", "n_opt_exponent",
                                                                    "d_opt_exponent")]))
     parts.append("<h2>Figures</h2>")
-    for path in figures:
-        if path.suffix != ".png":
-            continue
-        data = base64.b64encode(path.read_bytes()).decode()
-        caption = FIGURE_CAPTIONS.get(path.stem, path.stem)
-        parts.append(f'<figure><img class="figure" alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
-                     f"<figcaption><b>{html.escape(path.stem)}</b>: {html.escape(caption)} "
-                     f"(files: {html.escape(path.stem)}.png / .svg)</figcaption></figure>")
+    parts += [figure_html(path, FIGURE_CAPTIONS.get(path.stem, path.stem)) for path in figures if path.suffix == ".png"]
+    parts += [section_html(section) for section in sections]
     columns = [c for c in ("id", "status", "band", "layers", "width", "seed", "precision", "params", "examples",
                            "unique_examples", "epochs", "compute", "loss", "loss_av", "loss_vehicle",
                            "loss_pedestrian", "loss_cyclist", "min_ade", "wade", "wall_time_s", "error")
@@ -443,12 +439,15 @@ def write_report(study_dir: str | Path, *, bootstrap: int = 200, formats=("png",
     fits, results = analyse(table, bootstrap=bootstrap)
     out = study_dir / REPORT_DIR
     figures = write_figures(results, table, out / "figures", formats)
+    sections = collect_sections(study_dir, out / "figures", tuple(formats))
+    fits["sections"] = {section.key: section.fits for section in sections}
     spec_path = study_dir / "spec.toml"
     spec_text = spec_path.read_text() if spec_path.exists() else "(no spec.toml in the study folder)"
     title = f"Scaling study report: {study_dir.resolve().name}"
     with atomic_write(out / "fits.json", "w") as handle:
         json.dump(fits, handle, indent=1)
     with atomic_write(out / "report.html", "w") as handle:
-        handle.write(render_html(fits, figures, table, spec_text, title))
+        handle.write(render_html(fits, figures, table, spec_text, title, sections))
+    figures = figures + [p for section in sections for p in section.figures]
     return {"html": str(out / "report.html"), "fits": str(out / "fits.json"), "figures": [str(p) for p in figures],
             "figures_dir": str(out / "figures"), "warnings": fits["warnings"]}

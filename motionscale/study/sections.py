@@ -1,0 +1,60 @@
+"""Report sections contributed by the study's follow-up analyses (inference scaling, transfer,
+scene-reliance ablations, closed loop).
+
+Each analysis writes its own results under the study folder (``DIR/<name>/``) with its own command;
+the report only reads them. A section module exposes ``report_section(study_dir, figures_dir,
+formats) -> ReportSection | None`` — ``None`` when that analysis has not been run in this study —
+and is listed in ``SECTION_MODULES``, so adding an analysis to the report is one module and one
+line here, and ``study report`` never recomputes an analysis.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+SECTION_MODULES: tuple[str, ...] = ()
+"""Modules with a ``report_section`` function, in the order their sections appear."""
+
+
+@dataclass(frozen=True)
+class ReportSection:
+    """One analysis' part of the report: a heading, its HTML body (tables, text), the figures to
+    embed after the body, and the numbers that go into ``fits.json`` under ``key``."""
+
+    key: str
+    title: str
+    body_html: str
+    figures: tuple[Path, ...] = ()
+    captions: dict[str, str] = field(default_factory=dict)
+    """Figure file stem -> caption."""
+    fits: dict = field(default_factory=dict)
+
+
+def figure_html(path: Path, caption: str) -> str:
+    """A PNG embedded as a data URI with its caption (the page stays one self-contained file)."""
+    data = base64.b64encode(path.read_bytes()).decode()
+    return (f'<figure><img class="figure" alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
+            f"<figcaption><b>{html.escape(path.stem)}</b>: {html.escape(caption)} "
+            f"(files: {html.escape(path.stem)}.png / .svg)</figcaption></figure>")
+
+
+def section_html(section: ReportSection) -> str:
+    """The section as HTML: heading, body, then its PNG figures."""
+    figures = "".join(figure_html(p, section.captions.get(p.stem, p.stem)) for p in section.figures
+                      if p.suffix == ".png")
+    return f"<h2>{html.escape(section.title)}</h2>{section.body_html}{figures}"
+
+
+def collect_sections(study_dir: Path, figures_dir: Path, formats: tuple[str, ...],
+                     modules: tuple[str, ...] = SECTION_MODULES) -> list[ReportSection]:
+    """The sections of every analysis that has results in ``study_dir``, in ``modules`` order."""
+    sections = []
+    for name in modules:
+        section = importlib.import_module(name).report_section(study_dir, figures_dir, formats)
+        if section is not None:
+            sections.append(section)
+    return sections
