@@ -1,7 +1,10 @@
 """The ``motionscale`` command line: one subcommand group per stage of the toolkit.
 
-Each group lives beside the code it drives (``motionscale/<stage>/commands.py``) and exposes
-``register(subparsers)``; heavy imports happen inside the command functions so ``--help`` is fast.
+This module owns the command tree. Each group lives beside the code it drives
+(``motionscale/<stage>/commands.py``) and exposes ``register(subparsers)``; the ``data`` group is
+built here from the stages that add to it (``register_data_commands(group)``: inspect, show, synth,
+stats, prepare), so no stage's commands import another's. Heavy imports happen inside the command
+functions so ``--help`` is fast.
 Any :class:`~motionscale.errors.MotionscaleError`, and any :class:`OSError` (a full disk, a
 missing permission, an output path that is a file), is printed as one line and exits with status
 2. SIGTERM ends a command like Ctrl-C does, through the ``finally`` blocks, so temporary files
@@ -22,8 +25,15 @@ import threading
 from motionscale import __version__
 from motionscale.errors import MotionscaleError, describe_os_error
 
-COMMAND_GROUPS = (
+DATA_COMMANDS = (
     "motionscale.data.commands",
+    "motionscale.viz.commands",
+    "motionscale.synth.commands",
+    "motionscale.shards.commands",
+)
+"""Modules adding subcommands to ``motionscale data`` (``register_data_commands(group)``), in help order."""
+
+COMMAND_GROUPS = (
     "motionscale.model.commands",
     "motionscale.train.commands",
     "motionscale.tokens.commands",
@@ -56,6 +66,24 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def add_read_options(parser: argparse.ArgumentParser) -> None:
+    """The scenario-file arguments of every command that reads logs: ``PATH...`` and ``--skip-corrupt``."""
+    parser.add_argument("paths", nargs="+", metavar="PATH",
+                        help="scenario files: WOMD Scenario or tf.Example TFRecords (plain or GZIP; "
+                             "globs, folders, sharded names NAME-00000-of-00004 or NAME@4), "
+                             "Argoverse 2 scenario parquet files or folders")
+    parser.add_argument("--skip-corrupt", action="store_true",
+                        help="skip damaged or unparsable records, report how many, and go on")
+
+
+def report_skipped(stats) -> None:
+    """Tell stderr which corrupt records a read skipped (``stats``: a ``data.sources.ReadStats``)."""
+    if stats.skipped:
+        print(f"motionscale: skipped {stats.skipped} corrupt record(s):", file=sys.stderr)
+        for reason in stats.skipped_reasons:
+            print(f"  {reason}", file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every registered subcommand."""
     parser = argparse.ArgumentParser(
@@ -65,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"motionscale {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    data = subparsers.add_parser("data", help="read, inspect, draw, simulate and prepare driving logs",
+                                 description="Read, inspect and draw driving logs (WOMD, Argoverse 2, SUMO), "
+                                             "simulate new ones with SUMO, and prepare training shards.")
+    data_group = data.add_subparsers(dest="data_command", required=True, metavar="SUBCOMMAND")
+    for module_name in DATA_COMMANDS:
+        importlib.import_module(module_name).register_data_commands(data_group)
     for module_name in COMMAND_GROUPS:
         importlib.import_module(module_name).register(subparsers)
     return parser

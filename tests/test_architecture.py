@@ -51,3 +51,16 @@ def test_packages_import_only_upstream():
 def test_every_package_is_placed():
     packages = {p.name for p in ROOT.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert packages - set(UPSTREAM) - LEAVES <= {"study"}  # the study may import everything above it
+
+
+def test_command_modules_register_only_their_own_commands():
+    """``cli.py`` assembles the command tree; a stage's commands never import another stage's
+    commands (the data <-> synth/shards/viz registration cycle this replaced)."""
+    wrong = []
+    for path in sorted(ROOT.rglob("commands.py")):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.endswith(".commands") \
+                    and node.module != f"motionscale.{path.parent.name}.commands":
+                wrong.append(f"{path.relative_to(ROOT)} imports {node.module}")
+    assert not wrong, "\n".join(wrong)
