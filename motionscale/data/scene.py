@@ -443,6 +443,32 @@ class TrafficLights:
         return lanes, state, stop_point, valid
 
 
+ROUTE_SOURCES: tuple[str, ...] = ("lanes", "path")
+"""Where a :class:`Route` came from: the map lanes the AV's logged track follows (logged stretches
+no lane matches are kept as driven), or the logged path alone when too few of its points match a
+lane (see :mod:`motionscale.data.route`)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Route:
+    """The AV's planned path, fixed for the scene: ``points [P, 3]`` world-frame polyline in
+    driving order (P >= 2), the ``source`` it was derived from (:data:`ROUTE_SOURCES`) and the
+    ids of the lanes it runs along, in order (empty for ``path``)."""
+
+    points: np.ndarray
+    source: str
+    lane_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def __post_init__(self) -> None:
+        points = _as_array("route", "points", self.points, np.float64, 2)
+        if points.shape[0] < 2 or points.shape[1] != 3 or not np.isfinite(points).all():
+            raise SchemaError(f"must be [P >= 2, 3] finite, got shape {points.shape}", field="route.points")
+        if self.source not in ROUTE_SOURCES:
+            raise SchemaError(f"must be one of {ROUTE_SOURCES}, got {self.source!r}", field="route.source")
+        _frozen_set(self, "points", points)
+        _frozen_set(self, "lane_ids", _as_array("route", "lane_ids", self.lane_ids, np.int64, 1))
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
     """One driving scenario.
@@ -451,7 +477,10 @@ class Scene:
     (``<= current_index``) from the future; ``sdc_index`` is the index of the autonomous vehicle's
     track; ``tracks_to_predict`` holds track *indices* with a per-entry WOMD difficulty
     (``predict_difficulty``, 0 where unknown); ``objects_of_interest`` holds track *ids*, as in
-    WOMD. ``source`` names the format the scene was read from (informational only).
+    WOMD. ``source`` names the format the scene was read from (informational only). ``route``
+    is the AV's planned path when one was attached (:func:`motionscale.data.route.with_route`:
+    derived once from the log, it stays when a simulator later rewrites the AV's track); no
+    reader sets it.
     """
 
     scenario_id: str
@@ -465,6 +494,7 @@ class Scene:
     predict_difficulty: np.ndarray | None = None
     objects_of_interest: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     source: str = ""
+    route: Route | None = None
 
     def __post_init__(self) -> None:
         o = "scene"
@@ -495,6 +525,8 @@ class Scene:
             raise SchemaError("must be a MapFeatures", field=f"{o}.map_features")
         if not isinstance(self.traffic_lights, TrafficLights):
             raise SchemaError("must be a TrafficLights", field=f"{o}.traffic_lights")
+        if self.route is not None and not isinstance(self.route, Route):
+            raise SchemaError("must be a Route or None", field=f"{o}.route")
         tl = self.traffic_lights
         if tl.num_rows and (tl.step.min() < 0 or tl.step.max() >= n_steps):
             raise SchemaError(f"steps must be in 0..{n_steps - 1}", field="traffic_lights.step")
