@@ -39,6 +39,7 @@ COMMAND_GROUPS = (
     "motionscale.tokens.commands",
     "motionscale.scaling.commands",
     "motionscale.evaluate.commands",
+    "motionscale.closedloop.commands",
     "motionscale.study.commands",
     "motionscale.demo",
 )

@@ -81,10 +81,9 @@ def _expand(stretches: list[tuple[int, int, tuple[int, float, float, float, floa
     return np.concatenate([steps[:, None].astype(np.float64), values], axis=1)
 
 
-def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) -> Recording:
-    """Run the simulation of ``files``: warm up for ``params.warmup_seconds``, then record ``num_steps`` steps."""
-    ls = load_libsumo()
-    error_log = workdir / "sumo-errors.txt"
+def sumo_command(files: RunFiles, params: RunParams, error_log: Path) -> list[str]:
+    """The ``sumo`` command line of a run (what :func:`simulate` starts; the closed-loop simulator
+    starts the same one to replay a run up to a scene and go on from there)."""
     command = [
         str(sumo_binary("sumo")), "--net-file", str(files.network),
         "--route-files", ",".join(str(p) for p in files.routes),
@@ -99,6 +98,14 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
     if params.urban is not None and params.urban.levers.route_random_factor > 1.0:
         # Disturbed edge weights: routes are not all shortest paths (more varied turns).
         command += ["--weights.random-factor", f"{params.urban.levers.route_random_factor:.2f}"]
+    return command
+
+
+def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) -> Recording:
+    """Run the simulation of ``files``: warm up for ``params.warmup_seconds``, then record ``num_steps`` steps."""
+    ls = load_libsumo()
+    error_log = workdir / "sumo-errors.txt"
+    command = sumo_command(files, params, error_log)
     try:
         ls.start(command)
     except ls.TraCIException as exc:

@@ -1,0 +1,397 @@
+"""The closed-loop simulator: 10 Hz steps of an ego policy among other agents (docs/closedloop.md).
+
+A simulated scene state is a :class:`~motionscale.data.scene.Scene` (:class:`World.scene`): a
+copy of the logged scene, padded with invalid steps after the log so the example builder can
+build an example at every simulated step, whose ego row (and the rows of reactive agents) is
+invalid after the start step and overwritten as the simulation executes them. The planner's
+inputs are the ordinary example builder's output for that scene at the current step, so the
+planner sees exactly what training examples hold.
+
+Each step ``k -> k + 1``: the planner gives the ego's state at ``k + 1``
+(:meth:`Planner.act`; ``None`` when the agents' simulator drives the ego itself), then the other
+agents advance (:meth:`Agents.advance`: log playback, SUMO in the loop, or a learned model).
+Plans are 2 Hz trajectories; a state 0.1 s into one comes from the C1 cubic Hermite spline
+through the plan's origin state and its points (:func:`spline_states`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from motionscale.closedloop.outcomes import FailureRule, Outcome, first_collision, overlaps, scenario_outcome
+from motionscale.closedloop.route import arc_length, point_at, scene_route
+from motionscale.closedloop.selection import select_plan
+from motionscale.data.scene import Scene, State, Tracks
+from motionscale.errors import ConfigError, DataError
+
+STEP_SECONDS = 0.1
+PLAN_SECONDS = 0.5
+"""Seconds between the points of a plan (the tokenizer's 2 Hz action rate)."""
+EXCUSE_STEPS = 10
+"""Steps (1 s) around a logged overlap within which an overlap with the same agent is excused."""
+MIN_HEADING_SPEED = 0.5
+"""m/s: below this the heading of an executed state is kept, not taken from its velocity (the
+direction of a near-zero velocity is noise)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of one closed-loop evaluation."""
+
+    seconds: float = 30.0
+    rollouts: int = 128
+    replan_every: int = 1
+    """Simulated steps between ego replans (1: every 0.1 s, as the report)."""
+    alpha: float = 0.0
+    seed: int = 0
+    agent_replan_every: int = 5
+    """Simulated steps between replans of learned sim agents (5: 2 Hz)."""
+    rule: FailureRule = field(default_factory=FailureRule)
+
+    def __post_init__(self) -> None:
+        if not self.seconds > 0:
+            raise ConfigError(f"--seconds must be > 0, got {self.seconds}")
+        for name in ("rollouts", "replan_every", "agent_replan_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def steps(self) -> int:
+        """Simulated steps asked for."""
+        return int(round(self.seconds / STEP_SECONDS))
+
+
+def spline_states(origin_xy: np.ndarray, origin_v: np.ndarray, points: np.ndarray, times: np.ndarray,
+                  spacing: float = PLAN_SECONDS) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities ``[n, 2]`` at ``times [n]`` (seconds after the origin, in
+    ``(0, len(points) * spacing]``; later times hold the last point's velocity) on the C1 cubic
+    Hermite spline through the origin (position ``origin_xy``, velocity ``origin_v``) and
+    ``points [T, 2]`` at ``spacing`` seconds; a point's tangent is the central difference of its
+    neighbours (the backward difference at the last one)."""
+    knots = np.concatenate([np.asarray(origin_xy, np.float64)[None], np.asarray(points, np.float64)])
+    tangents = np.empty_like(knots)
+    tangents[0] = origin_v
+    tangents[1:-1] = (knots[2:] - knots[:-2]) / (2 * spacing)
+    tangents[-1] = (knots[-1] - knots[-2]) / spacing
+    times = np.asarray(times, np.float64)
+    last = len(knots) - 1
+    beyond = times > last * spacing
+    u_all = np.clip(times / spacing, 0.0, last)
+    index = np.clip(np.floor(u_all).astype(int), 0, last - 1)
+    u = (u_all - index)[:, None]
+    p0, p1, m0, m1 = knots[index], knots[index + 1], tangents[index] * spacing, tangents[index + 1] * spacing
+    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    xy = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+    dh = (6 * u**2 - 6 * u) * p0 + (3 * u**2 - 4 * u + 1) * m0 + (-6 * u**2 + 6 * u) * p1 + (3 * u**2 - 2 * u) * m1
+    velocity = dh / spacing
+    xy[beyond] += (times[beyond] - last * spacing)[:, None] * tangents[-1]
+    velocity[beyond] = tangents[-1]
+    return xy, velocity
+
+
+def state_from(previous: np.ndarray, xy: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """A state ``[9]`` at ``xy`` moving at ``velocity``, with the box (and z) of ``previous`` and its
+    heading along the velocity (kept below :data:`MIN_HEADING_SPEED`)."""
+    state = previous.copy()
+    state[State.XY] = xy
+    state[State.VELOCITY] = velocity
+    if np.hypot(*velocity) >= MIN_HEADING_SPEED:
+        state[State.HEADING] = np.arctan2(velocity[1], velocity[0])
+    return state
+
+
+@dataclass(frozen=True, eq=False)
+class PlanRecord:
+    """One replan of the ego, for pictures: the step, the rollouts ``[R, T, 2]`` and the index
+    of the chosen one."""
+
+    step: int
+    rollouts: np.ndarray
+    chosen: int
+
+
+class World:
+    """The simulated scene (see the module doc): ``scene`` the working copy, ``log`` the logged
+    scene, ``start`` / ``step`` / ``end`` scene steps, ``route`` the ego's route."""
+
+    def __init__(self, log: Scene, steps: int, pad: int) -> None:
+        av = log.sdc_index
+        start = log.current_index
+        if av < 0 or not log.tracks.valid[av, start]:
+            raise DataError("the AV is not valid at the scene's current step; nothing to simulate",
+                            path=log.scenario_id, field="scene.sdc_index")
+        available = log.num_steps - 1 - start
+        if available < 1:
+            raise DataError("the log has no step after the current one", path=log.scenario_id, field="tracks")
+        self.log = log
+        self.ego = av
+        self.start = start
+        self.step = start
+        self.end = start + min(steps, available)
+        length = self.end + pad + 1
+        state = np.zeros((log.num_tracks, length, log.tracks.state.shape[2]))
+        valid = np.zeros((log.num_tracks, length), bool)
+        kept = min(length, log.num_steps)
+        state[:, :kept] = log.tracks.state[:, :kept]
+        valid[:, :kept] = log.tracks.valid[:, :kept]
+        valid[av, start + 1:] = False
+        rate = 1.0 / STEP_SECONDS
+        timestamps = log.timestamps[0] + np.arange(length) / rate
+        tracks = Tracks(state, valid, log.tracks.ids, log.tracks.object_type)
+        self.scene = dataclasses.replace(log, timestamps=timestamps, tracks=tracks, current_index=start,
+                                         traffic_lights=log.traffic_lights.slice_time(0, length))
+        self.route = scene_route(log)
+        self.others = np.flatnonzero(np.arange(log.num_tracks) != av)
+        window = slice(start, self.end + 1)
+        logged = overlaps(log.tracks.state[av, window], log.tracks.state[self.others, window],
+                          log.tracks.valid[self.others, window] & log.tracks.valid[av, window])
+        # An overlap the logged AV had with an agent within EXCUSE_STEPS of a step excuses that
+        # step: a policy close to the log meets the same (SUMO junction) overlap a little earlier
+        # or later.
+        counts = np.concatenate([np.zeros((logged.shape[0], 1), np.int64), np.cumsum(logged, axis=1)], axis=1)
+        steps = np.arange(logged.shape[1])
+        lo, hi = np.maximum(steps - EXCUSE_STEPS, 0), np.minimum(steps + EXCUSE_STEPS + 1, logged.shape[1])
+        self.excused = (counts[:, hi] - counts[:, lo]) > 0
+        """``[A - 1, N + 1]``: (agent, step) pairs whose overlap is excused, from the start step."""
+        self.cache: dict = {}
+        self.plans: list[PlanRecord] = []
+        self.record_plans = False
+
+    @property
+    def state(self) -> np.ndarray:
+        """The working ``[A, T, 9]`` states (writable)."""
+        return self.scene.tracks.state
+
+    @property
+    def valid(self) -> np.ndarray:
+        """The working ``[A, T]`` validity (writable)."""
+        return self.scene.tracks.valid
+
+    def take_over(self, rows: np.ndarray) -> None:
+        """Make ``rows`` simulated from the current step on: their logged future is dropped."""
+        self.valid[rows, self.step + 1:] = False
+
+    def write(self, row: int, step: int, state: np.ndarray) -> None:
+        """Set track ``row``'s state at ``step`` (valid)."""
+        self.state[row, step] = state
+        self.valid[row, step] = True
+
+
+class Planner(Protocol):
+    """The ego policy."""
+
+    name: str
+
+    def act(self, world: World) -> np.ndarray | None:
+        """The ego's state ``[9]`` at ``world.step + 1``, or None when the agents' simulator drives
+        the ego (the ``sumo`` expert)."""
+
+
+class Agents(Protocol):
+    """The other agents."""
+
+    name: str
+
+    def prepare(self, world: World) -> None:
+        """Set up for a new scenario (before the first step)."""
+
+    def advance(self, world: World, ego_next: np.ndarray | None) -> None:
+        """Write the agents' states at ``world.step + 1`` (the ego's too when ``ego_next`` is None);
+        ``ego_next`` is the ego's state there, for agents that react to it."""
+
+    def close(self) -> None:
+        """Release what :meth:`prepare` opened."""
+
+
+class EndOfScenario(Exception):
+    """A scenario ends before its planned length (the ego left the simulation, the log ended)."""
+
+
+class Timer:
+    """Wall seconds per named part, summed over calls."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def part(self, name: str):
+        """A context manager adding the time spent inside to ``name``."""
+        timer = self
+
+        class _Part:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.seconds[name] += time.perf_counter() - self.t0
+
+        return _Part()
+
+
+class LogPlanner:
+    """The logged driver (expert replay): the ego follows its log exactly."""
+
+    name = "log"
+
+    def act(self, world: World) -> np.ndarray:
+        """The logged state at the next step."""
+        nxt = world.step + 1
+        if not world.log.tracks.valid[world.ego, nxt]:
+            raise EndOfScenario("log_ended")
+        return world.log.tracks.state[world.ego, nxt].copy()
+
+
+class ConstantVelocityPlanner:
+    """Constant speed (the AV's speed at the start) along the route, heading along the route."""
+
+    name = "constant-velocity"
+
+    def act(self, world: World) -> np.ndarray:
+        """The state ``speed * elapsed`` metres along the route from the start pose."""
+        start = world.state[world.ego, world.start]
+        speed = float(np.hypot(*start[State.VELOCITY]))
+        s = float(arc_length(world.route, start[State.XY])) + speed * (world.step + 1 - world.start) * STEP_SECONDS
+        xy, heading = point_at(world.route, np.array(s))
+        state = start.copy()
+        state[State.XY] = xy
+        state[State.HEADING] = float(heading)
+        state[State.VELOCITY] = speed * np.array([np.cos(heading), np.sin(heading)])
+        return state
+
+
+class SumoPlanner:
+    """SUMO's own driver model as the ego (the reactive expert); only with SUMO agents."""
+
+    name = "sumo"
+
+    def act(self, world: World) -> None:
+        """None: the SUMO agents move the ego."""
+        return None
+
+
+class ModelPlanner:
+    """A trained model as the ego policy: every ``replan_every`` steps it samples ``rollouts`` plans
+    for the AV's slot from the example of the current simulated scene, picks one by
+    :func:`~motionscale.closedloop.selection.select_plan` and executes it along its spline."""
+
+    def __init__(self, model, config, *, rollouts: int, alpha: float, replan_every: int, seed: int,
+                 name: str = "model", timer: Timer | None = None) -> None:
+        from motionscale.predict import ModelPredictor
+
+        self.predictor = ModelPredictor(model, config, rollouts=rollouts, seed=seed)
+        self.config = config
+        self.alpha = alpha
+        self.replan_every = replan_every
+        self.name = name
+        self.timer = timer or Timer()
+        self._plan: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def reset(self, seed: int) -> None:
+        """Start a scenario: sampling seeded by ``seed`` (so scenarios do not depend on their order)."""
+        self.predictor.seed = seed
+        self.predictor.examples_drawn = 0
+        self._plan = None
+
+    def act(self, world: World) -> np.ndarray:
+        """Replan when due, then the state 0.1 s further along the current plan."""
+        from motionscale.evaluate.evaluator import stack_arrays
+        from motionscale.examples import SceneExample, Skipped, build_example
+
+        k = world.step
+        if self._plan is None or (k - self._plan[0]) >= self.replan_every:
+            with self.timer.part("featurise"):
+                example = build_example(world.scene, k, self.config, cache=world.cache)
+                if isinstance(example, Skipped):
+                    raise DataError(f"no planner input at step {k}: {example.detail}", path=world.log.scenario_id)
+                arrays = stack_arrays([SceneExample(world.scene, example)])
+            with self.timer.part("sample"):
+                tokens = self.predictor.sample_tokens(arrays)
+            with self.timer.part("decode"):
+                from motionscale.predict.frames import decode_rollouts
+
+                slot = int(np.flatnonzero(example.modeled.is_av)[0])
+                rollouts = decode_rollouts(tokens, arrays, self.predictor.tokenizer)[0, :, slot]
+            with self.timer.part("select"):
+                here = world.state[world.ego, k]
+                choice = select_plan(rollouts, world.route, self.alpha, start=here[State.XY])
+            self._plan = (k, here[State.XY].copy(), here[State.VELOCITY].copy(), rollouts[choice.index])
+            if world.record_plans:
+                world.plans.append(PlanRecord(k, rollouts.astype(np.float32), choice.index))
+        plan_step, origin, velocity, points = self._plan
+        xy, v = spline_states(origin, velocity, points, np.array([(k + 1 - plan_step) * STEP_SECONDS]))
+        return state_from(world.state[world.ego, k], xy[0], v[0])
+
+
+class LogAgents:
+    """Log playback: every other agent follows its log (non-reactive)."""
+
+    name = "log"
+
+    def prepare(self, world: World) -> None:
+        """Nothing to set up: the working scene holds the log."""
+
+    def advance(self, world: World, ego_next: np.ndarray | None) -> None:
+        """Nothing to do: the logged states are in place."""
+        if ego_next is None:
+            raise ConfigError("the sumo planner needs --agents sumo (SUMO drives that ego)")
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def run_scenario(log: Scene, planner: Planner, agents: Agents, cfg: SimConfig, *, pad: int = 1,
+                 record_plans: bool = False, timer: Timer | None = None) -> tuple[Outcome, World]:
+    """Simulate one scenario; returns its outcome and the final world (for pictures)."""
+    timer = timer or Timer()
+    world = World(log, cfg.steps, pad)
+    world.record_plans = record_plans
+    if isinstance(planner, ModelPlanner):
+        planner.reset(scenario_seed(cfg.seed, log.scenario_id))
+    others = world.others
+    end = "completed"
+    agents.prepare(world)
+    try:
+        while world.step < world.end:
+            try:
+                with timer.part("plan"):
+                    ego_next = planner.act(world)
+                with timer.part("agents"):
+                    agents.advance(world, ego_next)
+            except EndOfScenario as stop:
+                end = str(stop)
+                break
+            nxt = world.step + 1
+            if ego_next is not None:
+                world.write(world.ego, nxt, ego_next)
+            world.step = nxt
+            with timer.part("check"):
+                pair = [world.start, nxt]
+                hit, _ = first_collision(world.state[world.ego, pair], world.state[others][:, pair],
+                                         world.valid[others][:, pair], world.excused[:, [0, nxt - world.start]])
+            if hit >= 0:
+                end = "collision"
+                break
+    finally:
+        agents.close()
+    steps = slice(world.start, world.step + 1)
+    logged = world.log.tracks.state[world.ego, world.start:world.step + 1]
+    outcome = scenario_outcome(
+        scenario_id=log.scenario_id, planner=planner.name, agents=agents.name, alpha=cfg.alpha,
+        ego=world.state[world.ego, steps], others=world.state[others, steps], others_valid=world.valid[others, steps],
+        others_ids=log.tracks.ids[others], logged_ego=logged, excused=world.excused[:, :world.step - world.start + 1],
+        route=world.route, features=log.map_features,
+        rule=cfg.rule, end=end)
+    return outcome, world
+
+
+def scenario_seed(seed: int, scenario_id: str) -> int:
+    """The sampling seed of one scenario of a run seeded ``seed``: a function of the two only, so
+    a scenario's result does not depend on which others run before it (resumable, reorderable)."""
+    digest = hashlib.blake2b(f"{seed}:{scenario_id}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") % (2**63)
