@@ -31,6 +31,7 @@ from motionscale.shards.store import (
     FORMAT_VERSION,
     INDEX,
     MANIFEST,
+    METRES_PER_MILE,
     SHARDS_DIR,
     SPLITS,
     UNITS_DIR,
@@ -38,6 +39,7 @@ from motionscale.shards.store import (
     config_to_dict,
     record_dtype,
     split_of,
+    target_metres,
     write_shard,
 )
 from motionscale.io import atomic_write, exclusive_lock, read_json, write_json
@@ -107,7 +109,7 @@ def run_unit(unit: Unit, config: ExampleConfig, out: Path, examples_per_shard: i
             "scenario_id": ids,
             "current_index": [c for _, c in traces],
             "split": split_of(ids, val_fraction).tolist(),
-            "future_distance_m": [round(float(e["modeled/future_distance"].sum()), 3) for e in buffer],
+            "target_metres": [[round(float(m), 3) for m in target_metres(e)] for e in buffer],
         })
         buffer.clear()
         traces.clear()
@@ -161,6 +163,8 @@ def _finished(unit: Unit, out: Path) -> dict | None:
         return None
     if not all((out / SHARDS_DIR / s["file"]).is_file() for s in record["shards"]):
         return None
+    if not all("target_metres" in s for s in record["shards"]):
+        return None  # a record from before the miles split: rebuilt (its shards are kept)
     return record
 
 
@@ -189,6 +193,12 @@ def _remove_stale_temporaries(out: Path) -> None:
                 entry.unlink()
 
 
+def _miles(metres: np.ndarray) -> dict[str, float]:
+    """Demonstrated, observed and total miles of the modeled targets of ``metres`` ``[n, 2]``."""
+    demonstrated, observed = (float(v) / METRES_PER_MILE for v in metres.sum(axis=0))
+    return {"demonstrated": demonstrated, "observed": observed, "total": demonstrated + observed}
+
+
 def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[dict]) -> dict:
     fields: dict = {}
     for record in records:
@@ -206,8 +216,10 @@ def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[di
         "split": split,
         "scenario_id": np.array([i for s in shards for i in s["scenario_id"]], dtype=str),
         "current_index": np.array([c for s in shards for c in s["current_index"]], np.int32),
-        "future_distance": np.array([d for s in shards for d in s["future_distance_m"]], np.float64),
     }
+    metres = np.array([m for s in shards for m in s["target_metres"]], np.float64).reshape(-1, 2)
+    index["demonstrated_distance"], index["observed_distance"] = metres[:, 0], metres[:, 1]
+    index["future_distance"] = metres.sum(axis=1)
     with naming_file(out / INDEX), atomic_write(out / INDEX, "wb") as handle:
         np.savez(handle, **index)
     skipped: Counter[str] = Counter()
@@ -229,6 +241,7 @@ def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[di
                           for code, name in enumerate(SPLITS)},
             "future_distance_m": {name: round(float(index["future_distance"][split == code].sum()), 3)
                                   for code, name in enumerate(SPLITS)},
+            "miles": {name: _miles(metres[split == code]) for code, name in enumerate(SPLITS)},
         },
         "skipped": dict(sorted(skipped.items())),
         "skip_details": [d for r in records for d in r["skip_details"]][:MAX_SKIP_DETAILS],

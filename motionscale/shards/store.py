@@ -4,7 +4,8 @@ Layout of a prepared directory (see ``docs/shards.md``)::
 
     manifest.json            config + hash, counts per split, skips by reason, sources, shards
     index.npz                per example: shard, row, split, scenario_id, current_index,
-                             future_distance (metres the modeled agents travel)
+                             future_distance (metres the modeled agents travel), split into
+                             demonstrated_distance (the AV) and observed_distance (the others)
     shards/uUUUUU-PPPP.npy   a structured array [n] with one field per flat array name
     units/uUUUUU.json        what one work unit (a source file or a group of AV2 files) produced
 
@@ -40,6 +41,7 @@ SHARDS_DIR = "shards"
 UNITS_DIR = "units"
 SPLITS: tuple[str, ...] = ("train", "validation")
 """Split names; an example's split code in the index is its position here."""
+METRES_PER_MILE = 1609.344
 MAX_OPEN_SHARDS = 128
 """Shards kept memory-mapped at once per :class:`ShardSet` (each mapping holds a file descriptor)."""
 
@@ -94,6 +96,20 @@ def split_of(scenario_ids: Sequence[str], val_fraction: float) -> np.ndarray:
     return (draws < val_fraction).astype(np.int8)
 
 
+def target_metres(arrays: Mapping[str, Any]) -> np.ndarray:
+    """Metres the modeled targets of one example or a batch travel, ``[..., 2]``: demonstrated (the
+    AV's) and observed (the other agents'), from ``modeled/future_distance``, ``modeled/valid`` and
+    ``modeled/is_av`` (numpy arrays or CPU tensors); padding slots count nothing.
+
+    The one count of training miles: the shards' manifest and index and the trainer's
+    ``miles_*_seen`` both take it.
+    """
+    valid = np.asarray(arrays["modeled/valid"], bool)
+    distance = np.where(valid, np.asarray(arrays["modeled/future_distance"], np.float64), 0.0)
+    is_av = np.asarray(arrays["modeled/is_av"], bool)
+    return np.stack([(distance * is_av).sum(-1), (distance * ~is_av).sum(-1)], axis=-1)
+
+
 def record_dtype(arrays: Mapping[str, np.ndarray]) -> np.dtype:
     """The structured dtype of one example record: one aligned field per flat array name."""
     return np.dtype([(name, a.dtype, a.shape) for name, a in arrays.items()], align=True)
@@ -113,7 +129,8 @@ class ShardSet:
 
     Examples are numbered ``0 .. len - 1`` in shard order. ``manifest`` is the parsed
     manifest; ``index`` holds per-example ``shard``, ``row``, ``split``, ``scenario_id``,
-    ``current_index`` and ``future_distance`` arrays. Pickling (e.g. into DataLoader workers) drops the open mappings;
+    ``current_index``, ``future_distance``, ``demonstrated_distance`` and ``observed_distance``
+    arrays (metres, :func:`target_metres`). Pickling (e.g. into DataLoader workers) drops the open mappings;
     they are reopened on demand.
     """
 

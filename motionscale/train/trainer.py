@@ -37,13 +37,12 @@ from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER, count_parameter
 from motionscale.model.config import ModelConfig
 from motionscale.model.inputs import model_config_for, modality_names, to_model_batch
 from motionscale.model.motionlm import MotionLM
+from motionscale.shards.store import METRES_PER_MILE, target_metres
 from motionscale.train.checkpoint import MetricsLog, RunDirectory, run_settings
 from motionscale.train.config import WARMUP_RULE, TrainConfig, warmup_for
 from motionscale.train.runtime import Distributed, rng_state, set_rng_state, setup_distributed, stop_on_signals
 from motionscale.train.schedule import learning_rate
 from motionscale.train.step import Every, LossWindow, train_step, validation_loss
-
-METRES_PER_MILE = 1609.344
 
 MAX_PLANNED_STEPS = 100_000_000
 """A budget that plans more optimiser steps than this is refused as a typo (1e8 steps of the
@@ -173,16 +172,15 @@ class _Run:
                 "loader": self.train_loader.state_dict(), "rng": rng_state(), "plan": self.plan.__dict__,
                 "window": self.window.state_dict(), "metres": self.metres,
                 "last_train": self.last_train, "last_val": self.last_val,
-                "settings": run_settings(self.saved), "wall_time_s": self._wall()})
+                "settings": run_settings(self.saved), "wall_time_s": self._wall(), "init_val": self.init_val})
         self.last_checkpoint = time.perf_counter()
 
     def _count_miles(self, raw: dict) -> None:
-        distance = raw["modeled/future_distance"].double() * raw["modeled/valid"].bool()
+        metres = target_metres(raw)
         if "example_index" in raw:
-            distance = distance * (raw["example_index"] >= 0)[:, None]
-        is_av = raw["modeled/is_av"].bool()
-        self.metres["demonstrated"] += float(distance[is_av].sum())
-        self.metres["observed"] += float(distance[~is_av].sum())
+            metres = metres[np.asarray(raw["example_index"]) >= 0]
+        self.metres["demonstrated"] += float(metres[:, 0].sum())
+        self.metres["observed"] += float(metres[:, 1].sum())
 
     def _wall(self) -> float:
         return self.wall_before + time.perf_counter() - self.started
