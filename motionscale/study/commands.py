@@ -148,6 +148,36 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _inference(args: argparse.Namespace) -> int:
+    from motionscale.study.inference import InferenceSettings, run_inference
+
+    study_dir = Path(args.dir)
+    if not study_dir.is_dir():
+        raise ConfigError(f"{study_dir}: no such study folder")
+    try:
+        rollouts = tuple(int(part) for part in args.rollouts.split(","))
+    except ValueError:
+        raise ConfigError(f"--rollouts: expected comma-separated counts, got {args.rollouts!r}") from None
+    settings = InferenceSettings(rollouts=rollouts, modes=args.modes, max_examples=args.max_examples,
+                                 seed=args.seed, batch=args.batch, memory_mb=args.memory_mb, threads=args.threads,
+                                 device=args.device)
+    result = run_inference(study_dir, settings, runs=args.runs.split(",") if args.runs else None,
+                           sizes=args.sizes.split(",") if args.sizes else None,
+                           formats=tuple(args.formats.split(",")), progress=not args.quiet)
+    print(f"{len(result['evaluated'])} run(s) evaluated, {len(result['skipped'])} already done; {result['rows']} rows: "
+          f"{result['table']} ({result['wall_s']:.1f} s)")
+    for metric, found in result["summary"].items():
+        if "error" in found:
+            print(f"{metric}: not fitted ({found['error']})")
+        elif not found["consecutive"]:
+            print(f"{metric}: no crossing of consecutive sizes")
+        for c in found.get("consecutive", []):
+            print(f"{metric}: {c['models'][0]} x {c['models'][1]} cross at {c['x']:.3e} inference FLOPs, "
+                  f"{c['better_after']} better beyond")
+    print(f"crossovers: {result['crossovers']}\nfigures: {len(result['figures'])}")
+    return 0
+
+
 def register(subparsers) -> None:
     """Add the ``study`` command group."""
     study = subparsers.add_parser(
@@ -201,3 +231,29 @@ def register(subparsers) -> None:
     report.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples of the parametric fit (200)")
     report.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
     report.set_defaults(func=_report)
+
+    inference = sub.add_parser(
+        "inference", help="metrics against inference compute (rollouts R) of chosen runs, and crossovers",
+        description="Evaluate chosen finished runs of a study at every rollout count R on the same validation "
+                    "examples (motionscale evaluate --rollouts R1,R2,...: one sample of the largest R, nested "
+                    "prefixes) and write DIR/inference/: table.csv (one row per run and R: N, training compute, "
+                    "inference FLOPs per example, minADE/minFDE/wADE and the WOMD metrics at 8 s), crossovers.json "
+                    "(crossings of consecutive sizes' curves, as motionscale fit crossover), figures and the "
+                    "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
+                    "unless --runs or --sizes. Resumable: a run already evaluated with the same settings is not "
+                    "redone. See docs/study.md.")
+    inference.add_argument("dir", metavar="DIR", help="study folder")
+    inference.add_argument("--runs", metavar="ID[,ID...]|all", help="run ids (or unique prefixes), or all finished runs")
+    inference.add_argument("--sizes", metavar="LxW[,LxW...]", help="every finished run of these shapes (layers x width)")
+    inference.add_argument("--rollouts", default="8,16,32,64,128,256,512,1024",
+                           help="rollout counts R, increasing, comma separated (8,16,...,1024)")
+    inference.add_argument("--modes", type=int, default=6, help="modes K for every metric (6, as the report)")
+    inference.add_argument("--max-examples", type=int, default=32, help="validation examples (32)")
+    inference.add_argument("--seed", type=int, default=0, help="sampling seed, the same for every run (0)")
+    inference.add_argument("--batch", type=int, default=8, help="examples per batch (8)")
+    inference.add_argument("--memory-mb", type=float, default=1024.0, help="memory budget of one sampling call (1024)")
+    inference.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    inference.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    inference.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
+    inference.add_argument("--quiet", action="store_true", help="no progress")
+    inference.set_defaults(func=_inference)

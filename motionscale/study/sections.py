@@ -16,7 +16,9 @@ import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-SECTION_MODULES: tuple[str, ...] = ()
+SECTION_MODULES: tuple[str, ...] = (
+    "motionscale.study.inference",
+)
 """Modules with a ``report_section`` function, in the order their sections appear."""
 
 
