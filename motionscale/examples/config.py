@@ -39,6 +39,11 @@ class ExampleConfig:
     """Polylines are cut into equal chords no longer than this many metres."""
     max_traffic_lights: int = 16
     """S_tls: signal-controlled lanes nearest the AV."""
+    max_route_segments: int = 32
+    """S_route: chords of the planning route from the AV's foot point on, in path order (the
+    ``route`` input; 32 chords of 5 m reach 160 m, the 8 s horizon at 20 m/s)."""
+    route_segment_length: float = 5.0
+    """The route is cut into chords of this many metres."""
     modalities: tuple[str, ...] = DEFAULT_MODALITIES
     """Registered featurisers to run (:mod:`motionscale.examples.modalities`), in this order."""
     tokens: TokenizerConfig = field(default_factory=TokenizerConfig)
@@ -46,7 +51,7 @@ class ExampleConfig:
 
     def __post_init__(self) -> None:
         positive_ints = ("history_steps", "future_steps", "num_modeled_agents", "max_agents",
-                         "max_roadgraph_segments", "max_traffic_lights")
+                         "max_roadgraph_segments", "max_traffic_lights", "max_route_segments")
         for name in positive_ints:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -58,6 +63,8 @@ class ExampleConfig:
             )
         if not self.roadgraph_segment_length > 0:
             raise ConfigError(f"examples.roadgraph_segment_length must be positive, got {self.roadgraph_segment_length}")
+        if not self.route_segment_length > 0:
+            raise ConfigError(f"examples.route_segment_length must be positive, got {self.route_segment_length}")
         if self.window_stride_s is not None and not self.window_stride_s > 0:
             raise ConfigError(f"examples.window_stride_s must be positive or None, got {self.window_stride_s}")
         if not isinstance(self.tokens, TokenizerConfig):
@@ -80,6 +87,12 @@ class ExampleConfig:
     def future_span(self) -> int:
         """Scene steps from the current step to the last target."""
         return self.future_steps * self.action_stride
+
+    def planner(self) -> ExampleConfig:
+        """The examples of the route-conditioned planner fine-tune (the report §5.2): these
+        settings with the ``route`` input added and the AV as the one modeled agent (M = 1)."""
+        modalities = self.modalities if "route" in self.modalities else (*self.modalities, "route")
+        return self.replace(modalities=modalities, num_modeled_agents=1, include_av=True)
 
     def replace(self, **changes: Any) -> ExampleConfig:
         """A copy with some fields changed (validated again)."""

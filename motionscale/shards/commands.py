@@ -14,7 +14,8 @@ def cmd_prepare(args: argparse.Namespace) -> int:
 
     overrides = {name: getattr(args, name) for name in ("window_stride_s", "max_agents", "max_roadgraph_segments",
                                                         "max_traffic_lights") if getattr(args, name) is not None}
-    manifest = prepare_shards(args.sources, preset(args.preset, **overrides), args.out, workers=args.workers,
+    config = preset(args.preset, **overrides)
+    manifest = prepare_shards(args.sources, config.planner() if args.planner else config, args.out, workers=args.workers,
                               val_fraction=args.val_fraction, examples_per_shard=args.examples_per_shard,
                               skip_corrupt=args.skip_corrupt, progress=not args.no_progress)
     counts = manifest["counts"]
@@ -55,6 +56,9 @@ def register_data_commands(data_subparsers) -> None:
                          help="roadgraph segments S_r nearest the AV (default: the preset's, 512)")
     prepare.add_argument("--max-traffic-lights", type=int, metavar="N",
                          help="signal-controlled lanes S_tls (default: the preset's, 16)")
+    prepare.add_argument("--planner", action="store_true",
+                         help="examples of the route-conditioned planner (train --init): the route input added, the "
+                              "AV the only modeled agent (docs/examples.md#route)")
     prepare.add_argument("--workers", type=int, default=1, metavar="W",
                          help="worker processes, each taking whole source files (default 1; output does not depend on it)")
     prepare.add_argument("--val-fraction", type=float, default=0.1, metavar="F",
