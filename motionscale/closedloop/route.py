@@ -1,11 +1,10 @@
 """The ego's route (the path it is expected to follow) and progress along it.
 
-Until the ``route`` modality lands (its public function gives a scene's route from SUMO's lane
-sequence or the logged lanes), the route of a scene is the **logged AV path**: the AV's valid
-logged positions from its first valid step on, thinned to points at least
-:data:`POINT_SPACING` apart, and extended straight ahead along the last logged direction by
-:data:`EXTENSION` metres, so a policy that drives farther than the logged driver still has a
-route to progress along. :func:`scene_route` is the one place to switch to the other source.
+The route is the scene's :class:`~motionscale.data.scene.Route` (:func:`motionscale.data.route.route_of`:
+the map lanes the AV's logged track follows, or its logged path), the same polyline the planner's
+``route`` input modality reads. For measuring progress it is extended straight ahead along its
+last direction by :data:`EXTENSION` metres, so a policy that drives farther than the route reaches
+still has a route to progress along.
 
 Progress along a route is the arc length of the route point nearest to a position
 (:func:`arc_length`); the progress of a trajectory is the arc length of its last point minus
@@ -16,43 +15,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from motionscale.data.scene import Scene, State
-from motionscale.errors import DataError
+from motionscale.data.scene import Scene
 
-POINT_SPACING = 0.5
-"""Metres: logged positions closer than this to the previous kept point are dropped (a standing
-AV would otherwise give a route of zero-length segments)."""
 EXTENSION = 300.0
-"""Metres the route is extended beyond the last logged position."""
+"""Metres the route is extended beyond its end for measuring progress."""
 
 
 def scene_route(scene: Scene) -> np.ndarray:
-    """The route ``[P, 2]`` (world frame, P >= 2) of the scene's AV; see the module doc."""
-    av = scene.sdc_index
-    if av < 0 or not scene.tracks.valid[av].any():
-        raise DataError("the scene has no valid AV track to take a route from", path=scene.scenario_id,
-                        field="scene.sdc_index")
-    valid = scene.tracks.valid[av]
-    xy = scene.tracks.xy[av][valid]
-    heading = float(scene.tracks.state[av, np.flatnonzero(valid)[-1], State.HEADING])
-    return polyline_route(xy, heading)
+    """The progress route ``[P, 2]`` (world frame, P >= 2) of the scene's AV; see the module doc."""
+    from motionscale.data.route import route_of
+
+    return extend_route(route_of(scene).points[:, :2])
 
 
-def polyline_route(xy: np.ndarray, heading: float, extension: float = EXTENSION) -> np.ndarray:
-    """Positions ``[N, 2]`` thinned to :data:`POINT_SPACING` and extended by ``extension`` metres
-    along the last segment's direction (``heading`` when the positions never move)."""
-    xy = np.asarray(xy, np.float64)
-    kept = [xy[0]]
-    for point in xy[1:]:
-        if np.hypot(*(point - kept[-1])) >= POINT_SPACING:
-            kept.append(point)
-    kept = np.asarray(kept)
-    if len(kept) >= 2:
-        direction = kept[-1] - kept[-2]
-        direction = direction / np.hypot(*direction)
-    else:
-        direction = np.array([np.cos(heading), np.sin(heading)])
-    return np.concatenate([kept, kept[-1:] + extension * direction[None]])
+def extend_route(points: np.ndarray, extension: float = EXTENSION) -> np.ndarray:
+    """Polyline ``points [P >= 2, 2]`` extended by ``extension`` metres along its last non-zero
+    segment."""
+    points = np.asarray(points, np.float64)
+    steps = np.diff(points, axis=0)
+    moving = np.flatnonzero(np.hypot(steps[:, 0], steps[:, 1]) > 1e-9)
+    direction = steps[moving[-1]] if moving.size else np.array([1.0, 0.0])
+    direction = direction / np.hypot(*direction)
+    return np.concatenate([points, points[-1:] + extension * direction[None]])
 
 
 def arc_length(route: np.ndarray, points: np.ndarray) -> np.ndarray:

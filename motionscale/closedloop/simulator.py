@@ -122,6 +122,11 @@ class World:
     scene, ``start`` / ``step`` / ``end`` scene steps, ``route`` the ego's route."""
 
     def __init__(self, log: Scene, steps: int, pad: int) -> None:
+        from motionscale.data.route import with_route
+
+        # The route is the log's: attached before the AV's track is simulated, so the planner's
+        # route input and the progress measure keep the logged route.
+        log = with_route(log)
         av = log.sdc_index
         start = log.current_index
         if av < 0 or not log.tracks.valid[av, start]:
