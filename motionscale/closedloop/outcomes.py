@@ -19,7 +19,8 @@ Per scenario (:func:`scenario_outcome`), from the executed ego states and the ot
   direction (SUMO's left kerbs of one-way streets) and junctions without edges work alike.
 - **kinematic infeasibility** (Waymax's ``KinematicsInfeasibilityMetric``): per step the
   inverse bicycle model's acceleration ``(v1 - v0) / dt`` and curvature ``dyaw / (v0 dt + a dt^2
-  / 2)`` (zero below 0.6 m/s), infeasible beyond 10.4 m/s^2 or 0.3 1/m.
+  / 2)`` (zero below 0.6 m/s; both yaws from the velocity direction), infeasible beyond
+  10.4 m/s^2 or 0.3 1/m.
 - **comfort** (nuPlan's ``ego_is_comfortable`` bounds): longitudinal acceleration in [-4.05,
   2.40] m/s^2, |lateral acceleration| <= 4.89 m/s^2, |jerk| <= 8.37 m/s^3, |longitudinal jerk|
   <= 4.13 m/s^3, |yaw rate| <= 0.95 rad/s, |yaw acceleration| <= 1.93 rad/s^2, derivatives by a
@@ -209,11 +210,13 @@ def kinematic_infeasible(ego: np.ndarray, dt: float = STEP_SECONDS) -> np.ndarra
     """``[N - 1]``: Waymax's kinematic infeasibility of each transition of ``ego [N, 9]``."""
     speed = np.hypot(ego[:, 7], ego[:, 8])
     accel = np.diff(speed) / dt
-    yaw = ego[:, State.HEADING]
     moving = speed > WAYMAX_MIN_SPEED
-    new_yaw = np.where(moving, np.arctan2(ego[:, 8], ego[:, 7]), yaw)[1:]
+    # Both yaws from the velocity where moving (Waymax takes the first from the box heading): a
+    # logged box heading a few degrees off the direction of motion (2-8 degrees in the WOMD
+    # samples) would otherwise read as steering beyond 0.3 1/m at walking speeds.
+    yaw = np.where(moving, np.arctan2(ego[:, 8], ego[:, 7]), ego[:, State.HEADING])
     with np.errstate(divide="ignore", invalid="ignore"):
-        curvature = wrap_angle(new_yaw - yaw[:-1]) / (speed[:-1] * dt + 0.5 * accel * dt ** 2)
+        curvature = wrap_angle(yaw[1:] - yaw[:-1]) / (speed[:-1] * dt + 0.5 * accel * dt ** 2)
     curvature = np.where(moving[:-1] & moving[1:], curvature, 0.0)
     return (np.abs(accel) > WAYMAX_MAX_ACCEL + 1e-3) | (np.abs(curvature) > WAYMAX_MAX_CURVATURE + 1e-3)
 
