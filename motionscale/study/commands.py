@@ -1,4 +1,4 @@
-"""``motionscale study plan|run|collect|report``."""
+"""``motionscale study plan|run|collect|report|transfer``."""
 
 from __future__ import annotations
 
@@ -102,10 +102,40 @@ def _run(args: argparse.Namespace) -> int:
           f"runs table {result['csv']}")
     for note in result["notes"]:
         print(f"note: {note}")
+    failed = result["failed"]
+    if spec.transfer.enabled and not failed:
+        from motionscale.study.transfer import run_transfer
+
+        transfer = run_transfer(spec, out, executor=args.executor, cluster=args.cluster,
+                                retry_failed=args.retry_failed, quiet=args.quiet)
+        _print_transfer(transfer)
+        failed += transfer["failed"]
     if args.report:
         from motionscale.study.report import write_report
 
         _print_report(write_report(out))
+    return 1 if failed else 0
+
+
+def _print_transfer(result: dict) -> None:
+    """The transfer analysis' counts, outputs and headline ratio."""
+    from motionscale.study.transfer import headline_text
+
+    print(f"transfer: {result['done']}/{result['runs']} runs done, {result['failed']} failed; table {result['table']}; "
+          f"fits {result['fits_path']}")
+    print(f"transfer: {headline_text(result['fits'])}")
+
+
+def _transfer(args: argparse.Namespace) -> int:
+    from motionscale.study.runner import study_spec
+    from motionscale.study.transfer import run_transfer
+
+    study_dir = Path(args.dir)
+    if not study_dir.is_dir():
+        raise ConfigError(f"{study_dir}: no such study folder")
+    result = run_transfer(study_spec(study_dir), study_dir, executor=args.executor, cluster=args.cluster,
+                          retry_failed=args.retry_failed, quiet=args.quiet)
+    _print_transfer(result)
     return 1 if result["failed"] else 0
 
 
@@ -189,7 +219,8 @@ def register(subparsers) -> None:
 
     def spec_arguments(parser) -> None:
         parser.add_argument("spec", nargs="?", metavar="SPEC", help="study spec TOML file")
-        parser.add_argument("--preset", choices=("cpu-mini", "paper"), help="a built-in spec instead of a file")
+        parser.add_argument("--preset", choices=("cpu-mini", "cpu-mini-transfer", "paper"),
+                            help="a built-in spec instead of a file")
 
     plan = sub.add_parser("plan", help="the runs of a study, their sizes, steps, epochs and estimated time",
                           description="Print the planned runs: id (hash of the resolved run config), layers, width, "
@@ -231,6 +262,22 @@ def register(subparsers) -> None:
     report.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples of the parametric fit (200)")
     report.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
     report.set_defaults(func=_report)
+
+    transfer = sub.add_parser(
+        "transfer", help="cross-agent transfer: observed miles per demonstrated mile (report §8)",
+        description="On a study whose runs are done: prepare its scenarios again with the AV excluded from the "
+                    "targets (it stays in the context), train every run of every band again on them, evaluate all "
+                    "runs zero-shot on the AV-included validation split, fit the AV loss of each variant's "
+                    "compute-optimal runs against training miles and compare them at equal loss. Writes "
+                    "DIR/transfer/ (transfer.csv, fits.json); resumable. `study run` does it too when the spec has "
+                    "[transfer] enabled = true. See docs/study.md.")
+    transfer.add_argument("dir", metavar="DIR", help="study folder (its runs done)")
+    transfer.add_argument("--executor", choices=("local", "slurm"), help="override execution.executor")
+    transfer.add_argument("--cluster", choices=("slurm", "local", "debug"), default=None,
+                          help="submitit cluster for --executor slurm")
+    transfer.add_argument("--retry-failed", action="store_true", help="run failed transfer runs again")
+    transfer.add_argument("--quiet", action="store_true", help="no progress lines")
+    transfer.set_defaults(func=_transfer)
 
     inference = sub.add_parser(
         "inference", help="metrics against inference compute (rollouts R) of chosen runs, and crossovers",

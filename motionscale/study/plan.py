@@ -43,6 +43,8 @@ class PlannedRun:
     open_loop: bool
     train: dict[str, Any] = field(repr=False)
     """TrainConfig fields except ``data``, ``out`` and ``threads`` (filled at run time)."""
+    variant: str = ""
+    """The data variant it trains on: "" the study's data; e.g. ``no-av`` (study.transfer)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -126,9 +128,11 @@ def _run_id(train: dict[str, Any], data_digest: str) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 
-def data_digest(spec: StudySpec) -> str:
-    """Hash of the data section: runs on other data are other runs."""
-    return hashlib.sha256(json.dumps(asdict(spec.data), sort_keys=True).encode()).hexdigest()[:16]
+def data_digest(spec: StudySpec, variant: str = "") -> str:
+    """Hash of the data section and of the data variant when one is named: runs on other data are
+    other runs."""
+    values = {**asdict(spec.data), "variant": variant} if variant else asdict(spec.data)
+    return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _train_fields(spec: StudySpec, budget: float, seed: int, layers: int, width: int, reference: int,
@@ -160,8 +164,9 @@ def _steps(spec: StudySpec, examples, budget: float, layers: int, width: int) ->
 
 
 def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]], examples=None,
-              reference: int | None = None) -> list[PlannedRun]:
-    """The runs of one budget for ``(layers, width, widening)`` shapes, every seed.
+              reference: int | None = None, variant: str = "") -> list[PlannedRun]:
+    """The runs of one budget for ``(layers, width, widening)`` shapes, every seed, on the study's
+    data or on its data ``variant``.
 
     ``reference`` (the band's warm-up reference) defaults to the planned steps of the largest model
     of the band's window (widening 0), its shortest run.
@@ -173,7 +178,7 @@ def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]]
     steps_of = {(l, w): _steps(spec, examples, budget, l, w) for l, w, _ in shapes}
     if reference is None:
         reference = min(steps_of[(l, w)][1] for l, w, k in shapes if k == 0)
-    digest = data_digest(spec)
+    digest = data_digest(spec, variant)
     open_loop = spec.evaluation.open_loop == "all" or (
         spec.evaluation.open_loop == "largest-budget" and budget == max(spec.budgets.flops))
     runs = []
@@ -187,7 +192,7 @@ def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]]
                 params=params_of(layers, width), forward_flops_per_example=per_example // TRAIN_FLOPS_MULTIPLIER,
                 train_flops_per_example=per_example, steps=steps, examples=steps * spec.recipe.batch,
                 warmup_steps=warmup, warmup_reference_steps=reference, widening=widening, open_loop=open_loop,
-                train=train))
+                train=train, variant=variant))
     return runs
 
 

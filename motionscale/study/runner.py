@@ -168,6 +168,34 @@ def _job(spec: StudySpec, run: PlannedRun, study_dir: Path, shards: Path, thread
     return Job(run.id, root, threads, estimate or 0.0)
 
 
+def pending_runs(runs: list[PlannedRun], states: dict[str, str], retry_failed: bool) -> list[PlannedRun]:
+    """The runs to execute: pending and partial ones, and the failed ones when ``retry_failed``."""
+    return [r for r in runs if states[r.id] in ("pending", "partial") or (retry_failed and states[r.id] == "failed")]
+
+
+def execute_runs(spec: StudySpec, root: Path, runs: list[PlannedRun], states: dict[str, str], shards: Path, runner,
+                 *, threads: int, device: str, validation: int, calibration: Path, retry_failed: bool,
+                 quiet: bool) -> None:
+    """Calibrate and execute the :func:`pending_runs` of ``runs`` (``states``: :func:`run_state` of
+    each under ``root``) on ``shards``, in ``root/runs/<id>``, with a progress line over all of ``runs``."""
+    todo = pending_runs(runs, states, retry_failed)
+    if not todo:
+        return
+    timings = calibrate(spec, todo, threads=threads, cache=calibration, device=device)
+    jobs = []
+    for r in todo:
+        (root / RUNS_DIR / r.id / "error.json").unlink(missing_ok=True)
+        precision = choose_precision(spec, r, timings, device)
+        jobs.append(_job(spec, r, root, shards, threads, precision,
+                         estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
+    failed_before = 0 if retry_failed else sum(s == "failed" for s in states.values())
+    progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()), failed_before,
+                            getattr(runner, "slots", 1), quiet)
+    progress.queue(jobs)
+    progress.show("calibrated; starting")
+    runner.execute(jobs, progress)
+
+
 def _widen(spec: StudySpec, study_dir: Path, runs: list[PlannedRun]) -> list[str]:
     """Add sizes to bands whose loss minimum is not inside their sizes; returns notes."""
     import numpy as np
@@ -244,23 +272,13 @@ def run_study(spec: StudySpec, study_dir: Path, *, executor: str | None = None, 
                                  f"{unique} unique examples {r.examples / unique:.1f} times (> recipe.max_epochs "
                                  f"{spec.recipe.max_epochs:g})")
             states = {r.id: run_state(r, study_dir) for r in runs}
-            todo = [r for r in runs if states[r.id] in ("pending", "partial") or (retry_failed and states[r.id] == "failed")]
+            todo = pending_runs(runs, states, retry_failed)
             if not quiet:
                 print(f"== runs (round {rounds + 1}): {len(runs)} planned, {sum(s == 'done' for s in states.values())} "
                       f"done, {len(todo)} to run ==", flush=True)
-            if todo:
-                timings = calibrate(spec, todo, threads=threads, cache=study_dir / CALIBRATION_FILE, device=device)
-                jobs = []
-                for r in todo:
-                    (study_dir / RUNS_DIR / r.id / "error.json").unlink(missing_ok=True)
-                    precision = choose_precision(spec, r, timings, device)
-                    jobs.append(_job(spec, r, study_dir, shards, threads, precision,
-                                     estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
-                failed_before = 0 if retry_failed else sum(s == "failed" for s in states.values())
-                progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()), failed_before, slots, quiet)
-                progress.queue(jobs)
-                progress.show("calibrated; starting")
-                runner.execute(jobs, progress)
+            execute_runs(spec, study_dir, runs, states, shards, runner, threads=threads, device=device,
+                         validation=validation, calibration=study_dir / CALIBRATION_FILE, retry_failed=retry_failed,
+                         quiet=quiet)
             rounds += 1
             widen_notes = _widen(spec, study_dir, runs)
             notes += widen_notes

@@ -18,6 +18,7 @@ from pathlib import Path
 
 SECTION_MODULES: tuple[str, ...] = (
     "motionscale.study.inference",
+    "motionscale.study.transfer",
 )
 """Modules with a ``report_section`` function, in the order their sections appear."""
 

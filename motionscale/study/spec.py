@@ -12,7 +12,8 @@ Sections (every field optional, defaults below; an unknown section or field is r
 - ``[recipe]``: batch, learning rate, warm-up rule, precision, epoch warning;
 - ``[evaluation]``: validation loss (always, per agent group) and the open-loop metrics of chosen runs;
 - ``[seeds]``: every run is repeated once per seed;
-- ``[execution]``: executor, threads per run, slurm settings.
+- ``[execution]``: executor, threads per run, slurm settings;
+- ``[transfer]``: the cross-agent transfer analysis (``study transfer``; report §8).
 
 A section's values may also be given as ``preset = "cpu-mini"`` at the top, the file's tables then
 overriding the preset field by field.
@@ -148,9 +149,22 @@ class ExecutionSpec:
     slurm_max_requeues: int = 3
 
 
+@dataclass(frozen=True)
+class TransferSpec:
+    """Cross-agent transfer (report §8): every run of every band trained again on examples of the
+    same scenarios with the AV excluded from the targets (it stays in the context), every run of
+    both variants evaluated zero-shot on the AV-included validation split, and the AV loss of each
+    variant's compute-optimal runs fitted against training miles for an iso-loss ratio."""
+
+    enabled: bool = False
+    """``study run`` also runs the analysis (``study transfer DIR`` runs it either way)."""
+    levels: int = 5
+    """Iso-loss levels, evenly spaced over the AV-loss range both variants reach."""
+
+
 SECTIONS: dict[str, type] = {
     "data": DataSpec, "grid": GridSpec, "budgets": BudgetsSpec, "window": WindowSpec, "recipe": RecipeSpec,
-    "evaluation": EvaluationSpec, "seeds": SeedsSpec, "execution": ExecutionSpec,
+    "evaluation": EvaluationSpec, "seeds": SeedsSpec, "execution": ExecutionSpec, "transfer": TransferSpec,
 }
 
 
@@ -168,6 +182,7 @@ class StudySpec:
     evaluation: EvaluationSpec = field(default_factory=EvaluationSpec)
     seeds: SeedsSpec = field(default_factory=SeedsSpec)
     execution: ExecutionSpec = field(default_factory=ExecutionSpec)
+    transfer: TransferSpec = field(default_factory=TransferSpec)
 
     def to_dict(self) -> dict[str, Any]:
         """Every field, sections as tables (JSON-ready)."""
@@ -229,6 +244,10 @@ def _scalar(where: str, kind: str, value: Any) -> Any:
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
         return value
     if kind == "str":
         if not isinstance(value, str):
@@ -306,10 +325,16 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
             raise bad(f"execution.{name}", f"must be >= 1, got {getattr(x, name)}")
     if x.slurm_gpus_per_run < 0 or x.slurm_max_requeues < 0:
         raise bad("execution.slurm_gpus_per_run/slurm_max_requeues", "must be >= 0")
+    if spec.transfer.levels < 1:
+        raise bad("transfer.levels", f"must be >= 1, got {spec.transfer.levels}")
+    if spec.transfer.enabled and len(b.flops) < MIN_TRANSFER_BUDGETS:
+        raise bad("transfer.enabled", f"needs at least {MIN_TRANSFER_BUDGETS} budgets (a power law with a constant "
+                                      f"through each variant's compute-optimal runs), budgets.flops has {len(b.flops)}")
     return spec
 
 
 OPEN_LOOP_CHOICES = ("all", "none", "largest-budget")
+MIN_TRANSFER_BUDGETS = 4
 EXECUTORS = ("local", "slurm")
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -326,6 +351,23 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                    "precision": "auto"},
         "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 32, "plot_examples": 1},
         "execution": {"threads_per_run": 1},
+    },
+    # The transfer study (§8) on CPU: cpu-mini's data and recipe, four budgets an octave apart
+    # below cpu-mini's (a power law with constant needs four compute-optimal runs per variant;
+    # 24 runs must fit a shared 2-core machine), three sizes each around the same guessed optimum,
+    # no widening and no open-loop metrics (only the AV loss is used): 12 runs with the AV in the
+    # targets, 12 without.
+    "cpu-mini-transfer": {
+        "data": {"synth_scenarios": 360, "synth_segment_seconds": 30.0},
+        "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 3, "max_layers": 4},
+        "budgets": {"flops": [1.5625e10, 3.125e10, 6.25e10, 1.25e11]},
+        "window": {"guess_params": 4e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.3,
+                   "widen_sizes": 0, "max_widenings": 0},
+        "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 5.0,
+                   "precision": "auto"},
+        "evaluation": {"open_loop": "none"},
+        "execution": {"threads_per_run": 1},
+        "transfer": {"enabled": True, "levels": 5},
     },
     # The report's grid (§4): 7 budgets over two decades, 12 sizes each (84 models, 900k-118M
     # params, ratio 16), batch 512, 3000 warm-up steps, peak 2e-4 -> 2e-5, the paper examples.
