@@ -113,9 +113,10 @@ def simulated_length_note(outcomes: Sequence[Outcome], cfg: SimConfig) -> str:
     ends = {}
     for o in outcomes:
         ends[o.end] = ends.get(o.end, 0) + 1
-    return (f"asked for {cfg.seconds:g} s; simulated {seconds[0]:g}-{seconds[-1]:g} s "
-            f"(median {seconds[len(seconds) // 2]:g} s; the log's length caps it); ends: "
-            + ", ".join(f"{k} {v}" for k, v in sorted(ends.items())))
+    capped = " (a log's length caps it: WOMD gives 8 s)" if any(o.end == "completed" and o.seconds < cfg.seconds
+                                                                  for o in outcomes) else ""
+    return (f"asked for {cfg.seconds:g} s; simulated {seconds[0]:g}-{seconds[-1]:g} s, median "
+            f"{seconds[len(seconds) // 2]:g} s{capped}; ends: " + ", ".join(f"{k} {v}" for k, v in sorted(ends.items())))
 
 
 @dataclasses.dataclass(frozen=True)
