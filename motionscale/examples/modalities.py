@@ -79,25 +79,48 @@ Featuriser = Callable[[FrameContext], Modality]
 
 @dataclass(frozen=True)
 class ModalitySpec:
-    """A registered modality: its featuriser and the names of its feature columns."""
+    """A registered modality: its featuriser, the names of its feature columns and the fixed
+    scale of each column (what one unit of the model's input is, e.g. 50 m of position; see
+    :func:`register_modality`)."""
 
     name: str
     featuriser: Featuriser
     feature_names: tuple[str, ...]
+    scales: tuple[float, ...]
 
 
 MODALITIES: dict[str, ModalitySpec] = {}
 """Registered modalities by name."""
 
 
-def register_modality(name: str, feature_names: tuple[str, ...]) -> Callable[[Featuriser], Featuriser]:
+POSITION_SCALE = 50.0
+"""Metres per input unit of a position (the example frame is about 100 m across)."""
+SPEED_SCALE = 10.0
+"""Metres per second per input unit of a velocity."""
+SIZE_SCALE = 5.0
+"""Metres per input unit of a box dimension or segment length (a car is about 4.5 m long)."""
+
+
+def register_modality(name: str, feature_names: tuple[str, ...],
+                      scales: dict[str, float] | None = None) -> Callable[[Featuriser], Featuriser]:
     """Decorator registering ``fn(context) -> Modality`` as modality ``name`` whose last axis
-    holds ``feature_names``."""
+    holds ``feature_names``.
+
+    ``scales`` maps feature names to the value that becomes one unit when a model normalises its
+    inputs (``features / scale``, :attr:`motionscale.model.config.ModalitySpec.scales`); columns
+    not named (one-hots, flags, cosines) have scale 1."""
+    scales = dict(scales or {})
+    unknown = sorted(set(scales) - set(feature_names))
+    if unknown:
+        raise ValueError(f"modality {name!r}: scales for unknown features {unknown}")
+    if any(not value > 0 for value in scales.values()):
+        raise ValueError(f"modality {name!r}: scales must be positive, got {scales}")
 
     def decorate(fn: Featuriser) -> Featuriser:
         if name in MODALITIES:
             raise ValueError(f"modality {name!r} is already registered")
-        MODALITIES[name] = ModalitySpec(name, fn, tuple(feature_names))
+        MODALITIES[name] = ModalitySpec(name, fn, tuple(feature_names),
+                                        tuple(float(scales.get(f, 1.0)) for f in feature_names))
         return fn
 
     return decorate
@@ -132,6 +155,8 @@ def agent_type_class(object_type: np.ndarray) -> np.ndarray:
     "agents",
     ("x", "y", "z", "cos_heading", "sin_heading", "vx", "vy", "length", "width", "height",
      "is_vehicle", "is_pedestrian", "is_cyclist", "is_other", "valid"),
+    scales={"x": POSITION_SCALE, "y": POSITION_SCALE, "z": SIZE_SCALE, "vx": SPEED_SCALE, "vy": SPEED_SCALE,
+            "length": SIZE_SCALE, "width": SIZE_SCALE, "height": SIZE_SCALE},
 )
 def agent_history(ctx: FrameContext) -> Modality:
     """Agent history ``[S_a, T_hist, 15]`` of the context agents (modeled first, then nearest)."""
@@ -233,6 +258,8 @@ def roadgraph_segments(scene: Scene, max_length: float) -> tuple[np.ndarray, np.
     "roadgraph",
     ("start_x", "start_y", "start_z", "end_x", "end_y", "end_z", "dir_x", "dir_y", "length")
     + tuple(f"is_{name}" for name in ROADGRAPH_CLASSES) + ("valid",),
+    scales={"start_x": POSITION_SCALE, "start_y": POSITION_SCALE, "start_z": SIZE_SCALE, "end_x": POSITION_SCALE,
+            "end_y": POSITION_SCALE, "end_z": SIZE_SCALE, "length": SIZE_SCALE},
 )
 def roadgraph(ctx: FrameContext) -> Modality:
     """Roadgraph ``[S_r, 1, 30]``: the ``S_r`` segments nearest the AV (point-to-segment
@@ -272,6 +299,7 @@ LIGHT_STATES = tuple(state.name.lower() for state in LaneState)
 @register_modality(
     "traffic_lights",
     ("x", "y", "z") + tuple(f"is_{name}" for name in LIGHT_STATES) + ("confidence", "valid"),
+    scales={"x": POSITION_SCALE, "y": POSITION_SCALE, "z": SIZE_SCALE},
 )
 def traffic_lights(ctx: FrameContext) -> Modality:
     """Traffic-light history ``[S_tls, T_hist, 14]``: per signal-controlled lane, its stop

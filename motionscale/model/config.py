@@ -11,12 +11,24 @@ from motionscale.errors import ConfigError
 class ModalitySpec:
     """One scene input: ``[B, num_elements, num_steps, feature_dim]`` features plus a validity mask.
 
-    Time-less inputs (the roadgraph) use ``num_steps = 1``.
+    Time-less inputs (the roadgraph) use ``num_steps = 1``. ``scales`` (one per feature) turn
+    the input normalisation on: the model reads ``features / scales``; ``None`` (the configs of
+    runs saved before this field existed) reads the raw features.
     """
 
     feature_dim: int
     num_elements: int
     num_steps: int = 1
+    scales: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.scales is None:
+            return
+        scales = tuple(float(s) for s in self.scales)  # JSON gives a list back
+        if len(scales) != self.feature_dim or not all(s > 0 for s in scales):
+            raise ConfigError(f"model.modalities: {len(scales)} scales for {self.feature_dim} features, all must be "
+                              f"positive; got {scales}")
+        object.__setattr__(self, "scales", scales)
 
 
 SCENE_ENCODINGS = ("per_element", "per_step")

@@ -26,16 +26,27 @@ def modality_names(arrays: Mapping[str, object]) -> list[str]:
     return [key[: -len("/features")] for key in arrays if key.endswith("/features") and not key.startswith("modeled/")]
 
 
-def model_config_for(example: Mapping[str, object], *, vocab_size: int, **sizes) -> ModelConfig:
+def model_config_for(example: Mapping[str, object], *, vocab_size: int, input_scaling: bool = False,
+                     **sizes) -> ModelConfig:
     """A :class:`ModelConfig` whose inputs match one example's arrays (no batch axis).
 
+    ``input_scaling`` gives every input the fixed per-feature scales declared with its modality
+    (:func:`motionscale.examples.modalities.register_modality`), which the model divides by.
     ``sizes`` are ModelConfig fields such as ``layers``, ``width``, ``heads``, ``latent_queries``.
     """
+    from motionscale.examples.modalities import MODALITIES
+
     modalities = {}
     for name in modality_names(example):
         shape = tuple(example[f"{name}/features"].shape)
         n, t, f = shape if len(shape) == 3 else (shape[0], 1, shape[1])
-        modalities[name] = ModalitySpec(feature_dim=int(f), num_elements=int(n), num_steps=int(t))
+        scales = None
+        if input_scaling:
+            if name not in MODALITIES:
+                raise SchemaError(f"input scaling: the examples hold {name!r}, which is not a registered modality",
+                                  field=f"{name}/features")
+            scales = MODALITIES[name].scales
+        modalities[name] = ModalitySpec(feature_dim=int(f), num_elements=int(n), num_steps=int(t), scales=scales)
     agents, steps = tuple(example["modeled/tokens"].shape)
     return ModelConfig(vocab_size=vocab_size, num_agents=int(agents), num_steps=int(steps),
                        modalities=modalities, **sizes)

@@ -208,6 +208,12 @@ class MotionLM(nn.Module):
         self.input_proj = nn.ModuleDict({
             name: nn.Linear(spec.feature_dim if per_step else spec.feature_dim * spec.num_steps, d)
             for name, spec in cfg.modalities.items()})
+        # Inputs with declared scales are read as features / scale: one multiply here serves the
+        # training forward, the loss evaluation and the sampler alike. Not persistent: the scales
+        # live in the config, so state dicts are the same with and without them.
+        for name, spec in cfg.modalities.items():
+            if spec.scales is not None:
+                self.register_buffer(f"inverse_scale_{name}", 1.0 / torch.tensor(spec.scales), persistent=False)
         if per_step:
             self.input_time = nn.ParameterDict(
                 {name: nn.Parameter(torch.zeros(spec.num_steps, d)) for name, spec in cfg.modalities.items()})
@@ -273,6 +279,8 @@ class MotionLM(nn.Module):
                 features, mask = scene[name]
             except KeyError:
                 raise KeyError(f"scene input {name!r} missing; the model expects {list(cfg.modalities)}") from None
+            if spec.scales is not None:
+                features = features * getattr(self, f"inverse_scale_{name}")
             b, rows = features.shape[:2]
             if cfg.scene_encoding == "per_step":
                 x = self.input_proj[name](features) + self.input_time[name]

@@ -43,6 +43,8 @@ class TrainConfig:
     width: int = _setting(64, "hidden width d")
     heads: int = _setting(0, "attention heads (0: heads of size 64, see ModelConfig)")
     latent_queries: int = _setting(0, "compress the scene to this many latent queries (0: off)")
+    input_scaling: bool = _setting(False, "divide every input feature by its modality's declared scale "
+                                          "(docs/diagnostics.md)")
     budget_flops: float = _setting(1e13, "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)")
     batch: int = _setting(512, "global batch size (split across ranks)")
     seed: int = _setting(0, "random seed (model init, shuffling)")

@@ -41,7 +41,7 @@ def check_readable(run_examples, shard_examples, model_cfg, shard_inputs: dict) 
         raise ConfigError(f"examples.modalities: the model reads {sorted(model_cfg.modalities)}, the shards hold "
                           f"{sorted(shard_inputs)}")
     for name, spec in model_cfg.modalities.items():
-        if shard_inputs[name] != spec:
+        if shard_inputs[name] != dataclasses.replace(spec, scales=None):  # sizes only: the scales are the model's
             raise ConfigError(f"the scene input {name!r} of the shards is {shard_inputs[name]}, the model's is {spec}")
 
 

@@ -112,7 +112,7 @@ class _Run:
         self.modalities = modality_names(example)
         self.model_config = model_config_for(example, vocab_size=self.shards.config.tokens.vocab_size,
                                              layers=config.layers, width=config.width, heads=config.heads,
-                                             latent_queries=config.latent_queries)
+                                             latent_queries=config.latent_queries, input_scaling=config.input_scaling)
         self.plan = plan_run(config, self.model_config)
         self.saved = {"train": config.to_dict(), "examples": self.shards.manifest["config"],
                       "examples_config_hash": self.shards.config_hash,
