@@ -25,6 +25,9 @@ HELP = {
     "threshold": "NMS coverage radius of the endpoints (m)",
     "iterations": "k-means refinement rounds after NMS",
     "aggregation": "modes per agent (marginal, the report's metrics) or per joint future of all modeled agents",
+    "mode_scores": "a mode's probability: the share of rollouts in it, or their summed likelihood under the model "
+                   "(docs/diagnostics.md)",
+    "score_temperature": "mode probabilities become mass^(1/T), renormalised (1: unchanged)",
     "preset": "example preset for a baseline on scenario files (default womd; a model uses its run's config)",
     "device": "auto, cpu or cuda",
     "threads": "torch CPU threads (0: torch's default)",
@@ -122,7 +125,8 @@ def _load_model(args: argparse.Namespace):
     model, config = load_trained_model(args.checkpoint, device)
     predictor = ModelPredictor(model, config, rollouts=max(args.rollouts), top_p=args.top_p, temperature=args.temperature,
                                seed=args.seed, device=device, memory_mb=args.memory_mb, threshold=args.threshold,
-                               iterations=args.iterations, aggregation=args.aggregation)
+                               iterations=args.iterations, aggregation=args.aggregation, mode_scores=args.mode_scores,
+                               score_temperature=args.score_temperature)
     description = {"name": "model", "checkpoint": str(args.checkpoint), "layers": model.cfg.layers,
                    "width": model.cfg.width, "device": device}
     return predictor, config, description
@@ -225,6 +229,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "temperature": args.temperature if is_model else None, "seed": args.seed if is_model else None,
             "threshold": args.threshold if is_model else None, "iterations": args.iterations if is_model else None,
             "aggregation": args.aggregation if is_model else None,
+            "mode_scores": args.mode_scores if is_model else None,
+            "score_temperature": args.score_temperature if is_model else None,
             "batch": args.batch, "memory_mb": args.memory_mb if is_model else None, "max_examples": args.max_examples,
         },
         skipped=dict(sorted(data.skipped.items())),
@@ -241,7 +247,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Add the ``evaluate`` command."""
-    from motionscale.predict.aggregate import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD
+    from motionscale.predict.aggregate import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, MODE_SCORES
     from motionscale.evaluate.evaluator import AGENT_SETS
     from motionscale.predict.predictors import BASELINES
 
@@ -270,6 +276,8 @@ def register(subparsers) -> None:
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help=HELP["threshold"])
     parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help=HELP["iterations"])
     parser.add_argument("--aggregation", choices=("marginal", "joint"), default="marginal", help=HELP["aggregation"])
+    parser.add_argument("--mode-scores", choices=MODE_SCORES, default="shares", help=HELP["mode_scores"])
+    parser.add_argument("--score-temperature", type=float, default=1.0, help=HELP["score_temperature"])
     loss = parser.add_argument_group("loss only (no sampling)")
     loss.add_argument("--loss", action="store_true",
                       help="the checkpoint's cross-entropy per agent group on --data shards, which may be built with "

@@ -24,7 +24,11 @@ agents clustered together (all M for joint, one for marginal):
 2. **k-means refinement.** ``iterations`` rounds, initialised at the NMS centres: every rollout
    is assigned to the nearest centre (squared distance over all valid agents and steps), every
    centre with rollouts becomes their mean.
-3. **Probabilities**: the share of rollouts assigned to each mode (in the last assignment).
+3. **Probabilities** (:data:`MODE_SCORES`): by default the share of rollouts assigned to each
+   mode (in the last assignment); ``likelihood`` weighs every member rollout by its likelihood
+   under the model (the sampler's summed token log-probabilities); a ``score_temperature`` T turns
+   either mass into ``mass^(1/T)``, renormalised (T = 1: unchanged). Scores re-rank the modes,
+   never change them (docs/diagnostics.md measures which earns the best mAP).
 
 With fewer rollouts than modes (``R < K``) the first R modes are the rollouts (k-means cannot
 move them) and the remaining ``K - R`` are padding: copies of the most probable mode with
@@ -41,6 +45,8 @@ from motionscale.errors import ConfigError, SchemaError
 
 DEFAULT_THRESHOLD = 2.3
 DEFAULT_ITERATIONS = 3
+MODE_SCORES = ("shares", "likelihood")
+"""How a mode's probability is scored from its member rollouts (see the module doc)."""
 
 
 @dataclass(frozen=True)
@@ -183,12 +189,33 @@ def _checked_inputs(rollouts, agent_valid) -> tuple[np.ndarray, np.ndarray]:
     return rollouts, agent_valid
 
 
+def mode_probabilities(assignment: np.ndarray, log_likelihood: np.ndarray | None = None,
+                       temperature: float = 1.0) -> np.ndarray:
+    """Mode probabilities ``[B, C]`` from the one-hot ``assignment [B, R, C]`` of R rollouts to C
+    modes: each mode's mass is its rollouts' share, or with ``log_likelihood [B, R]`` the sum of
+    its rollouts' likelihoods (relative to the example's most likely rollout); then ``mass^(1 /
+    temperature)``, normalised over the modes. A mode without rollouts keeps probability 0."""
+    if not temperature > 0:
+        raise ConfigError(f"score temperature must be positive, got {temperature}")
+    weight = np.ones(assignment.shape[:2]) if log_likelihood is None else np.exp(
+        log_likelihood - log_likelihood.max(axis=1, keepdims=True))
+    mass = np.einsum("br,brc->bc", weight, assignment)
+    if temperature != 1.0:
+        with np.errstate(divide="ignore"):
+            # In log space: a small mass to a large power would underflow before the normalisation.
+            log_mass = np.log(mass) / temperature
+        mass = np.exp(log_mass - log_mass.max(axis=1, keepdims=True))
+    return mass / mass.sum(axis=1, keepdims=True)
+
+
 def aggregate_rollouts(
     rollouts: np.ndarray,
     agent_valid: np.ndarray | None = None,
     num_modes: int = 6,
     threshold: float = DEFAULT_THRESHOLD,
     iterations: int = DEFAULT_ITERATIONS,
+    log_likelihood: np.ndarray | None = None,
+    score_temperature: float = 1.0,
 ) -> AggregatedModes:
     """Aggregate ``rollouts [B, R, M, T, 2]`` (R joint samples of M agents over T steps) into
     ``num_modes`` joint modes per example (see the module doc for the algorithm).
@@ -196,10 +223,14 @@ def aggregate_rollouts(
     ``agent_valid [B, M]`` (default: all valid) masks agents that are padding or absent: they
     neither count in the distances nor need to be finite. ``threshold`` (m) is the NMS coverage
     radius of the endpoints, ``iterations`` the number of k-means rounds (0: the NMS centres).
-    Invalid agents come back as zeros in the modes.
+    Invalid agents come back as zeros in the modes. ``log_likelihood [B, R]`` (each joint
+    rollout's) and ``score_temperature`` score the modes (:func:`mode_probabilities`; default:
+    the shares).
     """
     rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
     num_b, num_r, num_m, num_t, _ = rollouts.shape
+    if log_likelihood is not None and np.shape(log_likelihood) != (num_b, num_r):
+        raise SchemaError(f"shape {np.shape(log_likelihood)}, expected {(num_b, num_r)}", field="log_likelihood")
     if num_modes < 1:
         raise ConfigError(f"num_modes must be at least 1, got {num_modes}")
     if not threshold > 0:
@@ -238,7 +269,7 @@ def aggregate_rollouts(
         flat_centres = np.where(members[..., None] > 0, means, flat_centres)
     centres = (flat_centres.reshape(num_b, num_centres, num_m, num_t, 2) + offset).astype(rollouts.dtype)
 
-    probabilities = one_hot.sum(axis=1) / num_r  # [B, C]
+    probabilities = mode_probabilities(one_hot, log_likelihood, score_temperature)  # [B, C]
     rows = np.arange(num_b)[:, None]
     order = np.argsort(-probabilities, axis=1, kind="stable")
     probabilities = np.take_along_axis(probabilities, order, axis=1)
@@ -258,16 +289,25 @@ def aggregate_marginal(
     num_modes: int = 6,
     threshold: float = DEFAULT_THRESHOLD,
     iterations: int = DEFAULT_ITERATIONS,
+    log_likelihood: np.ndarray | None = None,
+    score_temperature: float = 1.0,
 ) -> AgentModes:
     """Aggregate ``rollouts [B, R, M, T, 2]`` into ``num_modes`` modes **per agent**: the NMS +
     k-means of :func:`aggregate_rollouts` run on each agent's R trajectories alone (coverage by
     that agent's endpoint only). ``agent_valid [B, M]`` marks the agents to aggregate; others
-    come back as zeros."""
+    come back as zeros. ``log_likelihood [B, R, M]`` holds each agent's own part of each
+    rollout's log-likelihood, which scores that agent's modes."""
     rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
     num_b, num_r, num_m, num_t, _ = rollouts.shape
     # Every (example, agent) becomes an example of one agent.
     single = np.moveaxis(rollouts, 2, 1).reshape(num_b * num_m, num_r, 1, num_t, 2)
-    modes = aggregate_rollouts(single, agent_valid.reshape(-1, 1), num_modes, threshold, iterations)
+    if log_likelihood is not None:
+        if np.shape(log_likelihood) != (num_b, num_r, num_m):
+            raise SchemaError(f"shape {np.shape(log_likelihood)}, expected {(num_b, num_r, num_m)}",
+                              field="log_likelihood")
+        log_likelihood = np.moveaxis(np.asarray(log_likelihood), 2, 1).reshape(num_b * num_m, num_r)
+    modes = aggregate_rollouts(single, agent_valid.reshape(-1, 1), num_modes, threshold, iterations,
+                               log_likelihood, score_temperature)
     k = modes.probabilities.shape[1]
     return AgentModes(trajectories=modes.trajectories.reshape(num_b, num_m, k, num_t, 2),
                       probabilities=modes.probabilities.reshape(num_b, num_m, k),
@@ -279,11 +319,23 @@ AGGREGATIONS = ("marginal", "joint")
 
 def aggregate(rollouts: np.ndarray, agent_valid: np.ndarray | None = None, num_modes: int = 6, *,
               kind: str = "marginal", threshold: float = DEFAULT_THRESHOLD,
-              iterations: int = DEFAULT_ITERATIONS) -> AgentModes:
+              iterations: int = DEFAULT_ITERATIONS, scores: str = "shares",
+              log_likelihood: np.ndarray | None = None, score_temperature: float = 1.0) -> AgentModes:
     """Modes of ``rollouts [B, R, M, T, 2]`` in the per-agent layout, by the aggregation ``kind``
-    (one of :data:`AGGREGATIONS`)."""
+    (one of :data:`AGGREGATIONS`), scored by ``scores`` (one of :data:`MODE_SCORES`; ``likelihood``
+    needs the rollouts' per-agent ``log_likelihood [B, R, M]``, summed over the valid agents for
+    joint modes) and ``score_temperature``."""
+    if scores not in MODE_SCORES:
+        raise ConfigError(f"mode scores must be one of {', '.join(MODE_SCORES)}, got {scores!r}")
+    if scores == "likelihood" and log_likelihood is None:
+        raise ConfigError("likelihood mode scores need the rollouts' log-likelihoods")
+    weights = np.asarray(log_likelihood, np.float64) if scores == "likelihood" else None
     if kind == "marginal":
-        return aggregate_marginal(rollouts, agent_valid, num_modes, threshold, iterations)
+        return aggregate_marginal(rollouts, agent_valid, num_modes, threshold, iterations, weights, score_temperature)
     if kind == "joint":
-        return per_agent(aggregate_rollouts(rollouts, agent_valid, num_modes, threshold, iterations))
+        if weights is not None:
+            _, valid = _checked_inputs(rollouts, agent_valid)
+            weights = np.where(valid[:, None], weights, 0.0).sum(axis=2)
+        return per_agent(aggregate_rollouts(rollouts, agent_valid, num_modes, threshold, iterations, weights,
+                                            score_temperature))
     raise ConfigError(f"aggregation must be one of {', '.join(AGGREGATIONS)}, got {kind!r}")

@@ -18,7 +18,8 @@ import numpy as np
 
 from motionscale.errors import ConfigError
 from motionscale.examples import ExampleConfig, SceneExample
-from motionscale.predict.aggregate import AGGREGATIONS, DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, AgentModes, aggregate
+from motionscale.predict.aggregate import (AGGREGATIONS, DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, MODE_SCORES, AgentModes,
+                                           aggregate)
 from motionscale.predict.frames import decode_rollouts
 from motionscale.tokens.tokenizer import VerletTokenizer
 
@@ -59,7 +60,8 @@ def rollout_chunks(examples: int, rollouts: int, row_bytes: int, memory_bytes: i
 class ModelPredictor:
     """R joint rollouts per example from a :class:`~motionscale.model.motionlm.MotionLM`, decoded
     to the world frame and aggregated (NMS + k-means) into modes, per agent (``aggregation =
-    "marginal"``, the default) or per joint future (``"joint"``).
+    "marginal"``, the default) or per joint future (``"joint"``), the modes scored by
+    ``mode_scores`` and ``score_temperature`` (:func:`~motionscale.predict.aggregate.mode_probabilities`).
 
     Every example gets its own ``torch.Generator``, seeded from ``seed`` and the example's
     position in the order examples are predicted, so a run is deterministic for a seed on one
@@ -70,7 +72,7 @@ class ModelPredictor:
     def __init__(self, model, config: ExampleConfig, *, rollouts: int = 64, top_p: float = 0.95,
                  temperature: float = 1.0, seed: int = 0, device: str = "cpu", memory_mb: float = 1024.0,
                  threshold: float = DEFAULT_THRESHOLD, iterations: int = DEFAULT_ITERATIONS,
-                 aggregation: str = "marginal") -> None:
+                 aggregation: str = "marginal", mode_scores: str = "shares", score_temperature: float = 1.0) -> None:
         import torch
 
         from motionscale.predict.sampling import SamplingConfig
@@ -95,11 +97,17 @@ class ModelPredictor:
         if aggregation not in AGGREGATIONS:
             raise ConfigError(f"--aggregation must be one of {', '.join(AGGREGATIONS)}, got {aggregation!r}")
         self.aggregation = aggregation
+        if mode_scores not in MODE_SCORES:
+            raise ConfigError(f"--mode-scores must be one of {', '.join(MODE_SCORES)}, got {mode_scores!r}")
+        if not score_temperature > 0:
+            raise ConfigError(f"--score-temperature must be positive, got {score_temperature}")
+        self.mode_scores, self.score_temperature = mode_scores, score_temperature
 
-    def sample_tokens(self, arrays: dict[str, np.ndarray], rollouts: int | None = None):
+    def sample_tokens(self, arrays: dict[str, np.ndarray], rollouts: int | None = None, log_likelihood: bool = False):
         """Rollout tokens ``[B, R, M, T]`` (torch, on the device) for stacked example arrays,
         ``rollouts`` of them (default: the predictor's), sampled in rollout chunks that fit the
-        memory budget."""
+        memory budget; with ``log_likelihood`` also each agent's log-likelihood ``[B, R, M]``
+        (:func:`~motionscale.predict.sampling.sample_rollouts`)."""
         import torch
 
         from motionscale.model.inputs import modality_names, to_model_batch
@@ -111,8 +119,10 @@ class ModelPredictor:
         first, self.examples_drawn = self.examples_drawn, self.examples_drawn + batch.size
         generators = [torch.Generator(device=self.device).manual_seed(example_seed(self.seed, first + b))
                       for b in range(batch.size)]
-        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n, self.sampling, generators) for n in chunks]
-        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n, self.sampling, generators, log_likelihood=True)
+                 for n in chunks]
+        tokens, total = (torch.cat([part[i] for part in parts], dim=1) for i in range(2))
+        return (tokens, total) if log_likelihood else tokens
 
     def rollouts_world(self, arrays: dict[str, np.ndarray], rollouts: int | None = None) -> np.ndarray:
         """World positions ``[B, R, M, T, 2]`` of freshly sampled rollouts (``rollouts`` of them,
@@ -132,10 +142,13 @@ class ModelPredictor:
         counts = sorted(set(int(r) for r in rollout_counts))
         if not counts or counts[0] < 1 or counts[-1] > self.rollouts:
             raise ConfigError(f"rollout counts must lie in 1..{self.rollouts}, got {list(rollout_counts)}")
-        rollouts = self.rollouts_world(arrays, counts[-1])
+        tokens, log_likelihood = self.sample_tokens(arrays, counts[-1], log_likelihood=True)
+        rollouts = decode_rollouts(tokens, arrays, self.tokenizer)
+        log_likelihood = log_likelihood.cpu().numpy()
         valid = np.asarray(arrays["modeled/valid"], bool)
         return {r: [aggregate(rollouts[:, :r], valid, k, kind=self.aggregation, threshold=self.threshold,
-                              iterations=self.iterations) for k in num_modes] for r in counts}
+                              iterations=self.iterations, scores=self.mode_scores, log_likelihood=log_likelihood[:, :r],
+                              score_temperature=self.score_temperature) for k in num_modes] for r in counts}
 
 
 class BaselinePredictor:

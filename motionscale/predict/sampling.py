@@ -58,8 +58,12 @@ def sample_rollouts(
     rollouts: int,
     cfg: SamplingConfig = SamplingConfig(),
     generator: torch.Generator | list[torch.Generator] | None = None,
-) -> Tensor:
-    """Tokens ``[B, R, M, T]`` of ``rollouts`` joint samples per example.
+    log_likelihood: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
+    """Tokens ``[B, R, M, T]`` of ``rollouts`` joint samples per example; with ``log_likelihood``
+    also each agent's summed log-probability of its sampled tokens ``[B, R, M]`` under the model
+    (temperature 1, no nucleus cut), conditioned as sampled, so summed over the agents it is the
+    rollout's joint log-likelihood.
 
     The scene is encoded once per example; every step costs one cached decoder pass over the
     ``B x R x M`` new positions. Deterministic for a seeded ``generator`` on a fixed device, and
@@ -73,7 +77,8 @@ def sample_rollouts(
     was_training = model.training
     model.eval()  # no dropout while sampling; the caller's mode is restored below
     try:
-        return _sample(model, scene, agents, rollouts, cfg, generator)
+        tokens, total = _sample(model, scene, agents, rollouts, cfg, generator)
+        return (tokens, total) if log_likelihood else tokens
     finally:
         model.train(was_training)
 
@@ -94,11 +99,14 @@ def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts
         uniform = torch.rand(rollouts, b, steps, m, generator=generator, device=device).transpose(0, 1)
     uniform = uniform.reshape(b * rollouts, steps, m)
     tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=device)
+    total = torch.zeros(b * rollouts, m, device=device)
     previous = None
     for t in range(steps):
-        previous = top_p_sample(model.decode_step(state, previous), cfg, uniform=uniform[:, t])
+        logits = model.decode_step(state, previous)
+        previous = top_p_sample(logits, cfg, uniform=uniform[:, t])
         tokens[:, :, t] = previous
-    return tokens.view(b, rollouts, m, steps)
+        total += torch.log_softmax(logits.float(), dim=-1).gather(-1, previous[..., None])[..., 0]
+    return tokens.view(b, rollouts, m, steps), total.view(b, rollouts, m)
 
 
 def measure_sampling_flops(cfg: ModelConfig, rollouts: int) -> int:
