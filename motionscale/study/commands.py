@@ -208,6 +208,21 @@ def _inference(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ablations(args: argparse.Namespace) -> int:
+    from motionscale.study.ablations import run_ablations
+    from motionscale.train.runtime import pick_device
+
+    study_dir = Path(args.dir)
+    if not study_dir.is_dir():
+        raise ConfigError(f"{study_dir}: no such study folder")
+    result = run_ablations(study_dir, runs=args.runs.split(",") if args.runs else None,
+                           sizes=args.sizes.split(",") if args.sizes else None, batch=args.batch,
+                           device=str(pick_device(args.device)), progress=not args.quiet)
+    print(f"{result['evaluated']} run(s) evaluated, {result['runs'] - result['evaluated']} already done; "
+          f"table {result['table']}")
+    return 0
+
+
 def register(subparsers) -> None:
     """Add the ``study`` command group."""
     study = subparsers.add_parser(
@@ -304,3 +319,19 @@ def register(subparsers) -> None:
     inference.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
     inference.add_argument("--quiet", action="store_true", help="no progress")
     inference.set_defaults(func=_inference)
+
+    ablations = sub.add_parser(
+        "ablations", help="validation loss of chosen runs with parts of the scene hidden (scene reliance)",
+        description="Evaluate chosen finished runs of a study with the full scene and with each scene input hidden "
+                    "by its validity (motionscale evaluate --loss --ablate: scene, other_agents, roadgraph, "
+                    "traffic_lights, ...) and write DIR/ablations/table.csv (one row per run and ablation: N, "
+                    "training compute, loss overall and per agent group, increase over the full scene) for the "
+                    "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
+                    "unless --runs or --sizes; a run already evaluated is not redone. See docs/diagnostics.md.")
+    ablations.add_argument("dir", metavar="DIR", help="study folder")
+    ablations.add_argument("--runs", metavar="ID[,ID...]|all", help="run ids (or unique prefixes), or all finished runs")
+    ablations.add_argument("--sizes", metavar="LxW[,LxW...]", help="every finished run of these shapes (layers x width)")
+    ablations.add_argument("--batch", type=int, default=32, help="examples per batch (32)")
+    ablations.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    ablations.add_argument("--quiet", action="store_true", help="no progress bar")
+    ablations.set_defaults(func=_ablations)

@@ -19,6 +19,7 @@ from pathlib import Path
 SECTION_MODULES: tuple[str, ...] = (
     "motionscale.study.inference",
     "motionscale.study.transfer",
+    "motionscale.study.ablations",
 )
 """Modules with a ``report_section`` function, in the order their sections appear."""
 
