@@ -173,7 +173,7 @@ def _lane_piece(scene: Scene, lanes: _Lanes, lane: int, s0: float, s1: float) ->
     return np.concatenate([ends[:1], points[inner], ends[1:]])
 
 
-def _polyline_length(points: np.ndarray) -> np.ndarray:
+def polyline_length(points: np.ndarray) -> np.ndarray:
     """Cumulative arc length ``[P]`` of a polyline (x, y)."""
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points[:, :2], axis=0).T))])
 
@@ -236,10 +236,10 @@ def scene_route(scene: Scene, config: RouteConfig = RouteConfig()) -> Route:
     speeds = np.hypot(*scene.tracks.state[av][scene.tracks.valid[av]][:, State.VELOCITY].T)
     ahead = max(config.min_ahead_m, config.horizon_s * float(speeds.max(initial=0.0)))
     current = min(int(np.searchsorted(steps, scene.current_index, side="right")) - 1, steps.size - 1)
-    reach = _foot_arc(points, xyz[max(current, 0), :2]) + ahead  # arc length the route must reach
+    reach = foot_arc(points, xyz[max(current, 0), :2]) + ahead  # arc length the route must reach
 
     extended = 0
-    while last_lane >= 0 and _polyline_length(points)[-1] < reach and extended < MAX_EXTENSION_LANES:
+    while last_lane >= 0 and polyline_length(points)[-1] < reach and extended < MAX_EXTENSION_LANES:
         last_lane = _straightest(scene, lanes, last_lane, successors)
         if last_lane < 0:
             break
@@ -247,7 +247,7 @@ def scene_route(scene: Scene, config: RouteConfig = RouteConfig()) -> Route:
         points = np.concatenate([points, piece[np.hypot(*(piece[:, :2] - points[-1, :2]).T) > 1e-6]])
         route_lanes.append(last_lane)
         extended += 1
-    missing = reach - _polyline_length(points)[-1]
+    missing = reach - polyline_length(points)[-1]
     if missing > 0 or points.shape[0] < 2:
         if points.shape[0] >= 2 and np.hypot(*(points[-1, :2] - points[-2, :2])) > 1e-6:
             tail = points[-1] - points[-2]
@@ -260,12 +260,18 @@ def scene_route(scene: Scene, config: RouteConfig = RouteConfig()) -> Route:
     return Route(points=points, source="lanes" if use_lanes else "path", lane_ids=ids)
 
 
-def _foot_arc(points: np.ndarray, xy: np.ndarray) -> float:
-    """Arc length along ``points`` of the point nearest ``xy``."""
+def foot_arc(points: np.ndarray, xy: np.ndarray, heading: float | None = None) -> float:
+    """Arc length along the polyline ``points [P, 2 or 3]`` of its point nearest ``xy``; with a
+    ``heading``, among the chords heading within 90 degrees of it (so a route that comes back
+    on the other side of the road is not taken for the way ahead), the nearest of all when none does."""
     a, chord = points[:-1, :2], np.diff(points[:, :2], axis=0)
     if chord.shape[0] == 0:
         return 0.0
     length2 = np.maximum((chord**2).sum(axis=1), 1e-12)
     t = np.clip(((xy - a) * chord).sum(axis=1) / length2, 0.0, 1.0)
-    k = int(np.argmin(np.hypot(*(a + t[:, None] * chord - xy).T)))
-    return float(_polyline_length(points)[k] + t[k] * math.sqrt(length2[k]))
+    distance = np.hypot(*(a + t[:, None] * chord - xy).T)
+    if heading is not None:
+        ahead = chord @ np.array([math.cos(heading), math.sin(heading)]) > 0
+        distance = np.where(ahead, distance, np.inf) if ahead.any() else distance
+    k = int(np.argmin(distance))
+    return float(polyline_length(points)[k] + t[k] * math.sqrt(length2[k]))
