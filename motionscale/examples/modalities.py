@@ -323,3 +323,32 @@ def traffic_lights(ctx: FrameContext) -> Modality:
         axis=-1,
     )
     return _modality(features, valid[keep], rows)
+
+
+@register_modality(
+    "route",
+    ("start_x", "start_y", "start_z", "end_x", "end_y", "end_z", "dir_x", "dir_y", "length", "valid"),
+    scales={"start_x": POSITION_SCALE, "start_y": POSITION_SCALE, "start_z": SIZE_SCALE, "end_x": POSITION_SCALE,
+            "end_y": POSITION_SCALE, "end_z": SIZE_SCALE, "length": SIZE_SCALE},
+)
+def route(ctx: FrameContext) -> Modality:
+    """Planning route ``[S_route, 1, 10]``: the scene's route (:func:`motionscale.data.route.route_of`,
+    derived once per scene and cached) cut into chords of ``route_segment_length`` metres, in
+    path order from the AV's foot point on it (:func:`motionscale.data.route.foot_arc` with the
+    AV's heading); rows past the route's end are padding."""
+    from motionscale.data.route import foot_arc, polyline_length, route_of
+
+    config = ctx.config
+    if "route" not in ctx.cache:
+        points = route_of(ctx.scene).points
+        ctx.cache["route"] = (points, polyline_length(points))
+    points, arc = ctx.cache["route"]
+    foot = foot_arc(points, ctx.origin[:2], ctx.heading)
+    cuts = np.minimum(foot + config.route_segment_length * np.arange(config.max_route_segments + 1), arc[-1])
+    xyz = ctx.points(np.stack([np.interp(cuts, arc, points[:, c]) for c in range(3)], axis=1))
+    seg_start, seg_end = xyz[:-1], xyz[1:]
+    seg_length = np.diff(cuts)
+    valid = seg_length > 1e-6
+    direction = (seg_end[:, :2] - seg_start[:, :2]) / np.maximum(seg_length, 1e-9)[:, None]
+    features = np.concatenate([seg_start, seg_end, direction, seg_length[:, None], valid[:, None]], axis=1)
+    return _modality(features[:, None, :], valid[:, None], config.max_route_segments)

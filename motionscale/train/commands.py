@@ -23,8 +23,13 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise ConfigError("--resume continues a run with its saved config; give no other settings")
         config = load_run_config(args.resume).replace(out=args.resume)
     else:
-        values = load_config_file(args.config) if args.config else {}
-        config = from_dict({**values, **overrides}, source=args.config or "command line")
+        values = {**(load_config_file(args.config) if args.config else {}), **overrides}
+        if values.get("init"):
+            from motionscale.train.finetune import FINETUNE_BUDGETS, init_settings
+
+            # A fine-tune takes its init run's model sizes and batch and, unless told, the CPU fine-tune budget.
+            values = {**init_settings(values["init"]), "budget_flops": FINETUNE_BUDGETS["cpu"], **values}
+        config = from_dict(values, source=args.config or "command line")
         if not config.data:
             raise ConfigError("train.data is required (--data SHARDS or data = ... in the config file)")
     summary = train(config, resume=bool(args.resume), progress=not args.quiet)
@@ -40,7 +45,9 @@ def register(subparsers) -> None:
         description="Train one model under a FLOP budget: steps = budget / (3 x forward FLOPs per example) / "
                     "batch. Settings come from --config FILE (TOML or JSON), overridden by flags; the resolved "
                     "config, metrics (JSONL + TensorBoard), checkpoints and summary.json go to --out. Run under "
-                    "`torchrun --nproc_per_node K` for data-parallel training.")
+                    "`torchrun --nproc_per_node K` for data-parallel training. --init RUN fine-tunes RUN's weights "
+                    "into a route-conditioned planner on shards from `data prepare --planner` (model sizes and batch "
+                    "from RUN, budget 1e12 FLOPs unless given).")
     parser.add_argument("--config", metavar="FILE", help="TOML or JSON file of settings")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

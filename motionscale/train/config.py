@@ -68,6 +68,8 @@ class TrainConfig:
     compile: bool = _setting(False, "torch.compile the model")
     threads: int = _setting(0, "torch CPU threads (0: torch's default)")
     max_steps: int = _setting(0, "stop after this many steps even if the budget allows more (0: no cap)")
+    init: str = _setting("", "fine-tune from this finished run's weights into a route-conditioned planner "
+                             "(docs/training.md#planner-fine-tune)")
 
     def __post_init__(self) -> None:
         positive = ("layers", "width", "batch", "log_every")

@@ -105,6 +105,10 @@ class _Run:
             raise ConfigError(f"train.batch {config.batch} is not divisible by the {dist_info.world_size} ranks")
         local_batch = config.batch // dist_info.world_size
         self.shards = open_shards(config.data)
+        if config.init:
+            from motionscale.train.finetune import check_planner_examples
+
+            check_planner_examples(self.shards.config, config.data)
         self.unique = int(self.shards.split("train").size)
         if self.unique == 0:
             raise MotionscaleError(f"{config.data}: the training split has no examples")
@@ -138,6 +142,9 @@ class _Run:
         self.metres = {"demonstrated": 0.0, "observed": 0.0}
         self.last_train: dict[str, float] = {}
         self.last_val: dict[str, float] = {}
+        self.init_val: dict[str, float] = {}  # a fine-tune's validation loss before its first step
+        if config.init and not resume:
+            self._load_init()
         if resume:
             self._restore()
         elif dist_info.is_main:
@@ -145,6 +152,23 @@ class _Run:
                 raise MotionscaleError(f"{run.root} already holds a run; use --resume to continue it or pick another --out")
             run.root.mkdir(parents=True, exist_ok=True)
             write_json(run.config, self.saved)
+
+    def _load_init(self) -> None:
+        """Fill the model from the init run (:mod:`motionscale.train.finetune`) and note it in config.json."""
+        from motionscale.shards.store import config_from_dict
+        from motionscale.train import finetune
+        from motionscale.train.checkpoint import model_config_from_saved
+
+        init = RunDirectory(self.config.init)
+        saved = init.saved_config()
+        init_model = model_config_from_saved(saved, init.config)
+        finetune.check_compatible(self.config, self.config.init, config_from_dict(saved["examples"]), self.shards.config,
+                                  init_model, self.model_config)
+        report = finetune.load_init_weights(self.model, init.load_checkpoint(self.dist.device)["model"],
+                                            list(init_model.modalities), list(self.model_config.modalities))
+        self.saved["init"] = finetune.init_record(self.config.init, report)
+        if self.dist.is_main:
+            finetune.print_report(self.config.init, report)
 
     # -- checkpoint -----------------------------------------------------------------------
     def _restore(self) -> None:
@@ -162,6 +186,9 @@ class _Run:
         self.step, self.wall_before = int(state["step"]), float(state["wall_time_s"])
         self.finished_before = self.step >= self.plan.steps
         self.last_train, self.last_val = dict(state["last_train"]), dict(state["last_val"])
+        self.init_val = dict(state.get("init_val", {}))
+        if self.config.init:
+            self.saved["init"] = self.run.saved_config()["init"]
         if self.dist.is_main and self.step < self.plan.steps:
             self.run.truncate_metrics(self.step)
 
@@ -208,6 +235,11 @@ class _Run:
         self.last_checkpoint = time.perf_counter()
         window_started = time.perf_counter()
         batches = iter(self.train_loader)
+        if self.config.init and self.step == 0:
+            self.init_val = validation_loss(net, self.val_loader, self.modalities, precision=config.precision,
+                                            max_batches=config.eval_batches, dist_info=self.dist)
+            if log is not None:
+                log.log({"step": 0, "examples": 0, **self.init_val})
         net.train()
         try:
             with stop_on_signals() as stop:
@@ -284,10 +316,20 @@ class _Run:
             "budget_used": seen * plan.train_flops_per_example / config.budget_flops,
             "train_flops_per_example": plan.train_flops_per_example,
             "flops_convention": "C = 3 x forward FLOPs per example (Appendix A) x examples seen",
-            **self.last_train, **self.last_val,
+            **self.last_train, **self.last_val, **self._init_summary(seen),
             "wall_time_s": wall, "world_size": self.dist.world_size, "device": str(self.dist.device),
             "examples_per_s": seen / wall if wall > 0 else None,
         }
+
+    def _init_summary(self, seen: int) -> dict[str, Any]:
+        """A fine-tune's two budgets, its init run and its loss before the first step; nothing otherwise."""
+        init = self.saved.get("init")
+        if not init:
+            return {}
+        return {"init_run": init["run"], "pretrain_budget_flops": init["pretrain_budget_flops"],
+                "pretrain_flops": init["pretrain_flops"], "finetune_budget_flops": self.config.budget_flops,
+                "finetune_flops": seen * self.plan.train_flops_per_example, "init_parameters": init["parameters"],
+                **{f"{name}_at_start": value for name, value in self.init_val.items()}}
 
 
 def _leave(signum: int | None, step: int, run: RunDirectory) -> None:
