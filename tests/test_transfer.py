@@ -228,3 +228,16 @@ def test_tiny_transfer_study_end_to_end(tmp_path, capsys):
     # A second pass redoes nothing: every run is found done, the zero-shot losses are cached.
     assert main(["study", "transfer", str(study), "--quiet"]) == 0
     assert "transfer: 24/24 runs done" in capsys.readouterr().out
+
+
+def test_transfer_on_a_study_with_unfinished_runs_is_refused(tmp_path, capsys):
+    from motionscale.study.plan import data_digest
+
+    spec = preset_spec("cpu-mini-transfer")
+    (tmp_path / "spec.toml").write_text(spec.to_toml())
+    assert main(["study", "transfer", str(tmp_path)]) == 2
+    assert "study run --out" in capsys.readouterr().err  # no data yet
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "ready.json").write_text(json.dumps({"digest": data_digest(spec)}))
+    assert main(["study", "transfer", str(tmp_path)]) == 2
+    assert "12 of the study's 12 runs are not done" in capsys.readouterr().err
