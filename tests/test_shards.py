@@ -326,3 +326,14 @@ def test_a_second_prepare_on_the_same_folder_is_refused(generated, tmp_path):
     with exclusive_lock(out, "shards folder"), pytest.raises(LockedError, match="in use by pid"):
         prepare_shards([generated], preset("womd", **SMALL), out, progress=False)
     assert not (out / "manifest.json").exists()
+
+
+def test_config_hashes_of_the_presets_are_stable():
+    """Golden hashes from before the route input existed: shards prepared then keep their hash (a
+    resumed prepare, train --resume and evaluate accept them); the route's sizes count only in a
+    config with the route."""
+    assert config_hash(preset("womd")) == "a2bcbc2f9a24f601"
+    assert config_hash(preset("paper")) == "44424bab6ba4fa1f"
+    planner = preset("womd").planner()
+    assert config_hash(planner) != config_hash(planner.replace(max_route_segments=16))
+    assert config_hash(preset("womd")) == config_hash(preset("womd", max_route_segments=16))

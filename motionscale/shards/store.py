@@ -62,9 +62,19 @@ def config_from_dict(data: Mapping[str, Any]) -> ExampleConfig:
         raise ConfigError(f"manifest example config cannot be rebuilt: {exc}") from None
 
 
+ROUTE_SETTINGS = ("max_route_segments", "route_segment_length")
+"""Settings that shape only the ``route`` input: left out of the hash of a config without it, so
+shards prepared before the route existed keep their hash (and stay resumable)."""
+
+
 def config_hash(config: ExampleConfig) -> str:
-    """A short stable hash of every setting of ``config`` (SHA-256 of its canonical JSON)."""
-    text = json.dumps(config_to_dict(config), sort_keys=True, separators=(",", ":"))
+    """A short stable hash of every setting that shapes ``config``'s examples (SHA-256 of its
+    canonical JSON; :data:`ROUTE_SETTINGS` count only when the config has the route input)."""
+    settings = config_to_dict(config)
+    if "route" not in config.modalities:
+        for name in ROUTE_SETTINGS:
+            settings.pop(name)
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
