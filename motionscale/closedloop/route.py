@@ -48,6 +48,17 @@ def arc_length(route: np.ndarray, points: np.ndarray) -> np.ndarray:
     length = np.hypot(seg[:, 0], seg[:, 1])
     cumulative = np.concatenate([[0.0], np.cumsum(length)])[:-1]
     flat = points.reshape(-1, 2)
+    # Only segments that can hold a nearest point: no point's nearest segment is farther than the
+    # route vertex nearest the points' box centre is from the farthest point, so segments whose box
+    # misses the points' box grown by that distance are left out (the same answer, at a fraction
+    # of the cost on a long route).
+    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    reach = float(np.sqrt(((route - centre) ** 2).sum(-1)).min() + np.hypot(*(hi - lo)) / 2)
+    lo, hi = lo - reach, hi + reach
+    ends = start + seg
+    near = np.flatnonzero(np.all((np.minimum(start, ends) <= hi) & (np.maximum(start, ends) >= lo), axis=1))
+    start, seg, length, cumulative = start[near], seg[near], length[near], cumulative[near]
     rel = flat[:, None, :] - start[None]
     u = np.clip((rel * seg[None]).sum(-1) / np.maximum(length, 1e-12) ** 2, 0.0, 1.0)
     gap = rel - u[..., None] * seg[None]
