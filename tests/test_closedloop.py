@@ -64,6 +64,21 @@ def test_route_progress_is_arc_length_along_a_bent_route():
     assert heading == pytest.approx(np.pi / 2)
 
 
+def test_arc_length_matches_the_nearest_point_of_a_densely_sampled_route():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        steps = np.stack([rng.uniform(1.0, 10.0, 30), rng.normal(0.0, 2.0, 30)], -1)  # heads along +x
+        route = np.concatenate([[[0.0, 0.0]], np.cumsum(steps, axis=0)])
+        chord = np.diff(route, axis=0)
+        fine = np.concatenate([route[i] + np.linspace(0, 1, 400, endpoint=False)[:, None] * chord[i]
+                               for i in range(len(chord))])
+        fine_s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine, axis=0).T))])
+        points = rng.uniform(route.min(0) - 20, route.max(0) + 20, size=(50, 2))
+        dense = fine_s[np.argmin(((points[:, None] - fine[None]) ** 2).sum(-1), axis=1)]
+        exact = arc_length(route, points)
+        assert np.mean(np.abs(exact - dense) < 0.05) >= 0.95  # the rest: points equidistant from two bends
+
+
 def test_spline_passes_the_plan_points_with_the_current_velocity_at_the_start():
     points = np.array([[5.0, 0.0], [10.0, 0.5], [15.0, 1.5]])
     xy, v = spline_states([0.0, 0.0], [10.0, 0.0], points, np.array([1e-9, 0.5, 1.0, 1.5, 2.0]))
