@@ -17,11 +17,31 @@ from motionscale.closedloop.simulator import World
 from motionscale.errors import ConfigError
 
 
-def _frame(ax, world: World, step: int, radius: float, title: str) -> None:
+def _view(world: World, radius: float):
+    """The simulated scene with only the map features and agents near the ego's executed path
+    (drawing a whole SUMO network and its traffic per frame costs seconds)."""
+    from motionscale.synth.roadmap import select_features
+
+    features = world.scene.map_features
+    path = world.state[world.ego, world.start:world.step + 1, :2]
+    lo, hi = path.min(axis=0) - 1.5 * radius, path.max(axis=0) + 1.5 * radius
+    inside = np.all((features.points[:, :2] >= lo) & (features.points[:, :2] <= hi), axis=1)
+    keep = np.bincount(features.feature_index()[inside], minlength=features.num_features) > 0
+    tracks = world.scene.tracks
+    near = (tracks.valid & np.all((tracks.xy >= lo) & (tracks.xy <= hi), axis=-1)).any(axis=1)
+    near[world.ego] = True
+    rows = np.flatnonzero(near)
+    renumber = np.cumsum(near) - 1
+    predict = world.scene.tracks_to_predict[near[world.scene.tracks_to_predict]]
+    return dataclasses.replace(world.scene, map_features=select_features(features, keep), tracks=tracks.select(rows),
+                               sdc_index=int(renumber[world.ego]), tracks_to_predict=renumber[predict],
+                               predict_difficulty=None)
+
+
+def _frame(ax, world: World, view, step: int, radius: float, title: str) -> None:
     from motionscale.viz.scene_plot import SDC_COLOR, plot_scene
 
-    scene = dataclasses.replace(world.scene, current_index=step)
-    plot_scene(scene, radius=radius, ax=ax, title=title)
+    plot_scene(dataclasses.replace(view, current_index=step), radius=radius, ax=ax, title=title)
     ax.plot(world.route[:, 0], world.route[:, 1], color="#495057", lw=3, alpha=0.25, zorder=3)
     plan = next((p for p in reversed(world.plans) if p.step <= step), None)
     if plan is not None:
@@ -42,9 +62,10 @@ def frame_steps(world: World, every: int) -> list[int]:
     return list(range(world.start, world.step + 1, max(every, 1)))
 
 
-def save_animation(world: World, path: str | os.PathLike, *, every: int = 2, radius: float = 40.0,
-                   fps: float = 5.0) -> Path:
-    """Write the GIF of the scenario (one frame per ``every`` steps) atomically; returns the path."""
+def save_animation(world: World, path: str | os.PathLike, *, every: int = 5, radius: float = 40.0,
+                   fps: float = 4.0) -> Path:
+    """Write the GIF of the scenario (one frame per ``every`` steps: 5, the plan rate) atomically;
+    returns the path."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -55,13 +76,13 @@ def save_animation(world: World, path: str | os.PathLike, *, every: int = 2, rad
     if path.suffix.lower() != ".gif":
         raise ConfigError(f"the animation is a GIF: name it *.gif, got {path.name}")
     steps = frame_steps(world, every)
+    view = _view(world, radius)
     fig, ax = plt.subplots(figsize=(6, 6), dpi=80)
 
     def draw(i: int):
         ax.clear()
         step = steps[i]
-        _frame(ax, world, step, radius,
-               f"{world.log.scenario_id}  t = {(step - world.start) / 10:.1f} s")
+        _frame(ax, world, view, step, radius, f"{world.log.scenario_id}  t = {(step - world.start) / 10:.1f} s")
         return []
 
     animation = FuncAnimation(fig, draw, frames=len(steps), blit=False)
@@ -86,9 +107,10 @@ def save_strip(world: World, path: str | os.PathLike, *, frames: int = 4, radius
 
     span = world.step - world.start
     steps = sorted({world.start + int(round(span * i / max(frames - 1, 1))) for i in range(frames)})
+    view = _view(world, radius)
     fig, axes = plt.subplots(1, len(steps), figsize=(5 * len(steps), 5), dpi=80, squeeze=False)
     for ax, step in zip(axes[0], steps):
-        _frame(ax, world, step, radius, f"t = {(step - world.start) / 10:.1f} s")
+        _frame(ax, world, view, step, radius, f"t = {(step - world.start) / 10:.1f} s")
         legend = ax.get_legend()
         if legend is not None:
             legend.remove()
