@@ -165,7 +165,10 @@ def frontier(rows: list[dict], variant: str) -> tuple[np.ndarray, np.ndarray, np
         if row["variant"] == variant and row["compute_optimal"]:
             by_budget.setdefault(row["budget_flops"], []).append(row)
     budgets = sorted(by_budget)
-    mean = lambda key: np.array([np.mean([r[key] for r in by_budget[b]]) for b in budgets], np.float64)  # noqa: E731
+
+    def mean(key: str) -> np.ndarray:
+        return np.array([np.mean([r[key] for r in by_budget[b]]) for b in budgets], np.float64)
+
     return mean("compute"), mean("miles"), mean("loss_av")
 
 
