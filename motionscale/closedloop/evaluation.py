@@ -89,11 +89,11 @@ def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agen
         except DataError as exc:
             skipped[scene.scenario_id] = str(exc)
             continue
-        if on_scenario is not None:
-            on_scenario(world, outcome)
         outcomes.append(outcome)
         done.add(scene.scenario_id)
         _write_rows(csv_path, outcomes)
+        if on_scenario is not None:  # after the row is safe: a failed picture loses no result
+            on_scenario(world, outcome)
     bar.close()
     release = getattr(agents, "release", None)
     if release is not None:
