@@ -8,8 +8,9 @@ One JSON object.
 An option is ``SCORES[@T]`` (``--mode-scores SCORES --score-temperature T`` of ``motionscale
 evaluate``). For each option: mAP at 8 s per type, minADE (K = 12, unchanged by the
 scores), and a reliability table at 8 s over every scored WOMD mode (K = 6): per probability bin,
-the modes' mean probability and the share of them that hit (within the WOMD miss thresholds, the
-hits mAP counts), with the expected calibration error (ECE, the bin-weighted |hit rate - mean
+the modes' mean probability, the share of them that hit (within the WOMD miss thresholds) and the
+share that are their agent's first hit in score order (the true positives mAP counts; later hits
+count against it), with the expected calibration error (ECE, the bin-weighted |hit rate - mean
 probability|). Rollouts are sampled once (first option) and replayed for the others.
 """
 
@@ -50,13 +51,13 @@ class ReplayPredictor(ModelPredictor):
 def reliability(accumulator, horizon: int = -1) -> dict:
     """Reliability table of the scored trajectories at step configuration ``horizon`` (default
     the last, 8 s), from the WOMD accumulator's mAP samples (bucket, score, hit kind)."""
-    from motionscale.metrics.womd import _FALSE_POSITIVE  # noqa: PLC2701 - the hit kinds mAP uses
+    from motionscale.metrics.womd import _FALSE_POSITIVE, _TRUE_POSITIVE  # noqa: PLC2701 - the kinds mAP uses
 
     steps = len(accumulator.config.step_configurations)
     buckets, scores, kinds = (np.concatenate(parts) for parts in zip(*accumulator._samples))
     step = (buckets.astype(np.int64) // NUM_TRAJECTORY_TYPES) % steps
     keep = step == (horizon % steps)
-    score, hit = scores[keep].astype(np.float64), kinds[keep] != _FALSE_POSITIVE
+    score, hit, first = scores[keep].astype(np.float64), kinds[keep] != _FALSE_POSITIVE, kinds[keep] == _TRUE_POSITIVE
     which = np.clip(np.digitize(score, BINS) - 1, 0, len(BINS) - 2)
     rows, ece = [], 0.0
     for b in range(len(BINS) - 1):
@@ -66,9 +67,9 @@ def reliability(accumulator, horizon: int = -1) -> dict:
             mean_p, rate = float(score[member].mean()), float(hit[member].mean())
             ece += n / score.size * abs(rate - mean_p)
             rows.append({"bin": [float(BINS[b]), float(min(BINS[b + 1], 1.0))], "modes": n,
-                         "mean_probability": mean_p, "hit_rate": rate})
-    return {"modes": int(score.size), "hit_rate": float(hit.mean()), "mean_probability": float(score.mean()),
-            "ece": ece, "bins": rows}
+                         "mean_probability": mean_p, "hit_rate": rate, "first_hit_rate": float(first[member].mean())})
+    return {"modes": int(score.size), "hit_rate": float(hit.mean()), "first_hit_rate": float(first.mean()),
+            "mean_probability": float(score.mean()), "ece": ece, "bins": rows}
 
 
 def parse_option(text: str) -> tuple[str, float]:

@@ -27,7 +27,8 @@ HELP = {
     "aggregation": "modes per agent (marginal, the report's metrics) or per joint future of all modeled agents",
     "mode_scores": "a mode's probability: the share of rollouts in it, or their summed likelihood under the model "
                    "(docs/diagnostics.md)",
-    "score_temperature": "mode probabilities become mass^(1/T), renormalised (1: unchanged)",
+    "score_temperature": "mode probabilities become mass^(1/T), renormalised (1: the plain shares; the default 0.5 "
+                         "earned the best WOMD mAP on SUMO validation, docs/diagnostics.md)",
     "preset": "example preset for a baseline on scenario files (default womd; a model uses its run's config)",
     "device": "auto, cpu or cuda",
     "threads": "torch CPU threads (0: torch's default)",
@@ -247,7 +248,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Add the ``evaluate`` command."""
-    from motionscale.predict.aggregate import DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, MODE_SCORES
+    from motionscale.predict.aggregate import (DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, EVALUATION_SCORE_TEMPERATURE,
+                                               MODE_SCORES)
     from motionscale.evaluate.evaluator import AGENT_SETS
     from motionscale.predict.predictors import BASELINES
 
@@ -277,7 +279,8 @@ def register(subparsers) -> None:
     parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help=HELP["iterations"])
     parser.add_argument("--aggregation", choices=("marginal", "joint"), default="marginal", help=HELP["aggregation"])
     parser.add_argument("--mode-scores", choices=MODE_SCORES, default="shares", help=HELP["mode_scores"])
-    parser.add_argument("--score-temperature", type=float, default=1.0, help=HELP["score_temperature"])
+    parser.add_argument("--score-temperature", type=float, default=EVALUATION_SCORE_TEMPERATURE,
+                        help=HELP["score_temperature"])
     loss = parser.add_argument_group("loss only (no sampling)")
     loss.add_argument("--loss", action="store_true",
                       help="the checkpoint's cross-entropy per agent group on --data shards, which may be built with "

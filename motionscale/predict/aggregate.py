@@ -47,6 +47,10 @@ DEFAULT_THRESHOLD = 2.3
 DEFAULT_ITERATIONS = 3
 MODE_SCORES = ("shares", "likelihood")
 """How a mode's probability is scored from its member rollouts (see the module doc)."""
+EVALUATION_SCORE_TEMPERATURE = 0.5
+"""The score temperature ``motionscale evaluate`` uses unless told: on the demo's SUMO validation
+split it earned the best mean WOMD mAP at 8 s of the options measured, on two sampling seeds
+(docs/diagnostics.md); the functions here default to the plain shares (T = 1)."""
 
 
 @dataclass(frozen=True)
