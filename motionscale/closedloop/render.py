@@ -1,8 +1,8 @@
 """Pictures of one closed-loop scenario: an animated GIF and a PNG strip of key frames.
 
 Each frame is :func:`motionscale.viz.scene_plot.plot_scene` of the simulated scene at that step
-(map, agent boxes, executed history) with the route in grey, the R sampled ego rollouts of the
-latest replan as a faint fan and the chosen plan y* in bold.
+(map, agent boxes, executed history) with the route as a wide green band, the R sampled ego
+rollouts of the latest replan as a faint fan and the chosen plan y* in bold.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def _frame(ax, world: World, view, step: int, radius: float, title: str) -> None
     from motionscale.viz.scene_plot import SDC_COLOR, plot_scene
 
     plot_scene(dataclasses.replace(view, current_index=step), radius=radius, ax=ax, title=title)
-    ax.plot(world.route[:, 0], world.route[:, 1], color="#495057", lw=3, alpha=0.25, zorder=3)
+    ax.plot(world.route[:, 0], world.route[:, 1], color="#2f9e44", lw=5, alpha=0.35, zorder=7, solid_capstyle="round")
     plan = next((p for p in reversed(world.plans) if p.step <= step), None)
     if plan is not None:
         origin = world.state[world.ego, plan.step, :2]
