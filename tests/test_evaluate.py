@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from motionscale import cli
+from motionscale.errors import ConfigError
 from motionscale.evaluate.evaluator import GROUPS, stack_arrays
 from motionscale.evaluate.frames import future_truth
 from motionscale.predict.frames import decode_rollouts, frame_to_world
@@ -288,6 +289,21 @@ def test_loss_of_a_checkpoint_equals_the_trainers_and_ablations_change_it(sumo_r
     assert result["loss"]["val_loss"] == pytest.approx(trained["val_loss"], rel=1e-6)
     assert result["loss"]["val_loss_vehicle"] == pytest.approx(trained["val_loss_vehicle"], rel=1e-6)
     assert all(result["ablations"][name]["val_loss"] != result["loss"]["val_loss"] for name in result["ablations"])
+
+
+def test_av_flag_is_hidden_only_from_runs_that_never_trained_it(sumo_run):
+    from motionscale.examples.config import preset
+    from motionscale.train.loss_eval import evaluate_loss, resolve_av_flag
+
+    assert resolve_av_flag("auto", preset("womd")) == "data"
+    assert resolve_av_flag("auto", preset("womd", include_av=False)) == "hidden"
+    auto = evaluate_loss(sumo_run["run"], sumo_run["shards"], batch_size=7)
+    hidden = evaluate_loss(sumo_run["run"], sumo_run["shards"], batch_size=7, av_flag="hidden")
+    assert auto["av_flag"] == "data" and hidden["av_flag"] == "hidden"
+    # This run trained with the AV: hiding the flag it learned changes the AV's loss (still the AV's group).
+    assert hidden["loss"]["val_loss_av"] != auto["loss"]["val_loss_av"]
+    with pytest.raises(ConfigError, match="av_flag"):
+        resolve_av_flag("off", preset("womd"))
 
 
 def test_loss_on_shards_the_model_cannot_read_is_refused_by_field(sumo_run, tmp_path, capsys):

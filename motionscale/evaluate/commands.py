@@ -56,7 +56,7 @@ def _loss_only(args: argparse.Namespace) -> int:
     with _torch_threads(args.threads):
         result = evaluate_loss(args.checkpoint, args.data[0], split=args.split,
                                ablations=[a for a in (args.ablate or "").split(",") if a],
-                               batch_size=args.batch, device=str(pick_device(args.device)))
+                               batch_size=args.batch, device=str(pick_device(args.device)), av_flag=args.av_flag)
     report = {"checkpoint": str(args.checkpoint), "data": args.data[0], **result}
     if args.out:
         write_json(args.out, report)
@@ -290,6 +290,10 @@ def register(subparsers) -> None:
                       help="also the loss with these inputs hidden (validity off): scene, other_agents, roadgraph, "
                            "traffic_lights (implies --loss)")
     loss.add_argument("--split", choices=("validation", "train"), default="validation", help="shard split for --loss")
+    loss.add_argument("--av-flag", choices=("auto", "data", "hidden"), default="auto",
+                      help="the modeled AV's flag for --loss: as the data has it, or hidden (the AV read as an "
+                           "ordinary vehicle); auto: hidden for a run trained without the AV in its targets, which "
+                           "never trained the flag (default auto)")
     parser.add_argument("--preset", choices=("womd", "paper"), default=None, help=HELP["preset"])
     parser.add_argument("--device", default="auto", help=HELP["device"])
     parser.add_argument("--threads", type=int, default=0, help=HELP["threads"])

@@ -93,18 +93,20 @@ def plan_transfer(spec: StudySpec, study_dir: Path) -> tuple[list[PlannedRun], l
 
 def zero_shot_loss(run_dir: Path, shards: Path, cache: Path, batch_size: int) -> dict[str, float]:
     """The run's validation losses (overall and per agent group) on ``shards``, cached in ``cache``
-    (recomputed when the shards' example config is another than the cached one's)."""
+    (recomputed when the shards' example config is another than the cached one's). The AV flag
+    follows ``evaluate_loss``'s ``auto`` rule: hidden from the runs trained without the AV."""
     from motionscale.shards import open_shards
     from motionscale.train.loss_eval import evaluate_loss
 
     config_hash = open_shards(shards).config_hash
     if cache.exists():
         cached = read_json(cache, "a zero-shot loss record")
-        if cached.get("shards_config_hash") == config_hash:
+        if cached.get("shards_config_hash") == config_hash and cached.get("av_flag_rule") == "auto":
             return cached["loss"]
-    result = evaluate_loss(run_dir, shards, split="validation", batch_size=batch_size)
+    result = evaluate_loss(run_dir, shards, split="validation", batch_size=batch_size, av_flag="auto")
     write_json(cache, {"run_dir": str(run_dir), "shards": str(shards), "shards_config_hash": config_hash,
-                       "examples": result["examples"], "loss": result["loss"]})
+                       "av_flag_rule": "auto", "av_flag": result["av_flag"], "examples": result["examples"],
+                       "loss": result["loss"]})
     return result["loss"]
 
 

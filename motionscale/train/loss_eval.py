@@ -13,6 +13,11 @@ features, which a model reads as "an agent at the origin"):
 - ``other_agents``: the context agents that are not modeled (the modeled agents' own rows stay,
   their decoder slots are bound to them);
 - ``scene``: all of the above at once.
+
+The AV flag of the modeled agents (the decoder's AV embedding) is presented as the data has it,
+except to a run trained without the AV among its targets: that run never trained the flag's AV
+row, so it reads the AV as the ordinary vehicle it learned from (``av_flag="auto"``; ``"data"``
+and ``"hidden"`` force either). The agent groups, and so the AV loss, are the data's either way.
 """
 
 from __future__ import annotations
@@ -64,15 +69,35 @@ def ablate(batch, names: list[str]):
     return dataclasses.replace(batch, scene=scene)
 
 
+AV_FLAG_CHOICES = ("auto", "data", "hidden")
+
+
+def hide_av_flag(batch):
+    """A copy of a :class:`~motionscale.model.inputs.ModelBatch` whose modeled agents all carry the
+    non-AV flag (groups unchanged, so the AV's loss is still reported as the AV's)."""
+    agents = dataclasses.replace(batch.agents, is_av=batch.agents.is_av.clone().fill_(False))
+    return dataclasses.replace(batch, agents=agents)
+
+
+def resolve_av_flag(av_flag: str, run_examples) -> str:
+    """``data`` or ``hidden`` for ``av_flag`` (``auto``: hidden when the run excluded the AV)."""
+    if av_flag not in AV_FLAG_CHOICES:
+        raise ConfigError(f"av_flag must be one of {', '.join(AV_FLAG_CHOICES)}, got {av_flag!r}")
+    if av_flag == "auto":
+        return "data" if run_examples.include_av else "hidden"
+    return av_flag
+
+
 def ablation_names(model_cfg) -> list[str]:
     """What can be ablated for this model."""
     return [WHOLE_SCENE, OTHER_AGENTS, *(n for n in model_cfg.modalities if n != model_cfg.agent_modality)]
 
 
 def evaluate_loss(run_dir, shards_dir, *, split: str = "validation", ablations: list[str] = (), batch_size: int = 32,
-                  device: str = "cpu") -> dict[str, Any]:
-    """``{"loss": {val_loss, val_loss_<group>...}, "ablations": {name: {...}}, "examples": n}`` of the
-    run's checkpoint on ``split`` of the shards: the trainer's validation pass, once per ablation."""
+                  device: str = "cpu", av_flag: str = "auto") -> dict[str, Any]:
+    """``{"loss": {val_loss, val_loss_<group>...}, "ablations": {name: {...}}, "examples": n,
+    "av_flag": "data"|"hidden"}`` of the run's checkpoint on ``split`` of the shards: the trainer's
+    validation pass, once per ablation (``av_flag``: see the module docstring)."""
     import torch
 
     from motionscale.model.inputs import modalities_for
@@ -83,6 +108,7 @@ def evaluate_loss(run_dir, shards_dir, *, split: str = "validation", ablations: 
     from motionscale.train.step import validation_loss
 
     run = load_run(run_dir, device)
+    flag = resolve_av_flag(av_flag, run.examples)
     shards = open_shards(shards_dir)
     check_readable(run.examples, shards.config, run.model.cfg, modalities_for(shards.config))
     unknown = [a for a in ablations if a not in ablation_names(run.model.cfg)]
@@ -91,9 +117,13 @@ def evaluate_loss(run_dir, shards_dir, *, split: str = "validation", ablations: 
     loader = ShardLoader(shards, split=split, batch_size=batch_size, seed=0, shuffle=False, remainder="pad")
     alone = Distributed(rank=0, world_size=1, device=torch.device(device))
 
-    def loss(transform=None) -> dict[str, float]:
+    def loss(names=()) -> dict[str, float]:
+        def transform(batch):
+            batch = ablate(batch, list(names)) if names else batch
+            return hide_av_flag(batch) if flag == "hidden" else batch
+
         return validation_loss(run.model, loader, list(run.model.cfg.modalities), precision="fp32", max_batches=0,
                                dist_info=alone, transform=transform)
 
-    return {"examples": int(shards.split(split).size), "split": split, "loss": loss(),
-            "ablations": {name: loss(lambda batch, name=name: ablate(batch, [name])) for name in ablations}}
+    return {"examples": int(shards.split(split).size), "split": split, "av_flag": flag, "loss": loss(),
+            "ablations": {name: loss([name]) for name in ablations}}
