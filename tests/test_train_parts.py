@@ -114,3 +114,32 @@ def test_event_writer_writes_tfrecords(tmp_path):
     events = [Event.FromString(r.data) for r in iter_records(writer.path)]
     assert events[0].file_version == "brain.Event:2"
     assert events[1].step == 5 and events[1].summary.value[0].tag == "val_loss"
+
+
+def test_settings_check_counts_fields_a_checkpoint_predates_at_their_defaults(tmp_path):
+    """A run checkpointed before a setting existed (``train.init``, ``examples.max_route_segments``,
+    a modality's ``scales``) resumes; a real change is still refused by name."""
+    import dataclasses
+    import json
+
+    from motionscale.errors import MotionscaleError
+    from motionscale.examples.config import preset
+    from motionscale.model.inputs import modalities_for
+    from motionscale.shards.store import config_to_dict
+    from motionscale.train.checkpoint import check_settings, run_settings
+
+    examples = preset("womd")
+    model = ModelConfig(layers=1, width=16, modalities=modalities_for(examples))
+    current = run_settings({"train": TrainConfig().to_dict(), "examples": config_to_dict(examples),
+                            "model": json.loads(json.dumps(dataclasses.asdict(model)))})
+    old = json.loads(json.dumps(current))
+    for section, name in (("train", "init"), ("train", "input_scaling"), ("examples", "max_route_segments"),
+                          ("examples", "route_segment_length")):
+        del old[section][name]
+    for spec in old["model"]["modalities"].values():
+        del spec["scales"]
+    check_settings(old, current, tmp_path / "config.json")
+    changed = json.loads(json.dumps(old))
+    changed["train"]["peak_lr"] = 1e-3
+    with pytest.raises(MotionscaleError, match="train.peak_lr"):
+        check_settings(changed, current, tmp_path / "config.json")

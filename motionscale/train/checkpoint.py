@@ -129,9 +129,29 @@ def _first_difference(a: Any, b: Any, where: str) -> str | None:
     return None if a == b else f"{where}: checkpoint {a!r}, config.json {b!r}"
 
 
+def completed_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """:func:`run_settings` with every field this version knows, missing ones at their defaults:
+    a checkpoint written before a setting existed compares equal to a config.json that holds the
+    new setting at its default (settings that cannot be read back are compared as they are)."""
+    import dataclasses
+
+    from motionscale.shards.store import config_from_dict, config_to_dict
+
+    try:
+        train = {k: v for k, v in from_dict(settings["train"]).to_dict().items() if k not in RUNTIME_SETTINGS}
+        model = json.loads(json.dumps(dataclasses.asdict(model_config_from_saved(settings, Path("settings")))))
+        examples = config_to_dict(config_from_dict(settings["examples"]))
+    except (MotionscaleError, KeyError, TypeError):
+        return settings
+    return {"train": train, "examples": examples, "model": model}
+
+
 def check_settings(checkpointed: dict[str, Any], current: dict[str, Any], config_path: Path) -> None:
     """Refuse settings that differ from the ones the checkpoint was trained with, naming the first
-    field that differs."""
+    field that differs (fields missing on one side count at their defaults)."""
+    if settings_hash(checkpointed) == settings_hash(current):
+        return
+    checkpointed, current = completed_settings(checkpointed), completed_settings(current)
     if settings_hash(checkpointed) == settings_hash(current):
         return
     difference = _first_difference(checkpointed, current, "")
