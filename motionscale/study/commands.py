@@ -126,13 +126,19 @@ def _print_transfer(result: dict) -> None:
     print(f"transfer: {headline_text(result['fits'])}")
 
 
+def _study_dir(args: argparse.Namespace) -> Path:
+    """The existing study folder ``DIR`` a follow-up subcommand works on."""
+    study_dir = Path(args.dir)
+    if not study_dir.is_dir():
+        raise ConfigError(f"{study_dir}: no such study folder")
+    return study_dir
+
+
 def _transfer(args: argparse.Namespace) -> int:
     from motionscale.study.runner import study_spec
     from motionscale.study.transfer import run_transfer
 
-    study_dir = Path(args.dir)
-    if not study_dir.is_dir():
-        raise ConfigError(f"{study_dir}: no such study folder")
+    study_dir = _study_dir(args)
     result = run_transfer(study_spec(study_dir), study_dir, executor=args.executor, cluster=args.cluster,
                           retry_failed=args.retry_failed, quiet=args.quiet)
     _print_transfer(result)
@@ -160,9 +166,7 @@ def _print_report(paths: dict) -> None:
 def _collect(args: argparse.Namespace) -> int:
     from motionscale.study.collect import collect_study
 
-    study_dir = Path(args.dir)
-    if not study_dir.is_dir():
-        raise ConfigError(f"{study_dir}: no such study folder")
+    study_dir = _study_dir(args)
     result = collect_study(study_dir)
     print(f"{result['rows']} runs: {result['csv']}, {result['parquet']}")
     return 0
@@ -171,9 +175,7 @@ def _collect(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from motionscale.study.report import write_report
 
-    study_dir = Path(args.dir)
-    if not study_dir.is_dir():
-        raise ConfigError(f"{study_dir}: no such study folder")
+    study_dir = _study_dir(args)
     _print_report(write_report(study_dir, bootstrap=args.bootstrap, formats=tuple(args.formats.split(","))))
     return 0
 
@@ -181,9 +183,7 @@ def _report(args: argparse.Namespace) -> int:
 def _inference(args: argparse.Namespace) -> int:
     from motionscale.study.inference import InferenceSettings, run_inference
 
-    study_dir = Path(args.dir)
-    if not study_dir.is_dir():
-        raise ConfigError(f"{study_dir}: no such study folder")
+    study_dir = _study_dir(args)
     try:
         rollouts = tuple(int(part) for part in args.rollouts.split(","))
     except ValueError:
@@ -212,9 +212,7 @@ def _ablations(args: argparse.Namespace) -> int:
     from motionscale.study.ablations import run_ablations
     from motionscale.train.runtime import pick_device
 
-    study_dir = Path(args.dir)
-    if not study_dir.is_dir():
-        raise ConfigError(f"{study_dir}: no such study folder")
+    study_dir = _study_dir(args)
     result = run_ablations(study_dir, runs=args.runs.split(",") if args.runs else None,
                            sizes=args.sizes.split(",") if args.sizes else None, batch=args.batch,
                            device=str(pick_device(args.device)), progress=not args.quiet)
