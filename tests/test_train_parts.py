@@ -79,6 +79,30 @@ def test_config_files(tmp_path):
         load_config_file(tmp_path / "missing.toml")
 
 
+def test_config_files_by_section_equal_flat_ones(tmp_path):
+    import dataclasses
+
+    from motionscale.train.config import SECTIONS
+
+    assert {f.metadata["section"] for f in dataclasses.fields(TrainConfig)} == set(SECTIONS)
+    flat, by_section, nested = tmp_path / "flat.toml", tmp_path / "sections.toml", tmp_path / "nested.toml"
+    flat.write_text("layers = 3\npeak_lr = 1e-3\nwarmup_steps = 10\nthreads = 1\n")
+    by_section.write_text("[model]\nlayers = 3\n[optim]\npeak_lr = 1e-3\n[schedule]\nwarmup_steps = 10\n"
+                          "[runtime]\nthreads = 1\n")
+    nested.write_text("[train]\nthreads = 1\n[train.model]\nlayers = 3\n[train.optim]\npeak_lr = 1e-3\n"
+                      "[train.schedule]\nwarmup_steps = 10\n")
+    configs = [from_dict(load_config_file(p)) for p in (flat, by_section, nested)]
+    assert configs[0] == configs[1] == configs[2] != TrainConfig()
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text("[optim]\nlayers = 3\n")
+    with pytest.raises(ConfigError, match=r"optim.layers: layers belongs to the \[model\] section"):
+        load_config_file(wrong)
+    twice = tmp_path / "twice.toml"
+    twice.write_text("layers = 2\n[model]\nlayers = 3\n")
+    with pytest.raises(ConfigError, match="layers is given twice"):
+        load_config_file(twice)
+
+
 def _event_class():
     """tensorflow.Event built from a descriptor, independent of the hand encoder."""
     f = descriptor_pb2.FileDescriptorProto(name="ev.proto", package="t", syntax="proto3")

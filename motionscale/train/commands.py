@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 import json
 
-from motionscale.train.config import TrainConfig, field_help
+from motionscale.train.config import SECTIONS, TrainConfig, field_help
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Plan the run from the budget, train, evaluate, checkpoint, and print the summary."""
@@ -51,11 +51,13 @@ def register(subparsers) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML or JSON file of settings")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    groups = {name: parser.add_argument_group(f"{name} settings", about) for name, about in SECTIONS.items()}
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
+        group = groups[f.metadata["section"]]
         if f.type == "bool":
-            parser.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=field_help(f))
+            group.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=field_help(f))
         else:
             kind = {"int": int, "float": float, "str": str}[f.type]
-            parser.add_argument(flag, dest=f.name, type=kind, default=None, help=f"{field_help(f)} (default {f.default})")
+            group.add_argument(flag, dest=f.name, type=kind, default=None, help=field_help(f) + (f" (default {f.default})" if f.default != "" else ""))
     parser.set_defaults(func=cmd_train)

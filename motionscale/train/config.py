@@ -18,9 +18,23 @@ from typing import Any
 from motionscale.errors import ConfigError
 
 
-def _setting(default: Any, help: str) -> Any:
-    """A TrainConfig field with its help text (shown by ``motionscale train --help``)."""
-    return field(default=default, metadata={"help": help})
+SECTIONS = {
+    "run": "what is trained on what budget: data, output, seed, budget, batch, fine-tune source",
+    "model": "the model's shape and input convention",
+    "optim": "AdamW and gradient clipping",
+    "schedule": "the learning-rate warm-up (then a cosine to min_lr)",
+    "cadence": "how often to validate, checkpoint and log",
+    "runtime": "where and how it runs: device, threads, workers, compile and the numeric precision",
+}
+"""The sections of :class:`TrainConfig`: each field belongs to one (``motionscale train --help``
+groups the flags by them; a config file may give them as ``[train.SECTION]`` or ``[SECTION]``
+tables)."""
+
+
+def _setting(default: Any, help: str, section: str) -> Any:
+    """A TrainConfig field with its help text (shown by ``motionscale train --help``) and section."""
+    assert section in SECTIONS, section
+    return field(default=default, metadata={"help": help, "section": section})
 
 
 @dataclass(frozen=True)
@@ -37,39 +51,44 @@ class TrainConfig:
     same number of steps — or of this run's own planned steps when that is 0.
     """
 
-    data: str = _setting("", "prepared shard directory (motionscale data prepare)")
-    out: str = _setting("runs/run", "run directory to create")
-    layers: int = _setting(2, "layers per stack L (n = m = L)")
-    width: int = _setting(64, "hidden width d")
-    heads: int = _setting(0, "attention heads (0: heads of size 64, see ModelConfig)")
-    latent_queries: int = _setting(0, "compress the scene to this many latent queries (0: off)")
-    input_scaling: bool = _setting(False, "divide every input feature by its modality's declared scale "
-                                          "(docs/diagnostics.md)")
-    budget_flops: float = _setting(1e13, "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)")
-    batch: int = _setting(512, "global batch size (split across ranks)")
-    seed: int = _setting(0, "random seed (model init, shuffling)")
-    peak_lr: float = _setting(2e-4, "peak learning rate after warm-up")
-    min_lr: float = _setting(2e-5, "learning rate at the last planned step")
-    warmup_steps: int = _setting(3000, "warm-up steps before the cap (the report's 3000)")
-    warmup_cap: float = _setting(0.1, "cap the warm-up at this fraction of the reference steps (0: no cap)")
-    warmup_reference_steps: int = _setting(0, "steps the cap refers to: the shortest run of the study band (0: this run's own)")
-    weight_decay: float = _setting(0.01, "AdamW weight decay on matrices")
-    beta1: float = _setting(0.9, "AdamW beta1")
-    beta2: float = _setting(0.95, "AdamW beta2")
-    grad_clip: float = _setting(1.0, "clip the global gradient norm to this (0: off)")
-    eval_every: int = _setting(0, "steps between validation passes (0: 5 per run)")
-    eval_batches: int = _setting(0, "validation batches per pass (0: the whole split)")
-    checkpoint_every: int = _setting(0, "steps between checkpoints (0: 10 per run)")
-    checkpoint_every_s: float = _setting(900.0, "also checkpoint when this many seconds passed since the last one (0: off)")
-    log_every: int = _setting(10, "steps between metric lines")
-    num_workers: int = _setting(0, "DataLoader worker processes")
-    device: str = _setting("auto", "auto, cpu or cuda")
-    precision: str = _setting("auto", "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16")
-    compile: bool = _setting(False, "torch.compile the model")
-    threads: int = _setting(0, "torch CPU threads (0: torch's default)")
-    max_steps: int = _setting(0, "stop after this many steps even if the budget allows more (0: no cap)")
+    data: str = _setting("", "prepared shard directory (motionscale data prepare)", "run")
+    out: str = _setting("runs/run", "run directory to create", "run")
+    budget_flops: float = _setting(1e13, "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)", "run")
+    batch: int = _setting(512, "global batch size (split across ranks)", "run")
+    seed: int = _setting(0, "random seed (model init, shuffling)", "run")
+    max_steps: int = _setting(0, "stop after this many steps even if the budget allows more (0: no cap)", "run")
     init: str = _setting("", "fine-tune from this finished run's weights into a route-conditioned planner "
-                             "(docs/training.md#planner-fine-tune)")
+                             "(docs/training.md#planner-fine-tune)", "run")
+
+    layers: int = _setting(2, "layers per stack L (n = m = L)", "model")
+    width: int = _setting(64, "hidden width d", "model")
+    heads: int = _setting(0, "attention heads (0: heads of size 64, see ModelConfig)", "model")
+    latent_queries: int = _setting(0, "compress the scene to this many latent queries (0: off)", "model")
+    input_scaling: bool = _setting(False, "divide every input feature by its modality's declared scale "
+                                          "(docs/diagnostics.md)", "model")
+
+    peak_lr: float = _setting(2e-4, "peak learning rate after warm-up", "optim")
+    min_lr: float = _setting(2e-5, "learning rate at the last planned step", "optim")
+    weight_decay: float = _setting(0.01, "AdamW weight decay on matrices", "optim")
+    beta1: float = _setting(0.9, "AdamW beta1", "optim")
+    beta2: float = _setting(0.95, "AdamW beta2", "optim")
+    grad_clip: float = _setting(1.0, "clip the global gradient norm to this (0: off)", "optim")
+
+    warmup_steps: int = _setting(3000, "warm-up steps before the cap (the report's 3000)", "schedule")
+    warmup_cap: float = _setting(0.1, "cap the warm-up at this fraction of the reference steps (0: no cap)", "schedule")
+    warmup_reference_steps: int = _setting(0, "steps the cap refers to: the shortest run of the study band (0: this run's own)", "schedule")
+
+    eval_every: int = _setting(0, "steps between validation passes (0: 5 per run)", "cadence")
+    eval_batches: int = _setting(0, "validation batches per pass (0: the whole split)", "cadence")
+    checkpoint_every: int = _setting(0, "steps between checkpoints (0: 10 per run)", "cadence")
+    checkpoint_every_s: float = _setting(900.0, "also checkpoint when this many seconds passed since the last one (0: off)", "cadence")
+    log_every: int = _setting(10, "steps between metric lines", "cadence")
+
+    num_workers: int = _setting(0, "DataLoader worker processes", "runtime")
+    device: str = _setting("auto", "auto, cpu or cuda", "runtime")
+    precision: str = _setting("auto", "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16", "runtime")
+    compile: bool = _setting(False, "torch.compile the model", "runtime")
+    threads: int = _setting(0, "torch CPU threads (0: torch's default)", "runtime")
 
     def __post_init__(self) -> None:
         positive = ("layers", "width", "batch", "log_every")
@@ -133,8 +152,34 @@ def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
     return TrainConfig(**coerced)
 
 
+def section_of(name: str) -> str:
+    """The :data:`SECTIONS` entry a TrainConfig field belongs to."""
+    return next(f.metadata["section"] for f in dataclasses.fields(TrainConfig) if f.name == name)
+
+
+def flatten_sections(values: dict[str, Any], source: str) -> dict[str, Any]:
+    """Settings given flat, by section (``{"optim": {"peak_lr": ...}}``) or both, as one flat dict;
+    a setting under the wrong section, or given twice, is refused by name."""
+    flat: dict[str, Any] = {}
+    for key, value in values.items():
+        if key in SECTIONS and isinstance(value, dict):
+            for name, setting in value.items():
+                known = any(f.name == name for f in dataclasses.fields(TrainConfig))
+                if known and section_of(name) != key:
+                    raise ConfigError(f"{source}: {key}.{name}: {name} belongs to the [{section_of(name)}] section")
+                if name in flat:
+                    raise ConfigError(f"{source}: {name} is given twice")
+                flat[name] = setting
+        else:
+            if key in flat:
+                raise ConfigError(f"{source}: {key} is given twice")
+            flat[key] = value
+    return flat
+
+
 def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
-    """Settings from a ``.toml`` or ``.json`` file (a ``[train]`` table in TOML is also accepted)."""
+    """Settings from a ``.toml`` or ``.json`` file: flat, or in :data:`SECTIONS` tables (``[optim]``,
+    ``[train.optim]``); a ``[train]`` table in TOML is also accepted."""
     path = Path(path)
     try:
         text = path.read_bytes()
@@ -150,7 +195,7 @@ def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid {path.suffix.lstrip('.') or 'JSON'}: {exc}") from None
     if not isinstance(values, dict):
         raise ConfigError(f"{path}: expected a table of settings")
-    return values
+    return flatten_sections(values, str(path))
 
 
 WARMUP_RULE = ("min(warmup_steps, floor(warmup_cap x R)), R = warmup_reference_steps (the shortest run of the "
