@@ -292,6 +292,11 @@ def register(subparsers) -> None:
     transfer.add_argument("--quiet", action="store_true", help="no progress lines")
     transfer.set_defaults(func=_transfer)
 
+    def run_selection_arguments(parser) -> None:
+        parser.add_argument("dir", metavar="DIR", help="study folder")
+        parser.add_argument("--runs", metavar="ID[,ID...]|all", help="run ids (or unique prefixes), or all finished runs")
+        parser.add_argument("--sizes", metavar="LxW[,LxW...]", help="every finished run of these shapes (layers x width)")
+
     inference = sub.add_parser(
         "inference", help="metrics against inference compute (rollouts R) of chosen runs, and crossovers",
         description="Evaluate chosen finished runs of a study at every rollout count R on the same validation "
@@ -302,9 +307,7 @@ def register(subparsers) -> None:
                     "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
                     "unless --runs or --sizes. Resumable: a run already evaluated with the same settings is not "
                     "redone. See docs/study.md.")
-    inference.add_argument("dir", metavar="DIR", help="study folder")
-    inference.add_argument("--runs", metavar="ID[,ID...]|all", help="run ids (or unique prefixes), or all finished runs")
-    inference.add_argument("--sizes", metavar="LxW[,LxW...]", help="every finished run of these shapes (layers x width)")
+    run_selection_arguments(inference)
     inference.add_argument("--rollouts", default="8,16,32,64,128,256,512,1024",
                            help="rollout counts R, increasing, comma separated (8,16,...,1024)")
     inference.add_argument("--modes", type=int, default=6, help="modes K for every metric (6, as the report)")
@@ -326,9 +329,7 @@ def register(subparsers) -> None:
                     "training compute, loss overall and per agent group, increase over the full scene) for the "
                     "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
                     "unless --runs or --sizes; a run already evaluated is not redone. See docs/diagnostics.md.")
-    ablations.add_argument("dir", metavar="DIR", help="study folder")
-    ablations.add_argument("--runs", metavar="ID[,ID...]|all", help="run ids (or unique prefixes), or all finished runs")
-    ablations.add_argument("--sizes", metavar="LxW[,LxW...]", help="every finished run of these shapes (layers x width)")
+    run_selection_arguments(ablations)
     ablations.add_argument("--batch", type=int, default=32, help="examples per batch (32)")
     ablations.add_argument("--device", default="auto", help="auto, cpu or cuda")
     ablations.add_argument("--quiet", action="store_true", help="no progress bar")
