@@ -248,15 +248,23 @@ def test_paper_windows_slide_every_1_5_s():
 def test_a_registered_modality_is_built_without_touching_the_builder():
     name = "test_route"
     if name not in MODALITIES:
-        @register_modality(name, ("x", "y", "valid"))
+        @register_modality(name, ("x", "y", "valid"), rows="max_traffic_lights", static=True)
         def route(ctx):
-            xy = ctx.points(ctx.scene.tracks.state[ctx.scene.sdc_index, ctx.current_index:, 0:2])[::10]
-            return Modality(np.concatenate([xy, np.ones((len(xy), 1))], axis=1)[:, None].astype(np.float32),
-                            np.ones((len(xy), 1), bool))
+            rows = ctx.config.max_traffic_lights
+            xy = ctx.points(ctx.scene.tracks.state[ctx.scene.sdc_index, ctx.current_index:, 0:2])[::10][:rows]
+            features = np.zeros((rows, 1, 3), np.float32)
+            features[: len(xy), 0] = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+            return Modality(features, features[..., 2] > 0)
     ex = build(make_scene(), modalities=("agents", name))
     assert set(ex.inputs) == {"agents", name}
     np.testing.assert_allclose(ex.inputs[name].features[1, 0, :2], [10.0, 0.0], atol=1e-4)
     assert f"{name}/features" in ex.arrays()
+    # The model's input sizes follow from the registration alone, without building an example.
+    from motionscale.model.inputs import modalities_for
+
+    config = preset("womd", modalities=("agents", name))
+    spec = modalities_for(config)[name]
+    assert (spec.num_elements, spec.num_steps, spec.feature_dim) == ex.inputs[name].features.shape
     with pytest.raises(ConfigError):
         preset("womd", modalities=("agents", "no_such_modality"))
 

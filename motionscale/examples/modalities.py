@@ -87,6 +87,15 @@ class ModalitySpec:
     featuriser: Featuriser
     feature_names: tuple[str, ...]
     scales: tuple[float, ...]
+    rows_setting: str
+    """The :class:`ExampleConfig` field that sets the modality's rows S."""
+    static: bool
+    """One step (``T = 1``, e.g. the roadgraph) rather than the history window's steps."""
+
+    def shape(self, config: ExampleConfig) -> tuple[int, int, int]:
+        """``(S, T, D)`` of this modality's features in examples built with ``config``."""
+        steps = 1 if self.static else config.history_steps
+        return getattr(config, self.rows_setting), steps, len(self.feature_names)
 
 
 MODALITIES: dict[str, ModalitySpec] = {}
@@ -101,10 +110,11 @@ SIZE_SCALE = 5.0
 """Metres per input unit of a box dimension or segment length (a car is about 4.5 m long)."""
 
 
-def register_modality(name: str, feature_names: tuple[str, ...],
+def register_modality(name: str, feature_names: tuple[str, ...], *, rows: str, static: bool,
                       scales: dict[str, float] | None = None) -> Callable[[Featuriser], Featuriser]:
     """Decorator registering ``fn(context) -> Modality`` as modality ``name`` whose last axis
-    holds ``feature_names``.
+    holds ``feature_names``, with as many rows as the ExampleConfig field ``rows`` says and one
+    step (``static``) or the history window's.
 
     ``scales`` maps feature names to the value that becomes one unit when a model normalises its
     inputs (``features / scale``, :attr:`motionscale.model.config.ModalitySpec.scales`); columns
@@ -120,7 +130,7 @@ def register_modality(name: str, feature_names: tuple[str, ...],
         if name in MODALITIES:
             raise ValueError(f"modality {name!r} is already registered")
         MODALITIES[name] = ModalitySpec(name, fn, tuple(feature_names),
-                                        tuple(float(scales.get(f, 1.0)) for f in feature_names))
+                                        tuple(float(scales.get(f, 1.0)) for f in feature_names), rows, static)
         return fn
 
     return decorate
@@ -157,6 +167,7 @@ def agent_type_class(object_type: np.ndarray) -> np.ndarray:
      "is_vehicle", "is_pedestrian", "is_cyclist", "is_other", "valid"),
     scales={"x": POSITION_SCALE, "y": POSITION_SCALE, "z": SIZE_SCALE, "vx": SPEED_SCALE, "vy": SPEED_SCALE,
             "length": SIZE_SCALE, "width": SIZE_SCALE, "height": SIZE_SCALE},
+    rows="max_agents", static=False,
 )
 def agent_history(ctx: FrameContext) -> Modality:
     """Agent history ``[S_a, T_hist, 15]`` of the context agents (modeled first, then nearest)."""
@@ -260,6 +271,7 @@ def roadgraph_segments(scene: Scene, max_length: float) -> tuple[np.ndarray, np.
     + tuple(f"is_{name}" for name in ROADGRAPH_CLASSES) + ("valid",),
     scales={"start_x": POSITION_SCALE, "start_y": POSITION_SCALE, "start_z": SIZE_SCALE, "end_x": POSITION_SCALE,
             "end_y": POSITION_SCALE, "end_z": SIZE_SCALE, "length": SIZE_SCALE},
+    rows="max_roadgraph_segments", static=True,
 )
 def roadgraph(ctx: FrameContext) -> Modality:
     """Roadgraph ``[S_r, 1, 30]``: the ``S_r`` segments nearest the AV (point-to-segment
@@ -300,6 +312,7 @@ LIGHT_STATES = tuple(state.name.lower() for state in LaneState)
     "traffic_lights",
     ("x", "y", "z") + tuple(f"is_{name}" for name in LIGHT_STATES) + ("confidence", "valid"),
     scales={"x": POSITION_SCALE, "y": POSITION_SCALE, "z": SIZE_SCALE},
+    rows="max_traffic_lights", static=False,
 )
 def traffic_lights(ctx: FrameContext) -> Modality:
     """Traffic-light history ``[S_tls, T_hist, 14]``: per signal-controlled lane, its stop
@@ -330,6 +343,7 @@ def traffic_lights(ctx: FrameContext) -> Modality:
     ("start_x", "start_y", "start_z", "end_x", "end_y", "end_z", "dir_x", "dir_y", "length", "valid"),
     scales={"start_x": POSITION_SCALE, "start_y": POSITION_SCALE, "start_z": SIZE_SCALE, "end_x": POSITION_SCALE,
             "end_y": POSITION_SCALE, "end_z": SIZE_SCALE, "length": SIZE_SCALE},
+    rows="max_route_segments", static=True,
 )
 def route(ctx: FrameContext) -> Modality:
     """Planning route ``[S_route, 1, 10]``: the scene's route (:func:`motionscale.data.route.route_of`,

@@ -57,11 +57,11 @@ def modalities_for(config: ExampleConfig) -> dict[str, ModalitySpec]:
     order: what a model for them takes, without building an example."""
     from motionscale.examples.modalities import MODALITIES
 
-    rows = {"agents": config.max_agents, "roadgraph": config.max_roadgraph_segments,
-            "traffic_lights": config.max_traffic_lights, "route": config.max_route_segments}
-    steps = {"agents": config.history_steps, "roadgraph": 1, "traffic_lights": config.history_steps, "route": 1}
-    return {name: ModalitySpec(feature_dim=len(MODALITIES[name].feature_names), num_elements=rows[name],
-                               num_steps=steps[name]) for name in config.modalities}
+    specs = {}
+    for name in config.modalities:
+        rows, steps, features = MODALITIES[name].shape(config)
+        specs[name] = ModalitySpec(feature_dim=features, num_elements=rows, num_steps=steps)
+    return specs
 
 
 @dataclass
