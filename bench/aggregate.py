@@ -8,13 +8,12 @@ run. Prints one JSON object.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import time
 
 import numpy as np
 
-agg = importlib.import_module("motionscale.predict.aggregate")  # the package re-exports a function of that name
+import motionscale.predict.aggregate as agg
 
 
 def rate(fn, examples: int, seconds: float) -> float:
