@@ -209,6 +209,8 @@ def test_cli_prepare(generated, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["examples"] == 12 and summary["skipped"] == {"no_valid_av": 1}
     assert open_shards(tmp_path / "out").config == preset("womd")
+    miles = summary["miles"]["train"]
+    assert miles["demonstrated"] > 0 and miles["total"] == pytest.approx(miles["demonstrated"] + miles["observed"])
 
 
 def _run(loader: ShardLoader, batches: int | None = None) -> list[dict]:

@@ -21,7 +21,7 @@ def cmd_prepare(args: argparse.Namespace) -> int:
     counts = manifest["counts"]
     summary = {"out": args.out, "config_hash": manifest["config_hash"], "examples": counts["examples"],
                "train": counts["train"], "validation": counts["validation"], "scenes_read": counts["scenes_read"],
-               "shards": len(manifest["shards"]), "skipped": manifest["skipped"]}
+               "shards": len(manifest["shards"]), "miles": counts["miles"], "skipped": manifest["skipped"]}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -29,6 +29,9 @@ def cmd_prepare(args: argparse.Namespace) -> int:
         print(f"wrote {counts['examples']} examples ({counts['train']} train, {counts['validation']} validation) "
               f"from {counts['scenes_read']} scenes in {len(manifest['shards'])} shards to {args.out} "
               f"(config {manifest['config_hash']}); skipped: {skipped}")
+        train_miles = counts["miles"]["train"]
+        print(f"miles of the modeled targets in train: {train_miles['demonstrated']:.4g} demonstrated (AV) + "
+              f"{train_miles['observed']:.4g} observed = {train_miles['total']:.4g}")
     if manifest["skipped"].get("corrupt_record"):
         print(f"motionscale: skipped {manifest['skipped']['corrupt_record']} corrupt record(s); "
               f"details in {args.out}/manifest.json", file=sys.stderr)
