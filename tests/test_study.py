@@ -155,6 +155,8 @@ def test_killed_study_resumes_to_the_same_runs_table(tiny_spec, tmp_path):
     assert main(["study", "run", "--out", str(study), "--quiet"]) == 0
     assert _table(study) == _table(tiny_spec.parent / "reference")
     assert all(row["loss"] for row in _table(study))
+    rows = list(csv.DictReader(open(study / "runs.csv")))
+    assert all(float(row["miles_demonstrated"]) > 0 and float(row["miles_observed"]) > 0 for row in rows)
 
 
 def test_failed_run_is_recorded_and_the_study_goes_on(tiny_spec, tmp_path, capsys):

@@ -4,7 +4,8 @@ Columns: the run's ``id``, ``status`` (done / failed / partial / pending) and ``
 config (``layers``, ``width``, ``seed``, ``precision``, ``batch``, ``steps``, ``warmup_steps``,
 ``widening``); ``params`` N, ``examples`` D, ``unique_examples``, ``epochs``, ``compute`` C (the
 Appendix A count the trainer spent), ``forward_flops`` per example, ``band`` (the budget);
-``loss`` (final validation loss) and ``loss_<group>`` per agent group; ``train_loss``; open-loop
+``miles_demonstrated`` / ``miles_observed`` (the modeled targets' miles seen in training, the AV's and
+everyone else's); ``loss`` (final validation loss) and ``loss_<group>`` per agent group; ``train_loss``; open-loop
 ``min_ade``, ``min_fde``, ``wade`` (all agents) and ``min_ade_<group>`` / ``wade_<group>``
 where evaluated; ``wall_time_s`` (training) and ``eval_wall_s``. Cells a run lacks are empty.
 """
@@ -23,6 +24,7 @@ SUMMARY_COLUMNS = {
     "compute": "flops_spent", "forward_flops": "forward_flops_per_example", "steps": "steps",
     "warmup_steps": "warmup_steps", "loss": "val_loss", **{f"loss_{g}": f"val_loss_{g}" for g in AGENT_GROUPS},
     "train_loss": "train_loss", "wall_time_s": "wall_time_s", "examples_per_s": "examples_per_s",
+    "miles_demonstrated": "miles_demonstrated_seen", "miles_observed": "miles_observed_seen",
 }
 """Runs-table column -> ``summary.json`` field."""
 
