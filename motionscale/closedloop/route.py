@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from motionscale.data.route import polyline_length, route_of
 from motionscale.data.scene import Scene
 
 EXTENSION = 300.0
@@ -23,8 +24,6 @@ EXTENSION = 300.0
 
 def scene_route(scene: Scene) -> np.ndarray:
     """The progress route ``[P, 2]`` (world frame, P >= 2) of the scene's AV; see the module doc."""
-    from motionscale.data.route import route_of
-
     return extend_route(route_of(scene).points[:, :2])
 
 
@@ -46,7 +45,7 @@ def arc_length(route: np.ndarray, points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, np.float64)
     start, seg = route[:-1], np.diff(route, axis=0)
     length = np.hypot(seg[:, 0], seg[:, 1])
-    cumulative = np.concatenate([[0.0], np.cumsum(length)])[:-1]
+    cumulative = polyline_length(route)[:-1]
     flat = points.reshape(-1, 2)
     # Only segments that can hold a nearest point: no point's nearest segment is farther than the
     # route vertex nearest the points' box centre is from the farthest point, so segments whose box
@@ -73,7 +72,7 @@ def point_at(route: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     route = np.asarray(route, np.float64)
     seg = np.diff(route, axis=0)
     length = np.hypot(seg[:, 0], seg[:, 1])
-    cumulative = np.concatenate([[0.0], np.cumsum(length)])
+    cumulative = polyline_length(route)
     s = np.clip(np.asarray(s, np.float64), 0.0, cumulative[-1])
     index = np.clip(np.searchsorted(cumulative, s, side="right") - 1, 0, len(length) - 1)
     u = (s - cumulative[index]) / np.maximum(length[index], 1e-12)
