@@ -32,6 +32,28 @@ def test_tiny_top_p_or_temperature_is_greedy():
     assert torch.equal(top_p_sample(logits, SamplingConfig(temperature=1e-4)), logits.argmax(-1))
 
 
+def _full_sort_top_p(logits, top_p, uniform):
+    """The nucleus rule by the book: sort every row, keep tokens whose preceding mass < top_p,
+    invert the CDF of the kept tokens in that order."""
+    probs, order = torch.softmax(logits.float(), dim=-1).sort(dim=-1, descending=True)
+    probs = probs * ((probs.cumsum(dim=-1) - probs) < top_p)
+    cdf = probs.cumsum(dim=-1)
+    index = torch.searchsorted(cdf, uniform[:, None] * cdf[:, -1:], right=True).clamp_max(cdf.shape[-1] - 1)
+    return order.gather(-1, index)[:, 0]
+
+
+@pytest.mark.parametrize("top_p", [0.5, 0.95])
+def test_top_p_equals_the_full_sort_whether_the_nucleus_fits_the_candidates_or_not(top_p):
+    # Peaked rows (nucleus inside the top candidates), flat rows (it is not) and both in one batch.
+    g = torch.Generator().manual_seed(3)
+    scale = torch.cat([torch.full((300,), 12.0), torch.full((300,), 0.3), torch.rand(400, generator=g) * 12])
+    for rows in (slice(0, 300), slice(300, 600), slice(0, 1000)):
+        logits = (torch.randn(1000, 169, generator=g) * scale[:, None])[rows]
+        uniform = torch.rand(logits.shape[0], generator=g)
+        assert torch.equal(top_p_sample(logits, SamplingConfig(top_p=top_p), uniform=uniform),
+                           _full_sort_top_p(logits, top_p, uniform))
+
+
 def test_rollouts_are_deterministic_and_shaped():
     cfg = ModelConfig(layers=1, width=32, num_steps=5)
     model = MotionLM(cfg)

@@ -165,7 +165,9 @@ class SceneEncoding:
 class DecodeState:
     """KV cache of an incremental decode: per-layer self K/V buffers ``[B * R, ...]``, cross
     K/V ``[B, ...]`` shared by the R rollouts of each example, and the per-agent part of the
-    decoder inputs ``[B * R, M, d]`` (bound agent, type, AV flag), fixed over the steps."""
+    decoder inputs ``[B * R, M, d]`` (bound agent, type, AV flag), fixed over the steps.
+    ``agents_all_valid``: every slot of the batch holds an agent, so the staircase mask of a
+    decode step (which then allows every cached position) is skipped."""
 
     self_k: list[Tensor]
     self_v: list[Tensor]
@@ -174,6 +176,7 @@ class DecodeState:
     cross_mask: Tensor
     agent_inputs: Tensor
     agent_valid: Tensor
+    agents_all_valid: bool
     rollouts: int
     step: int = 0
 
@@ -377,13 +380,16 @@ class MotionLM(nn.Module):
             cross_v.append(v)
         shape = (b * rollouts, heads, cfg.decoder_tokens, head_dim)
         dtype = cross_k[0].dtype
+        agent_valid = agents.valid.bool()
+        # Uninitialised: a step reads only the positions of the steps already written.
         return DecodeState(
-            self_k=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
-            self_v=[enc.tokens.new_zeros(shape, dtype=dtype) for _ in self.decoder],
+            self_k=[enc.tokens.new_empty(shape, dtype=dtype) for _ in self.decoder],
+            self_v=[enc.tokens.new_empty(shape, dtype=dtype) for _ in self.decoder],
             cross_k=cross_k, cross_v=cross_v,
             cross_mask=enc.valid[:, None, None, :],
             agent_inputs=self.agent_inputs(enc, agents).repeat_interleave(rollouts, dim=0),
-            agent_valid=agents.valid.bool().repeat_interleave(rollouts, dim=0),
+            agent_valid=agent_valid.repeat_interleave(rollouts, dim=0),
+            agents_all_valid=bool(agent_valid.all()),
             rollouts=rollouts,
         )
 
@@ -401,7 +407,7 @@ class MotionLM(nn.Module):
         steps = torch.tensor([t], device=prev_tokens.device)
         x = self.embed_inputs(prev_tokens[:, :, None], steps, state.agent_inputs)
         end = (t + 1) * m
-        self_mask = staircase_mask(state.agent_valid, steps, t + 1)
+        self_mask = None if state.agents_all_valid else staircase_mask(state.agent_valid, steps, t + 1)
         for i, block in enumerate(self.decoder):
             k, v = block.self_attn.project_key_value(block.norm_self(x))
             state.self_k[i][:, :, t * m:end] = k

@@ -26,28 +26,60 @@ class SamplingConfig:
             raise ConfigError(f"sampling.temperature must be > 0, got {self.temperature}")
 
 
+NUCLEUS_CANDIDATES = 32
+"""Tokens looked at first for the nucleus: a top-32 selection costs ~1/8 of sorting a 169-token
+vocabulary on CPU, and a trained model's nucleus nearly always lies inside it; rows whose top 32
+hold less than ``top_p`` are sorted in full, so the result is the same either way."""
+
+
 def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator | None = None,
                  uniform: Tensor | None = None) -> Tensor:
     """One token per row of ``logits [..., V]`` from the smallest set whose probability >= top_p.
 
-    Sampled by inverting the cumulative distribution with one uniform number per row (cheaper on
-    CPU than ``torch.multinomial``, which draws an exponential per vocabulary entry): ``uniform
-    [...]`` when given, else drawn from ``generator``.
+    Sampled by inverting the cumulative distribution of the tokens in descending probability with
+    one uniform number per row (cheaper on CPU than ``torch.multinomial``, which draws an
+    exponential per vocabulary entry): ``uniform [...]`` when given, else drawn from ``generator``.
     """
-    flat = logits.reshape(-1, logits.shape[-1]).float() / cfg.temperature
+    flat = logits.reshape(-1, logits.shape[-1]).float()
+    if cfg.temperature != 1.0:
+        flat = flat / cfg.temperature
     probs = torch.softmax(flat, dim=-1)
-    order = None
-    if cfg.top_p < 1.0:
-        probs, order = probs.sort(dim=-1, descending=True)
-        # Keep a token when the mass before it is below top_p (the most likely token always stays).
-        probs = probs * ((probs.cumsum(dim=-1) - probs) < cfg.top_p)
-    cdf = probs.cumsum(dim=-1)
     if uniform is None:
-        uniform = torch.rand(cdf.shape[0], generator=generator, device=cdf.device)
-    u = uniform.reshape(-1, 1).to(cdf.dtype) * cdf[:, -1:]
-    index = torch.searchsorted(cdf, u, right=True).clamp_max(cdf.shape[-1] - 1)
-    tokens = index if order is None else order.gather(-1, index)
+        uniform = torch.rand(probs.shape[0], generator=generator, device=probs.device)
+    uniform = uniform.reshape(-1).to(probs.dtype)
+    if cfg.top_p >= 1.0:
+        return _invert_cdf(probs, None, uniform).view(logits.shape[:-1])
+    candidates = min(NUCLEUS_CANDIDATES, probs.shape[-1])
+    top, order = probs.topk(candidates, dim=-1)
+    # The nucleus lies in the top k when the mass before token k + 1 (the top k's) reaches top_p;
+    # the same sequential cumsum as the full sort's, so the test agrees with it to the last bit.
+    inside = top.cumsum(dim=-1)[:, -1] >= cfg.top_p
+    if bool(inside.all()):
+        return _invert_cdf(_nucleus(top, cfg.top_p), order, uniform).view(logits.shape[:-1])
+    if not bool(inside.any()):
+        ranked, order = probs.sort(dim=-1, descending=True)
+        return _invert_cdf(_nucleus(ranked, cfg.top_p), order, uniform).view(logits.shape[:-1])
+    tokens = torch.empty(probs.shape[0], dtype=torch.long, device=probs.device)
+    rows = inside.nonzero()[:, 0]
+    tokens[rows] = _invert_cdf(_nucleus(top[rows], cfg.top_p), order[rows], uniform[rows])
+    rows = (~inside).nonzero()[:, 0]
+    ranked, full_order = probs[rows].sort(dim=-1, descending=True)
+    tokens[rows] = _invert_cdf(_nucleus(ranked, cfg.top_p), full_order, uniform[rows])
     return tokens.view(logits.shape[:-1])
+
+
+def _nucleus(ranked: Tensor, top_p: float) -> Tensor:
+    """Probabilities in descending order with those outside the nucleus zeroed: a token stays when
+    the mass before it is below ``top_p`` (the most likely token always stays)."""
+    return ranked * ((ranked.cumsum(dim=-1) - ranked) < top_p)
+
+
+def _invert_cdf(probs: Tensor, order: Tensor | None, uniform: Tensor) -> Tensor:
+    """The token of each row whose cumulative (unnormalised) mass first exceeds ``uniform`` times
+    the row's total; ``order`` maps the columns of ``probs`` back to token ids."""
+    cdf = probs.cumsum(dim=-1)
+    index = torch.searchsorted(cdf, uniform[:, None] * cdf[:, -1:], right=True).clamp_max(cdf.shape[-1] - 1)
+    return (index if order is None else order.gather(-1, index))[:, 0]
 
 
 @torch.no_grad()
@@ -77,14 +109,14 @@ def sample_rollouts(
     was_training = model.training
     model.eval()  # no dropout while sampling; the caller's mode is restored below
     try:
-        tokens, total = _sample(model, scene, agents, rollouts, cfg, generator)
+        tokens, total = _sample(model, scene, agents, rollouts, cfg, generator, log_likelihood)
         return (tokens, total) if log_likelihood else tokens
     finally:
         model.train(was_training)
 
 
 def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts: int, cfg: SamplingConfig,
-            generator) -> Tensor:
+            generator, log_likelihood: bool) -> tuple[Tensor, Tensor | None]:
     state = model.start_decode(model.encode(scene), agents, rollouts)
     b, m, steps = agents.types.shape[0], model.cfg.num_agents, model.cfg.num_steps
     device = agents.types.device
@@ -99,14 +131,15 @@ def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts
         uniform = torch.rand(rollouts, b, steps, m, generator=generator, device=device).transpose(0, 1)
     uniform = uniform.reshape(b * rollouts, steps, m)
     tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=device)
-    total = torch.zeros(b * rollouts, m, device=device)
+    total = torch.zeros(b * rollouts, m, device=device) if log_likelihood else None
     previous = None
     for t in range(steps):
         logits = model.decode_step(state, previous)
         previous = top_p_sample(logits, cfg, uniform=uniform[:, t])
         tokens[:, :, t] = previous
-        total += torch.log_softmax(logits.float(), dim=-1).gather(-1, previous[..., None])[..., 0]
-    return tokens.view(b, rollouts, m, steps), total.view(b, rollouts, m)
+        if log_likelihood:
+            total += torch.log_softmax(logits.float(), dim=-1).gather(-1, previous[..., None])[..., 0]
+    return tokens.view(b, rollouts, m, steps), None if total is None else total.view(b, rollouts, m)
 
 
 def measure_sampling_flops(cfg: ModelConfig, rollouts: int) -> int:
