@@ -19,7 +19,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -287,6 +287,21 @@ def prepare_shards(
     with exclusive_lock(out, "shards folder"):
         return _prepare_locked(sources, config, out, units, plan, workers=workers, examples_per_shard=examples_per_shard,
                                val_fraction=val_fraction, skip_corrupt=skip_corrupt, progress=progress)
+
+
+def prepare_again(shards: str | os.PathLike, out: str | os.PathLike, change: Callable[[ExampleConfig], ExampleConfig],
+                  *, workers: int = 1, progress: bool = True) -> dict:
+    """Prepare the scenes of the prepared ``shards`` again into ``out`` with their example config
+    changed by ``change`` (e.g. the AV left out of the targets, or planner examples), the same
+    validation fraction and examples per shard; resumes as :func:`prepare_shards`. Returns the
+    manifest."""
+    from motionscale.shards import open_shards
+
+    opened = open_shards(shards)
+    manifest = opened.manifest
+    return prepare_shards(manifest["sources"], change(opened.config), out, workers=workers,
+                          val_fraction=manifest["val_fraction"], examples_per_shard=manifest["examples_per_shard"],
+                          progress=progress)
 
 
 def _prepare_locked(sources, config: ExampleConfig, out: Path, units: list, plan: dict, *, workers: int,

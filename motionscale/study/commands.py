@@ -221,6 +221,29 @@ def _ablations(args: argparse.Namespace) -> int:
     return 0
 
 
+def _closedloop(args: argparse.Namespace) -> int:
+    from motionscale.study.closedloop import ClosedLoopSettings, headline, run_closedloop
+
+    study_dir = _study_dir(args)
+    try:
+        alphas = tuple(float(part) for part in args.alphas.split(","))
+    except ValueError:
+        raise ConfigError(f"--alphas: expected comma-separated numbers, got {args.alphas!r}") from None
+    settings = ClosedLoopSettings(
+        finetune_flops=args.finetune_flops, scenes=tuple(args.scenes or ()), synth_scenarios=args.synth_scenarios,
+        calibration=args.calibration, evaluation=args.evaluation, alphas=alphas, target=args.target,
+        agents=args.agents, rollouts=args.rollouts, replan_every=args.replan_every, seconds=args.seconds,
+        seed=args.seed, threads=args.threads)
+    result = run_closedloop(study_dir, settings, runs=args.runs.split(",") if args.runs else None,
+                            sizes=args.sizes.split(",") if args.sizes else None, quiet=args.quiet)
+    for row in result["rows"]:
+        print(f"{row['label']} (C = {float(row['compute']):.3g}): alpha {row['alpha']:g}, {row['failed']} of "
+              f"{row['scenarios']} failed, eta {row['eta']:.3f} [{row['eta_low']:.3f}, {row['eta_high']:.3f}]")
+    print(headline(result["fits"]))
+    print(f"table {result['table']}; fits {result['fits_path']}")
+    return 0
+
+
 def register(subparsers) -> None:
     """Add the ``study`` command group."""
     study = subparsers.add_parser(
@@ -334,3 +357,32 @@ def register(subparsers) -> None:
     ablations.add_argument("--device", default="auto", help="auto, cpu or cuda")
     ablations.add_argument("--quiet", action="store_true", help="no progress bar")
     ablations.set_defaults(func=_ablations)
+
+    closedloop = sub.add_parser(
+        "closedloop", help="closed-loop planning of chosen runs: fine-tune, calibrate alpha, eta vs pretraining compute",
+        description="Fine-tune chosen finished runs of a study into route-conditioned planners on one FLOP budget "
+                    "(train --init on the study's scenarios prepared with --planner), calibrate each one's alpha on "
+                    "the first closed-loop scenes (sim calibrate), simulate the next ones (sim run) and fit eta "
+                    "against pretraining compute with a power law plus a constant. Writes DIR/closedloop/ "
+                    "(table.csv, fits.json) for the report section; resumable. Runs: the compute-optimal one of each "
+                    "budget unless --runs or --sizes. See docs/closedloop.md.")
+    run_selection_arguments(closedloop)
+    closedloop.add_argument("--finetune-flops", type=float, default=None,
+                            help="fine-tune budget of every model (default: a tenth of the study's smallest budget)")
+    closedloop.add_argument("--scenes", nargs="+", metavar="PATH",
+                            help="closed-loop scenes, any source (default: SUMO scenes of the study's preset made "
+                                 "for the loop in DIR/closedloop/scenes, 35 s each)")
+    closedloop.add_argument("--synth-scenarios", type=int, default=32, help="scenes to make without --scenes (32)")
+    closedloop.add_argument("--calibration", type=int, default=8, help="the first scenes, for alpha (8)")
+    closedloop.add_argument("--evaluation", type=int, default=24, help="the scenes after them, for eta (24)")
+    closedloop.add_argument("--alphas", default="0,0.5,1,2", help="alphas to calibrate over (0,0.5,1,2)")
+    closedloop.add_argument("--target", type=float, default=1.0, help="more/less-progress failure ratio to meet (1)")
+    closedloop.add_argument("--agents", default="log", help="other agents: log, sumo or model:RUN (log)")
+    closedloop.add_argument("--rollouts", type=int, default=64, help="ego rollouts per replan (64; the report: 128)")
+    closedloop.add_argument("--replan-every", type=int, default=5,
+                            help="0.1 s steps between replans (5, i.e. 2 Hz; the report: 1)")
+    closedloop.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per scene (30)")
+    closedloop.add_argument("--seed", type=int, default=0, help="fine-tune and sampling seed (0)")
+    closedloop.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")
+    closedloop.add_argument("--quiet", action="store_true", help="no progress")
+    closedloop.set_defaults(func=_closedloop)

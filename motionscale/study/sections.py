@@ -20,6 +20,7 @@ SECTION_MODULES: tuple[str, ...] = (
     "motionscale.study.inference",
     "motionscale.study.transfer",
     "motionscale.study.ablations",
+    "motionscale.study.closedloop",
 )
 """Modules with a ``report_section`` function, in the order their sections appear."""
 

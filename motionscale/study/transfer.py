@@ -63,14 +63,10 @@ def transfer_dir(study_dir: Path) -> Path:
 def prepare_without_av(shards: Path, out: Path, *, workers: int, quiet: bool) -> Path:
     """Prepare the scenarios of ``shards`` again into ``out`` with the same example settings but
     the AV excluded from the targets (resumes; a finished folder is returned as is)."""
-    from motionscale.shards import open_shards
-    from motionscale.shards.prepare import prepare_shards
+    from motionscale.shards.prepare import prepare_again
 
-    opened = open_shards(shards)
-    manifest = opened.manifest
-    config = dataclasses.replace(opened.config, include_av=False)
-    prepare_shards(manifest["sources"], config, out, workers=workers, val_fraction=manifest["val_fraction"],
-                   examples_per_shard=manifest["examples_per_shard"], progress=not quiet)
+    prepare_again(shards, out, lambda config: dataclasses.replace(config, include_av=False), workers=workers,
+                  progress=not quiet)
     return out
 
 

@@ -1,0 +1,347 @@
+"""``study closedloop``: do larger pretrained models make safer, more competent planners? (the
+report §5.2: eta against pretraining compute).
+
+For chosen finished runs of a study (by default the compute-optimal run of each budget, as ``study
+inference`` chooses them), every step through the project's own commands:
+
+1. **planner data**, once: the study's scenarios prepared again as planner examples (``data
+   prepare --planner``: the route input added, the AV the one modeled agent), ``planner_shards/``;
+2. **fine-tune** each chosen run on them with the same FLOP budget for every size (``train
+   --init``), ``finetune/<run id>/``. The report fine-tunes on 1e15 FLOPs, three decades below its
+   smallest pretraining budget; the default here is one decade below the study's smallest budget
+   (three would leave a handful of optimiser steps on CPU budgets);
+3. **calibrate** alpha per model on the first ``calibration`` closed-loop scenes (``sim
+   calibrate``: the alpha whose more/less-progress failure ratio is nearest a common target),
+   ``calibrate/<run id>/``;
+4. **simulate** the next ``evaluation`` scenes with that alpha (``sim run``), ``eval/<run id>/``;
+5. **fit** eta against pretraining compute C with a power law plus a constant, ``eta = a C^b +
+   eta_inf`` (:func:`fit_eta`), each eta weighted by its Wilson interval.
+
+The closed-loop scenes are ``--scenes`` (any source), or SUMO scenarios of the study's synth
+preset made for the loop (``scenes/``: 35 s segments, 30 s after the history, four per shard so
+``--agents sumo`` can replay them, a seed apart from the study's training scenarios). What it
+writes under ``DIR/closedloop/``: ``settings.json`` (the settings; other settings are refused in
+the same folder), ``table.csv`` (one row per model: N, pretraining C, fine-tune FLOPs, alpha,
+scenarios, failed, eta and its interval, failures per kind, mean outcome metrics) and
+``fits.json``. Every step resumes: a finished fine-tune, calibration or simulation is read, not
+redone. ``study report`` reads them (:func:`report_section`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from motionscale.errors import ConfigError, MotionscaleError
+from motionscale.io import read_json, write_json
+
+CLOSEDLOOP_DIR = "closedloop"
+TABLE_CSV = "table.csv"
+FITS_JSON = "fits.json"
+SETTINGS_JSON = "settings.json"
+SCENE_SEED_OFFSET = 7919
+"""Added to the study's synth seed for the closed-loop scenes, so they are not its training scenes."""
+FAILURE_COLUMNS = ("collision", "more_progress", "less_progress")
+METRIC_COLUMNS = ("progress", "logged_progress", "offroad", "kinematic_infeasible_fraction", "comfortable", "seconds")
+
+
+@dataclass(frozen=True)
+class ClosedLoopSettings:
+    """How the chosen runs are fine-tuned and simulated (the ``sim`` / ``train`` options of the same
+    names). The CPU defaults plan at R = 64 every 5 steps (2 Hz); the report's setting is
+    ``rollouts=128, replan_every=1``."""
+
+    finetune_flops: float | None = None
+    """The fine-tune budget of every model; None: a tenth of the study's smallest budget."""
+    scenes: tuple[str, ...] = ()
+    """Closed-loop scene files / folders; empty: SUMO scenes made for the loop (module doc)."""
+    synth_scenarios: int = 32
+    calibration: int = 8
+    """The first scenes, for choosing alpha."""
+    evaluation: int = 24
+    """The scenes after them, for eta."""
+    alphas: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
+    target: float = 1.0
+    """The more/less-progress failure ratio every model's alpha is calibrated to."""
+    agents: str = "log"
+    rollouts: int = 64
+    replan_every: int = 5
+    seconds: float = 30.0
+    seed: int = 0
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.finetune_flops is not None and not self.finetune_flops > 0:
+            raise ConfigError(f"--finetune-flops must be > 0, got {self.finetune_flops}")
+        for name in ("synth_scenarios", "calibration", "evaluation", "rollouts", "replan_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not self.alphas:
+            raise ConfigError("--alphas: give at least one alpha")
+        if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
+            raise ConfigError(f"--synth-scenarios {self.synth_scenarios} is fewer than --calibration "
+                              f"{self.calibration} + --evaluation {self.evaluation}")
+
+    def recorded(self, finetune_flops: float, scenes: list[str]) -> dict:
+        """The settings as saved in ``settings.json`` (the budget and scenes resolved)."""
+        values = dataclasses.asdict(self)
+        values.update(finetune_flops=finetune_flops, scenes=scenes, alphas=list(self.alphas))
+        values.pop("threads")  # the results do not depend on it
+        return values
+
+
+def closedloop_dir(study_dir: Path) -> Path:
+    """The folder the analysis writes: ``DIR/closedloop``."""
+    return Path(study_dir) / CLOSEDLOOP_DIR
+
+
+def _cli(argv: list[str], what: str) -> None:
+    from motionscale.cli import main
+
+    status = main(argv)
+    if status:
+        raise MotionscaleError(f"{what} failed (status {status}): motionscale {' '.join(argv)}")
+
+
+def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list[str]:
+    """The closed-loop scenes: ``settings.scenes``, or SUMO scenes synthesised for the loop."""
+    if settings.scenes:
+        return list(settings.scenes)
+    if spec.data.shards or spec.data.sources:
+        raise ConfigError("this study's data are not synthesised: give the closed-loop scenes with --scenes "
+                          "(scenario files or folders of any source)")
+    scenes = root / "scenes"
+    if not (scenes / "manifest.json").exists():
+        _cli(["data", "synth", "--out", str(scenes), "--scenarios", str(settings.synth_scenarios),
+              "--seed", str(spec.data.synth_seed + SCENE_SEED_OFFSET), "--segment-seconds", "35",
+              "--shard-size", "4", "--preset", spec.data.synth_preset, *(["--quiet"] if quiet else [])],
+             "synthesising the closed-loop scenes")
+    return [str(scenes)]
+
+
+def _finetune(run, shards: Path, budget: float, directory: Path, seed: int, threads: int, quiet: bool) -> Path:
+    """The run fine-tuned into a planner in ``directory`` (resumed if killed, kept if done)."""
+    quiet_flag = ["--quiet"] if quiet else []
+    if (directory / "summary.json").exists():
+        return directory
+    if (directory / "checkpoint.pt").exists():
+        _cli(["train", "--resume", str(directory), *quiet_flag], f"resuming the fine-tune of {run.id}")
+    else:
+        _cli(["train", "--init", run.run_dir, "--data", str(shards), "--budget-flops", repr(budget),
+              "--seed", str(seed), "--threads", str(threads), "--out", str(directory), *quiet_flag],
+             f"fine-tuning {run.id}")
+    return directory
+
+
+def _sim_options(settings: ClosedLoopSettings, scenes: list[str], quiet: bool) -> list[str]:
+    return ["--agents", settings.agents, "--data", *scenes, "--rollouts", str(settings.rollouts),
+            "--replan-every", str(settings.replan_every), "--seconds", repr(settings.seconds),
+            "--seed", str(settings.seed), "--threads", str(settings.threads), *(["--no-progress"] if quiet else [])]
+
+
+def _calibrate(planner: Path, settings: ClosedLoopSettings, scenes: list[str], directory: Path, quiet: bool) -> dict:
+    """``sim calibrate`` of one planner on the calibration scenes: its calibration.json entry."""
+    path = directory / "calibration.json"
+    if not path.exists():
+        _cli(["sim", "calibrate", "--planner", str(planner), *_sim_options(settings, scenes, quiet),
+              "--offset", "0", "--limit", str(settings.calibration),
+              "--alphas", ",".join(repr(a) for a in settings.alphas), "--target", repr(settings.target),
+              "--out", str(directory)], f"calibrating alpha of {planner}")
+    return read_json(path, "the alpha calibration")["planners"][str(planner)]
+
+
+def _simulate(planner: Path, alpha: float, settings: ClosedLoopSettings, scenes: list[str], directory: Path,
+              quiet: bool) -> dict:
+    """``sim run`` of one planner on the evaluation scenes at ``alpha``: its summary.json."""
+    path = directory / "summary.json"
+    if not path.exists():
+        _cli(["sim", "run", "--planner", str(planner), *_sim_options(settings, scenes, quiet),
+              "--offset", str(settings.calibration), "--limit", str(settings.evaluation), "--alpha", repr(alpha),
+              "--out", str(directory)], f"simulating {planner}")
+    return read_json(path, "the closed-loop summary")
+
+
+def table_row(run, finetune: Path, calibration: dict, summary: dict) -> dict:
+    """One model's row of ``table.csv`` (a :class:`~motionscale.study.inference.ChosenRun`, its
+    fine-tune folder, its calibration entry and its evaluation summary)."""
+    trained = read_json(finetune / "summary.json", "the fine-tune's summary")
+    low, high = summary["eta_ci"]
+    return {"run": run.id, "label": run.label, "layers": run.layers, "width": run.width, "params": run.params,
+            "compute": run.compute, "budget": run.budget, "finetune_flops": trained.get("finetune_flops"),
+            "finetune_loss_av": trained.get("val_loss_av"), "alpha": calibration["alpha"],
+            "scenarios": summary["scenarios"], "failed": summary["failed"], "eta": summary["eta"],
+            "eta_low": low, "eta_high": high, **{k: summary["failures"][k] for k in FAILURE_COLUMNS},
+            **{k: summary["metrics"].get(k) for k in METRIC_COLUMNS}, "finetune": str(finetune)}
+
+
+def wilson_sigma(low: float, high: float, z: float = 1.959964) -> float:
+    """A 1-sigma error for a rate from its 95% Wilson interval: half its width over z. Unlike the
+    binomial sqrt(eta (1 - eta) / n) it is not zero at eta = 0 or 1."""
+    return (high - low) / (2.0 * z)
+
+
+def fit_eta(compute, eta, sigma) -> dict:
+    """``eta = a C^b + eta_inf`` fitted to the models' eta against pretraining compute ``C``,
+    weighted by ``sigma`` (absolute 1-sigma errors): ``{"fit": PowerLawFit.to_dict()}``, or
+    ``{"error": why}`` when there is nothing to fit (fewer than 3 compute values, one eta for
+    all, a degenerate fit). With exactly 3 models the curve passes through them (0 dof)."""
+    from motionscale.scaling.powerlaw import fit_power_law
+
+    c, y, s = (np.asarray(v, np.float64) for v in (compute, eta, sigma))
+    if np.unique(c).size < 3:
+        return {"error": f"{np.unique(c).size} distinct pretraining compute value(s); a power law plus a constant "
+                         "needs 3 or more"}
+    if np.ptp(y) == 0:
+        return {"error": f"eta is {y[0]:g} for every model: no trend to fit"}
+    try:
+        fit = fit_power_law(c, y, s, with_constant=True, covariance="absolute")
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return {"error": f"the fit failed: {exc}"}
+    with np.errstate(all="ignore"):
+        values = fit.to_dict()
+    if not all(math.isfinite(values[k]) for k in ("prefactor", "prefactor_sigma", "exponent", "exponent_sigma",
+                                                   "constant", "constant_sigma")):
+        return {"error": "the fit is degenerate (non-finite parameters or errors)"}
+    return {"fit": values}
+
+
+def _fit_from_rows(rows: list[dict]) -> dict:
+    usable = [r for r in rows if r["eta"] is not None and r["scenarios"]]
+    budgets = {float(r["budget"]) for r in usable}
+    if len(budgets) < 3:
+        # Runs of one band differ in compute only by rounding to whole steps: not a compute trend.
+        return {"error": f"the models come from {len(budgets)} pretraining budget(s); a power law plus a constant "
+                         "needs 3 or more", "models": len(usable)}
+    result = fit_eta([float(r["compute"]) for r in usable], [float(r["eta"]) for r in usable],
+                     [wilson_sigma(float(r["eta_low"]), float(r["eta_high"])) for r in usable])
+    return {**result, "models": len(usable), "x": "pretraining compute C [FLOPs]", "y": "eta (failed share)"}
+
+
+def run_closedloop(study_dir: str | Path, settings: ClosedLoopSettings = ClosedLoopSettings(), *,
+                   runs: list[str] | None = None, sizes: list[str] | None = None, quiet: bool = False) -> dict:
+    """Fine-tune, calibrate and simulate the chosen runs (module doc) and write ``table.csv`` and
+    ``fits.json``; returns their paths, the rows and the fit."""
+    from motionscale.shards.prepare import prepare_again
+    from motionscale.study.ablations import write_table
+    from motionscale.study.inference import select_runs
+    from motionscale.study.runner import study_spec
+
+    study_dir = Path(study_dir)
+    spec = study_spec(study_dir)
+    chosen = select_runs(study_dir, runs, sizes)
+    root = closedloop_dir(study_dir)
+    budget = settings.finetune_flops or min(float(r.budget) for r in select_runs(study_dir, ["all"])) / 10
+    scenes = _scenes(spec, settings, root, quiet)
+    recorded = settings.recorded(budget, scenes)
+    settings_path = root / SETTINGS_JSON
+    if settings_path.exists():
+        saved = read_json(settings_path, "the closed-loop study settings")
+        differing = sorted(k for k in set(saved) | set(recorded) if saved.get(k) != recorded.get(k))
+        if differing:
+            raise ConfigError(f"{root} was made with other settings ({', '.join(differing)}); give the same ones to "
+                              f"resume, or remove {root} to start over")
+    else:
+        write_json(settings_path, recorded)
+    data = {run.data for run in chosen}
+    if len(data) != 1:
+        raise ConfigError(f"the chosen runs were trained on {len(data)} different data folders; choose runs of one")
+    shards = root / "planner_shards"
+    prepare_again(next(iter(data)), shards, lambda config: config.planner(), workers=1, progress=not quiet)
+    rows = []
+    for index, run in enumerate(chosen):
+        if not quiet:
+            print(f"closed loop {index + 1}/{len(chosen)}: {run.label} ({run.id}; {run.reason})", file=sys.stderr)
+        planner = _finetune(run, shards, budget, root / "finetune" / run.id, settings.seed, settings.threads, quiet)
+        calibration = _calibrate(planner, settings, scenes, root / "calibrate" / run.id, quiet)
+        summary = _simulate(planner, calibration["alpha"], settings, scenes, root / "eval" / run.id, quiet)
+        rows.append(table_row(run, planner, calibration, summary))
+    write_table(root / TABLE_CSV, rows)
+    fits = _fit_from_rows(rows)
+    write_json(root / FITS_JSON, fits)
+    return {"table": str(root / TABLE_CSV), "fits_path": str(root / FITS_JSON), "rows": rows, "fits": fits,
+            "finetune_flops": budget}
+
+
+def headline(fits: dict) -> str:
+    """One line: the fitted law with its errors, or why there is none."""
+    if "error" in fits:
+        return f"eta(C) not fitted: {fits['error']}"
+    f = fits["fit"]
+    return (f"eta = {f['prefactor']:.3g} C^({f['exponent']:.3f} ± {f['exponent_sigma']:.3f}) + "
+            f"{f['constant']:.3f} ± {f['constant_sigma']:.3f} over {fits['models']} models ({f['dof']} dof)")
+
+
+def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
+    """eta against pretraining compute with the Wilson intervals, labelled per model, and the fit."""
+    from motionscale.scaling.plots import _pyplot, _save
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    points = sorted(rows, key=lambda r: float(r["compute"]))
+    c = np.array([float(r["compute"]) for r in points])
+    eta = np.array([float(r["eta"]) for r in points])
+    low = np.array([float(r["eta_low"]) for r in points])
+    high = np.array([float(r["eta_high"]) for r in points])
+    ax.errorbar(c, eta, yerr=[eta - low, high - eta], fmt="o", color="C0", capsize=3, label="eta, 95% Wilson interval")
+    for r, x, y in zip(points, c, eta):
+        ax.annotate(r["label"], (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    if "fit" in fits:
+        f = fits["fit"]
+        grid = np.geomspace(c.min() / 1.5, c.max() * 1.5, 100)
+        ax.plot(grid, f["prefactor"] * grid ** f["exponent"] + f["constant"], "-", color="C1",
+                label=headline(fits).split(" over ")[0])
+    ax.set_xscale("log")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("pretraining compute C [FLOPs]")
+    ax.set_ylabel("eta: share of failed scenarios")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
+    """The closed-loop section of the study report from ``DIR/closedloop/`` (None when ``study
+    closedloop`` has not been run): the table per model, the fit and the eta-vs-compute figure."""
+    from motionscale.scaling.table import read_runs
+    from motionscale.study.inference import _cell
+    from motionscale.study.report import _table
+    from motionscale.study.sections import ReportSection
+
+    root = closedloop_dir(study_dir)
+    if not (root / TABLE_CSV).exists():
+        return None
+    table = read_runs(root / TABLE_CSV)
+    rows = [{name: table.raw[name][i] for name in table.raw} for i in range(len(table))]
+    if not rows:
+        return None
+    fits = read_json(root / FITS_JSON, "the closed-loop fit") if (root / FITS_JSON).exists() else _fit_from_rows(rows)
+    settings = read_json(root / SETTINGS_JSON, "the closed-loop study settings")
+    figures_dir = Path(figures_dir)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    figures = tuple(_figure(rows, fits, figures_dir / f"closedloop_eta.{fmt}") for fmt in formats)
+    header = ["model", "run", "N", "pretraining C", "fine-tune FLOPs", "alpha", "scenarios", "failed", "eta (95%)",
+              "collision / more / less", "progress [m]", "logged progress [m]"]
+    body = [[html.escape(r["label"]), html.escape(r["run"]), _cell(r["params"]), _cell(r["compute"]),
+             _cell(r["finetune_flops"]), _cell(r["alpha"]), _cell(r["scenarios"]), _cell(r["failed"]),
+             f"{float(r['eta']):.2f} [{float(r['eta_low']):.2f}, {float(r['eta_high']):.2f}]",
+             " / ".join(str(r[k]) for k in FAILURE_COLUMNS), _cell(r["progress"]), _cell(r["logged_progress"])]
+            for r in rows]
+    text = (f"<p>Each model fine-tuned into a route-conditioned planner on {float(settings['finetune_flops']):.3g} FLOPs "
+            f"(the same for every size), alpha calibrated to a more/less-progress failure ratio of "
+            f"{settings['target']:g} on {settings['calibration']} scenes, then simulated on the next "
+            f"{settings['evaluation']} ({settings['seconds']:g} s, R = {settings['rollouts']}, a replan every "
+            f"{settings['replan_every']} steps, {html.escape(settings['agents'])} agents). eta is the share of failed "
+            f"scenarios (a collision, or progress significantly off the logged driver's). "
+            f"<b>{html.escape(headline(fits))}</b>. From <code>motionscale study closedloop</code> "
+            f"(<code>{html.escape(str(root / TABLE_CSV))}</code>); docs/closedloop.md.</p>")
+    return ReportSection(key="closedloop", title="Closed-loop planning (eta against pretraining compute)",
+                         body_html=text + _table(header, body), figures=figures,
+                         captions={"closedloop_eta": "share of failed closed-loop scenarios against the pretraining "
+                                                     "compute of the fine-tuned planner, with the power law + constant"},
+                         fits=fits)

@@ -1,0 +1,130 @@
+"""`motionscale study closedloop`: the power law + constant of eta against pretraining compute
+recovers known parameters and says when there is nothing to fit; on a tiny trained study the whole
+chain (planner data, fine-tune, calibration, simulation, table, report section) runs, records what
+it did and resumes without redoing it."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motionscale.cli import main
+from motionscale.study.closedloop import (CLOSEDLOOP_DIR, FITS_JSON, SETTINGS_JSON, TABLE_CSV, fit_eta, report_section,
+                                          wilson_sigma)
+from test_study import TINY, _toml
+
+
+def test_fit_recovers_a_known_power_law_plus_constant():
+    compute = np.geomspace(1e11, 1e14, 5)
+    a, b, floor = 8.0, -0.12, 0.1
+    eta = a * compute**b + floor
+    assert eta.min() > floor and eta.max() < 1
+    result = fit_eta(compute, eta, np.full(5, 0.02))
+    fit = result["fit"]
+    assert fit["exponent"] == pytest.approx(b, rel=1e-6)
+    assert fit["constant"] == pytest.approx(floor, abs=1e-6)
+    assert fit["prefactor"] == pytest.approx(a, rel=1e-5)
+    assert fit["dof"] == 2 and fit["exponent_sigma"] > 0
+
+
+def test_fit_errors_grow_with_the_eta_intervals():
+    compute = np.geomspace(1e11, 1e14, 5)
+    eta = 8.0 * compute**-0.12 + 0.1
+    narrow = fit_eta(compute, eta, np.full(5, 0.01))["fit"]
+    wide = fit_eta(compute, eta, np.full(5, 0.05))["fit"]
+    assert wide["exponent_sigma"] == pytest.approx(5 * narrow["exponent_sigma"], rel=1e-6)
+
+
+def test_fit_says_why_when_there_is_nothing_to_fit():
+    assert "distinct" in fit_eta([1e12, 1e12, 2e12], [0.5, 0.4, 0.3], [0.1] * 3)["error"]
+    assert "every model" in fit_eta([1e11, 1e12, 1e13], [1.0, 1.0, 1.0], [0.1] * 3)["error"]
+
+
+def test_wilson_sigma_is_positive_at_zero_and_one_failures():
+    from motionscale.closedloop.outcomes import wilson_interval
+
+    for failed in (0, 24):
+        low, high = wilson_interval(failed, 24, 0.95)
+        assert wilson_sigma(low, high) > 0.02
+
+
+# --- the whole chain on a tiny study ------------------------------------------------------------
+
+CHAIN = ("--synth-scenarios", "3", "--calibration", "1", "--evaluation", "2", "--alphas", "0,1", "--seconds", "2",
+         "--rollouts", "4", "--replan-every", "5", "--finetune-flops", "2e8", "--quiet")
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory) -> Path:
+    """test_study's tiny study (three one-layer models), then `study closedloop --runs all`."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("closedloop")
+    spec = root / "tiny.toml"
+    spec.write_text(_toml({**TINY, "name": "tiny-closedloop"}))
+    study = root / "study"
+    assert main(["study", "run", str(spec), "--out", str(study), "--quiet"]) == 0
+    assert main(["study", "closedloop", str(study), "--runs", "all", *CHAIN]) == 0
+    yield study
+    torch.set_num_threads(threads)
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path) as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.mark.slow  # a tiny study, three fine-tunes and twelve short closed-loop scenarios
+def test_every_model_is_fine_tuned_calibrated_and_simulated(chain):
+    root = chain / CLOSEDLOOP_DIR
+    runs = {row["id"]: row for row in _rows(chain / "runs.csv")}
+    rows = _rows(root / TABLE_CSV)
+    assert sorted(row["run"] for row in rows) == sorted(runs)
+    for row in rows:
+        finetune = json.loads((Path(row["finetune"]) / "summary.json").read_text())
+        # The fine-tune starts from the row's own pretrained run, on the common budget.
+        assert Path(finetune["init_run"]).resolve() == Path(runs[row["run"]]["run_dir"]).resolve()
+        assert finetune["finetune_budget_flops"] == 2e8
+        assert float(row["compute"]) == pytest.approx(float(runs[row["run"]]["compute"]))
+        assert float(row["alpha"]) in (0.0, 1.0)
+        summary = json.loads((root / "eval" / row["run"] / "summary.json").read_text())
+        assert summary["settings"]["alpha"] == float(row["alpha"])
+        assert summary["settings"]["offset"] == 1 and int(row["scenarios"]) == 2
+        assert float(row["eta"]) == pytest.approx(int(row["failed"]) / 2)
+    # One band: every model has the same pretraining budget, so there is no law to fit, and it says so.
+    fits = json.loads((root / FITS_JSON).read_text())
+    assert "error" in fits and fits["models"] == 3
+    # The planner data carry the route input and model the AV alone.
+    manifest = json.loads((root / "planner_shards" / "manifest.json").read_text())
+    assert "route" in json.dumps(manifest["config"]) and manifest["config"]["num_modeled_agents"] == 1
+
+
+@pytest.mark.slow
+def test_a_rerun_redoes_nothing_and_other_settings_are_refused(chain, capsys):
+    root = chain / CLOSEDLOOP_DIR
+    stamps = {p: p.stat().st_mtime_ns for p in root.glob("*/*/summary.json")}
+    assert len(stamps) == 6  # three fine-tunes, three evaluations
+    assert main(["study", "closedloop", str(chain), "--runs", "all", *CHAIN]) == 0
+    assert {p: p.stat().st_mtime_ns for p in root.glob("*/*/summary.json")} == stamps
+    changed = [("0,2" if value == "0,1" else value) for value in CHAIN]
+    capsys.readouterr()
+    assert main(["study", "closedloop", str(chain), "--runs", "all", *changed]) == 2
+    assert "other settings (alphas)" in capsys.readouterr().err
+    saved = json.loads((root / SETTINGS_JSON).read_text())
+    assert saved["alphas"] == [0.0, 1.0]
+
+
+@pytest.mark.slow
+def test_the_report_has_the_closed_loop_section(chain, tmp_path):
+    section = report_section(chain, tmp_path, ("png",))
+    assert section.key == "closedloop" and "not fitted" in section.body_html
+    assert (tmp_path / "closedloop_eta.png").stat().st_size > 0
+    assert main(["study", "report", str(chain), "--bootstrap", "5", "--formats", "png"]) == 0
+    page = (chain / "report" / "report.html").read_text()
+    assert "Closed-loop planning" in page
