@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from motionscale.closedloop.evaluation import CalibrationPoint, choose_alpha
-from motionscale.closedloop.outcomes import (FailureRule, eta_summary, first_collision, kinematic_infeasible,
+from motionscale.closedloop.outcomes import (FailureRule, collision_kind, eta_summary, first_collision,
+                                             kinematic_infeasible,
                                              offroad_steps, scenario_outcome, wilson_interval)
 from motionscale.closedloop.route import arc_length, extend_route, point_at
 from motionscale.closedloop.selection import select_plan
@@ -106,6 +107,50 @@ def test_collision_found_at_the_first_overlapping_step():
     excused[1, 10:20] = True  # the logged AV overlapped it around then too
     assert first_collision(ego, others, valid, excused)[0] == 20
     assert first_collision(ego, others[:1], valid[:1]) == (-1, -1)
+
+
+def _state(x, y, heading, speed, size=(4.5, 2.0, 1.6)):
+    return _track((x, y), heading, speed, steps=1, size=size)[0]
+
+
+def test_collision_kinds_follow_nuplan():
+    ego = _state(0.0, 0.0, 0.0, 10.0)
+    assert collision_kind(ego, _state(4.0, 0.0, 0.0, 5.0)) == "front"  # ego drives into a slower car ahead
+    assert collision_kind(ego, _state(-4.0, 0.0, 0.0, 15.0)) == "rear"  # a faster car runs into the ego
+    assert collision_kind(ego, _state(0.0, 2.0, -np.pi / 2, 5.0)) == "lateral"  # a crossing car hits its side
+    # Side by side along its whole length it touches the front corner too: front, as nuPlan's bumper line.
+    assert collision_kind(ego, _state(0.0, 1.8, 0.0, 9.0)) == "front"
+    assert collision_kind(ego, _state(4.0, 0.0, 0.0, 0.0)) == "other_stopped"
+    assert collision_kind(_state(0.0, 0.0, 0.0, 0.0), _state(-4.0, 0.0, 0.0, 8.0)) == "ego_stopped"
+    # The bumpers turn with the ego: heading +y, a car at +y is in front.
+    assert collision_kind(_state(0.0, 0.0, np.pi / 2, 10.0), _state(0.0, 4.0, np.pi / 2, 5.0)) == "front"
+
+
+def _rear_ended(collisions: str, ego_speed: float = 3.0):
+    """A slow ego (``ego_speed`` m/s) run into from behind by a log car at 10 m/s, 8 m back."""
+    ego = _track((0.0, 0.0), 0.0, ego_speed)
+    chaser = _track((-8.0, 0.0), 0.0, 10.0)[None]
+    return scenario_outcome(scenario_id="s", planner="p", agents="log", alpha=0.0, ego=ego, others=chaser,
+                            others_valid=np.ones(chaser.shape[:2], bool), others_ids=np.arange(1),
+                            logged_ego=ego, excused=np.zeros(chaser.shape[:2], bool), route=extend_route(STRAIGHT),
+                            features=_straight_map(), rule=FailureRule(collisions=collisions), end="completed")
+
+
+def test_being_run_into_is_no_failure_unless_every_contact_counts():
+    excused = _rear_ended("at_fault")
+    assert not excused.failed and not excused.collision and excused.contacts_not_at_fault == 1
+    counted = _rear_ended("any")
+    assert counted.failed and counted.failure == "collision" and counted.collision_kind == "rear"
+    # The same geometry with the ego faster than the car ahead: a front collision, at fault.
+    ego = _track((0.0, 0.0), 0.0, 10.0)
+    ahead = _track((8.0, 0.0), 0.0, 3.0)[None]
+    hit = scenario_outcome(scenario_id="s", planner="p", agents="log", alpha=0.0, ego=ego, others=ahead,
+                           others_valid=np.ones(ahead.shape[:2], bool), others_ids=np.arange(1), logged_ego=ego,
+                           excused=np.zeros(ahead.shape[:2], bool), route=extend_route(STRAIGHT),
+                           features=_straight_map(), rule=FailureRule(), end="completed")
+    assert hit.failure == "collision" and hit.collision_kind == "front" and hit.contacts_not_at_fault == 0
+    with pytest.raises(ConfigError, match="collision rule"):
+        FailureRule(collisions="some")
 
 
 def test_progress_failures_use_the_relative_and_absolute_thresholds():

@@ -25,6 +25,8 @@ HELP = {
     "limit": "simulate at most this many scenes",
     "relative": "a progress differs significantly when it is off the logged driver's by more than this share ...",
     "margin": "... plus this many metres",
+    "collisions": "which collisions fail a scenario: at-fault (those the ego causes, by nuPlan's collision types: "
+                  "not when the ego is stopped or hit on its rear) or any (every contact, as Waymax)",
     "gif": "also draw the first N scenarios: DIR/render/<id>.gif (animation) and <id>.png (key frames)",
     "threads": "torch CPU threads (default 1)",
     "no_progress": "no progress bar",
@@ -45,6 +47,8 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=non_negative_int, default=None, help=HELP["limit"])
     parser.add_argument("--relative", type=float, default=0.2, help=HELP["relative"] + " (default 0.2)")
     parser.add_argument("--margin", type=float, default=5.0, help=HELP["margin"] + " (default 5)")
+    parser.add_argument("--collisions", choices=("at-fault", "any"), default="at-fault",
+                        help=HELP["collisions"] + " (default at-fault)")
     parser.add_argument("--threads", type=int, default=1, help=HELP["threads"])
     parser.add_argument("--no-progress", action="store_true", help=HELP["no_progress"])
 
@@ -62,7 +66,8 @@ def _config(args: argparse.Namespace, alpha: float):
     from motionscale.closedloop.simulator import SimConfig
 
     return SimConfig(seconds=args.seconds, rollouts=args.rollouts, replan_every=args.replan_every, alpha=alpha,
-                     seed=args.seed, rule=FailureRule(relative=args.relative, margin=args.margin))
+                     seed=args.seed, rule=FailureRule(relative=args.relative, margin=args.margin,
+                                                       collisions=args.collisions.replace("-", "_")))
 
 
 def _agents(args: argparse.Namespace):
@@ -107,7 +112,7 @@ def _settings(args: argparse.Namespace, planner: str, alpha: float) -> dict:
     return {"planner": planner, "agents": args.agents, "data": [str(p) for p in args.data], "offset": args.offset,
             "limit": args.limit, "rollouts": args.rollouts, "replan_every": args.replan_every,
             "seconds": args.seconds, "alpha": alpha, "seed": args.seed, "relative": args.relative,
-            "margin": args.margin}
+            "margin": args.margin, "collisions": args.collisions}
 
 
 def _print_summary(summary: dict) -> None:

@@ -7,8 +7,14 @@ Per scenario (:func:`scenario_outcome`), from the executed ego states and the ot
   overlapping the ego at the start step are left out, and so is an overlap with an agent within
   1 s of a step where the *logged* AV overlaps that agent (a box overlap already in the log is no event of the
   policy: SUMO lets cars waiting inside a junction overlap the boxes of turning cars, and 11 of
-  the demo's 48 logs hold one). No other at-fault rule: being run into by a non-reactive log agent
-  counts.
+  the demo's 48 logs hold one). By default only a collision the ego **causes** counts (the
+  report: "the policy causes a collision"), told apart by nuPlan's collision types at the first
+  contact with each agent (:func:`collision_kind`): the ego stopped, or hit on its rear bumper
+  and not its front, is not at fault; hitting a stopped agent, a front contact and a lateral one
+  are (nuPlan excuses a lateral contact unless the ego straddles lanes; here it always counts,
+  the stricter reading). An agent that touched the ego without its fault (a non-reactive log car
+  driving into a slower ego) is then left out of the rest of the scenario. ``collisions="any"``
+  (``sim run --collisions any``) counts every contact, as Waymax's overlap metric.
 - **progress**: metres along the route from the start pose to the last executed pose, beside the
   logged driver's over the same number of steps; **more / less progress** when the policy's
   exceeds ``logged * (1 + relative) + margin`` or falls below ``logged * (1 - relative) - margin``
@@ -46,6 +52,13 @@ from motionscale.metrics.trajectory_types import wrap_angle
 
 STEP_SECONDS = 0.1
 FAILURE_KINDS = ("collision", "more_progress", "less_progress")
+COLLISION_RULES = ("at_fault", "any")
+STOPPED_SPEED = 0.05
+"""m/s: below it an agent is stopped (nuPlan's ``stopped_speed_threshold``)."""
+BUMPER_DEPTH = 0.2
+"""Metres of the ego box's front / rear end that count as its bumper."""
+AT_FAULT_KINDS = ("other_stopped", "front", "lateral")
+"""The :func:`collision_kind` values the ego is at fault for."""
 
 # Waymax KinematicsInfeasibilityMetric and its inverse bicycle model.
 WAYMAX_MAX_ACCEL = 10.4
@@ -66,8 +79,12 @@ class FailureRule:
     margin: float = 5.0
     max_lane_distance: float = 6.0
     """Metres: a box corner farther than this from every lane centre is off-road."""
+    collisions: str = "at_fault"
+    """``at_fault``: only collisions the ego causes fail a scenario (module doc); ``any``: every contact."""
 
     def __post_init__(self) -> None:
+        if self.collisions not in COLLISION_RULES:
+            raise ConfigError(f"the collision rule must be one of {', '.join(COLLISION_RULES)}, got {self.collisions!r}")
         if not 0.0 <= self.relative < 1.0:
             raise ConfigError(f"the relative progress threshold must be in [0, 1), got {self.relative}")
         if not self.margin >= 0.0 or not self.max_lane_distance > 0.0:
@@ -81,6 +98,10 @@ class FailureRule:
         if progress < logged * (1.0 - self.relative) - self.margin:
             return "less_progress"
         return None
+
+    def fails(self, kind: str) -> bool:
+        """Whether a contact of :func:`collision_kind` ``kind`` is a collision that fails the scenario."""
+        return self.collisions == "any" or kind in AT_FAULT_KINDS
 
 
 @dataclass(frozen=True)
@@ -99,6 +120,8 @@ class Outcome:
     collision: bool
     collision_step: int
     collision_track: int
+    collision_kind: str
+    contacts_not_at_fault: int
     progress: float
     logged_progress: float
     offroad: bool
@@ -140,6 +163,51 @@ def first_collision(ego: np.ndarray, others: np.ndarray, valid: np.ndarray,
         return -1, -1
     first = hits[np.argmin(hits[:, 1])]
     return int(first[1]), int(first[0])
+
+
+def _bumper(ego: np.ndarray, sign: float) -> tuple[np.ndarray, float]:
+    """Centre and heading of the front (``sign`` 1) or rear (-1) bumper strip of the ego box."""
+    heading = float(ego[State.HEADING])
+    offset = sign * (float(ego[3]) - BUMPER_DEPTH) / 2.0
+    return ego[State.XY] + offset * np.array([math.cos(heading), math.sin(heading)]), heading
+
+
+def collision_kind(ego: np.ndarray, other: np.ndarray) -> str:
+    """nuPlan's type of a contact between the ego box ``ego [9]`` and another agent's ``other
+    [9]`` at one step: ``ego_stopped`` (the ego slower than :data:`STOPPED_SPEED`),
+    ``other_stopped``, ``front`` (the other box touches the ego's front bumper strip), ``rear``
+    (its rear strip and not the front), ``lateral`` (neither)."""
+    if np.hypot(*ego[State.VELOCITY]) < STOPPED_SPEED:
+        return "ego_stopped"
+    if np.hypot(*other[State.VELOCITY]) < STOPPED_SPEED:
+        return "other_stopped"
+
+    def touches(sign: float) -> bool:
+        centre, heading = _bumper(ego, sign)
+        return bool(boxes_overlap(centre, np.float64(heading), np.float64(BUMPER_DEPTH), ego[4],
+                                  other[State.XY], other[State.HEADING], other[3], other[4]))
+
+    if touches(1.0):
+        return "front"
+    return "rear" if touches(-1.0) else "lateral"
+
+
+def resolve_contacts(ego: np.ndarray, others: np.ndarray, valid: np.ndarray, excused: np.ndarray,
+                     rule: FailureRule) -> tuple[int, int, str, list[tuple[int, int, str]]]:
+    """The first collision that fails the scenario under ``rule`` — ``(step, agent row, kind)``,
+    ``(-1, -1, "")`` when none — and the contacts before it the ego was not at fault for, as
+    ``(step, row, kind)``. ``excused [A, N]`` is updated in place: an agent that touched the ego
+    without its fault is excused from that step on."""
+    contacts = []
+    while True:
+        step, row = first_collision(ego, others, valid, excused)
+        if step < 0:
+            return -1, -1, "", contacts
+        kind = collision_kind(ego[step], others[row, step])
+        if rule.fails(kind):
+            return step, row, kind, contacts
+        excused[row, step:] = True
+        contacts.append((step, row, kind))
 
 
 def box_corners(state: np.ndarray) -> np.ndarray:
@@ -263,9 +331,10 @@ def scenario_outcome(*, scenario_id: str, planner: str, agents: str, alpha: floa
     """The :class:`Outcome` of executed ego states ``ego [N, 9]`` (step 0 = the start), the other
     agents' ``others [A, N, 9]`` / ``others_valid [A, N]`` (track ids ``others_ids``), the
     logged AV's states over the same steps ``logged_ego [N, 9]`` and the logged overlaps
-    ``excused [A, N]`` (:func:`first_collision`)."""
+    ``excused [A, N]`` (:func:`first_collision`); contacts are judged by ``rule``
+    (:func:`resolve_contacts`)."""
     steps = ego.shape[0] - 1
-    step, row = first_collision(ego, others, others_valid, excused)
+    step, row, kind, contacts = resolve_contacts(ego, others, others_valid, np.array(excused, bool), rule)
     start_s = float(arc_length(route, ego[0, State.XY]))
     progress = float(arc_length(route, ego[-1, State.XY])) - start_s
     logged = float(arc_length(route, logged_ego[-1, State.XY])) - start_s
@@ -279,6 +348,7 @@ def scenario_outcome(*, scenario_id: str, planner: str, agents: str, alpha: floa
         scenario_id=scenario_id, planner=planner, agents=agents, alpha=float(alpha), steps=steps,
         seconds=round(steps * STEP_SECONDS, 3), end=end, failed=bool(failure), failure=failure,
         collision=collided, collision_step=step, collision_track=int(others_ids[row]) if collided else -1,
+        collision_kind=kind, contacts_not_at_fault=len(contacts),
         progress=round(progress, 3), logged_progress=round(logged, 3), offroad=bool(off.any()),
         offroad_fraction=round(float(off.mean()), 4),
         kinematic_infeasible_fraction=round(float(infeasible.mean()) if infeasible.size else 0.0, 4),
@@ -312,7 +382,7 @@ def eta_summary(outcomes: list[Outcome], confidence: float = 0.95) -> dict:
         return round(float(np.mean([float(getattr(o, name)) for o in outcomes])), 4) if n else None
 
     metrics = {name: mean(name) for name in (
-        "collision", "offroad", "offroad_fraction", "kinematic_infeasible_fraction", "comfortable", "progress",
+        "collision", "contacts_not_at_fault", "offroad", "offroad_fraction", "kinematic_infeasible_fraction", "comfortable", "progress",
         "logged_progress", "seconds", "max_abs_lon_accel", "max_abs_lat_accel", "max_abs_jerk", "max_abs_yaw_rate")}
     return {"scenarios": n, "failed": failed, "eta": round(failed / n, 4) if n else None,
             "eta_ci": [round(low, 4), round(high, 4)], "confidence": confidence,

@@ -25,7 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
-from motionscale.closedloop.outcomes import FailureRule, Outcome, first_collision, overlaps, scenario_outcome
+from motionscale.closedloop.outcomes import FailureRule, Outcome, overlaps, resolve_contacts, scenario_outcome
 from motionscale.closedloop.route import arc_length, point_at, scene_route
 from motionscale.closedloop.selection import select_plan
 from motionscale.data.scene import Scene, State, Tracks
@@ -165,6 +165,9 @@ class World:
         lo, hi = np.maximum(steps - EXCUSE_STEPS, 0), np.minimum(steps + EXCUSE_STEPS + 1, logged.shape[1])
         self.excused = (counts[:, hi] - counts[:, lo]) > 0
         """``[A - 1, N + 1]``: (agent, step) pairs whose overlap is excused, from the start step."""
+        self.contacts = np.zeros_like(self.excused)
+        """Like :attr:`excused`: agents left out after touching the ego without its fault
+        (:func:`~motionscale.closedloop.outcomes.resolve_contacts`), from that step on."""
         self.cache: dict = {}
         self.plans: list[PlanRecord] = []
         self.record_plans = False
@@ -376,9 +379,12 @@ def run_scenario(log: Scene, planner: Planner, agents: Agents, cfg: SimConfig, *
                 world.write(world.ego, nxt, ego_next)
             world.step = nxt
             with timer.part("check"):
-                pair = [world.start, nxt]
-                hit, _ = first_collision(world.state[world.ego, pair], world.state[others][:, pair],
-                                         world.valid[others][:, pair], world.excused[:, [0, nxt - world.start]])
+                pair, columns = [world.start, nxt], [0, nxt - world.start]
+                hit, _, _, contacts = resolve_contacts(
+                    world.state[world.ego, pair], world.state[others][:, pair], world.valid[others][:, pair],
+                    world.excused[:, columns] | world.contacts[:, columns], cfg.rule)
+                for _, row, _ in contacts:
+                    world.contacts[row, nxt - world.start:] = True
             if hit >= 0:
                 end = "collision"
                 break
