@@ -9,12 +9,12 @@ import pytest
 
 from motionscale.closedloop.evaluation import CalibrationPoint, choose_alpha
 from motionscale.closedloop.outcomes import (FailureRule, collision_kind, eta_summary, first_collision,
-                                             kinematic_infeasible,
-                                             offroad_steps, scenario_outcome, wilson_interval)
-from motionscale.closedloop.route import arc_length, extend_route, point_at
+                                             kinematic_infeasible, offroad_steps, scenario_outcome, wilson_interval)
+from motionscale.closedloop.route import extend_route, point_at
 from motionscale.closedloop.selection import select_plan
 from motionscale.closedloop.simulator import (ConstantVelocityPlanner, LogAgents, LogPlanner, ModelPlanner,
                                               SimConfig, run_scenario, spline_states)
+from motionscale.data.route import arc_length
 from motionscale.data.scene import MapFeatures, MapFeatureType, Scene, State, Tracks
 from motionscale.errors import ConfigError
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from motionscale.cli import main
-from motionscale.data.route import RouteConfig, route_of, scene_route, with_route
+from motionscale.data.route import RouteConfig, arc_length, route_of, scene_route, with_route
 from motionscale.data.scene import LaneType, MapFeatures, MapFeatureType, ObjectType, Scene, State, Tracks
 from motionscale.data.sources import read_scenes
 from motionscale.data.tfrecord import write_records
@@ -58,6 +58,18 @@ def _assert_follows_log(scene: Scene, width: float) -> None:
 @pytest.fixture(scope="module")
 def womd_scenes(womd_scenario_path, womd_scenario_input_path):
     return {s.scenario_id: s for s in read_scenes([womd_scenario_path, womd_scenario_input_path])}
+
+
+def test_arc_length_with_a_heading_takes_the_way_ahead_of_a_u_turn():
+    # Out along +x for 20 m, a 4 m turn, back along -x 4 m to the left: the return leg is nearer a
+    # point at y = 3 but heads the wrong way for an AV heading +x.
+    u_turn = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 4.0], [0.0, 4.0]])
+    point = np.array([10.0, 3.0])
+    assert float(arc_length(u_turn, point)) == pytest.approx(34.0)  # nearest of all: the return leg
+    assert float(arc_length(u_turn, point, heading=0.0)) == pytest.approx(10.0)
+    assert float(arc_length(u_turn, point, heading=math.pi)) == pytest.approx(34.0)
+    many = arc_length(u_turn, np.array([[[5.0, -1.0], [15.0, 0.5]]]), heading=0.0)
+    assert many.shape == (1, 2) and many[0].tolist() == pytest.approx([5.0, 15.0])
 
 
 def test_womd_route_follows_the_lanes_the_logged_av_drove(womd_scenes):

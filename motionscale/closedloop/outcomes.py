@@ -44,7 +44,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from motionscale.closedloop.route import arc_length
+from motionscale.data.route import arc_length
 from motionscale.data.scene import MapFeatures, MapFeatureType, State
 from motionscale.errors import ConfigError
 from motionscale.metrics.boxes import boxes_overlap

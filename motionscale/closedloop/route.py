@@ -7,7 +7,7 @@ last direction by :data:`EXTENSION` metres, so a policy that drives farther than
 still has a route to progress along.
 
 Progress along a route is the arc length of the route point nearest to a position
-(:func:`arc_length`); the progress of a trajectory is the arc length of its last point minus
+(:func:`motionscale.data.route.arc_length`); the progress of a trajectory is the arc length of its last point minus
 that of its start.
 """
 
@@ -36,34 +36,6 @@ def extend_route(points: np.ndarray, extension: float = EXTENSION) -> np.ndarray
     direction = steps[moving[-1]] if moving.size else np.array([1.0, 0.0])
     direction = direction / np.hypot(*direction)
     return np.concatenate([points, points[-1:] + extension * direction[None]])
-
-
-def arc_length(route: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Arc length along ``route [P, 2]`` of the route point nearest to each of ``points [..., 2]``
-    (projection onto the nearest segment), ``[...]``."""
-    route = np.asarray(route, np.float64)
-    points = np.asarray(points, np.float64)
-    start, seg = route[:-1], np.diff(route, axis=0)
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    cumulative = polyline_length(route)[:-1]
-    flat = points.reshape(-1, 2)
-    # Only segments that can hold a nearest point: no point's nearest segment is farther than the
-    # route vertex nearest the points' box centre is from the farthest point, so segments whose box
-    # misses the points' box grown by that distance are left out (the same answer, at a fraction
-    # of the cost on a long route).
-    lo, hi = flat.min(axis=0), flat.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    reach = float(np.sqrt(((route - centre) ** 2).sum(-1)).min() + np.hypot(*(hi - lo)) / 2)
-    lo, hi = lo - reach, hi + reach
-    ends = start + seg
-    near = np.flatnonzero(np.all((np.minimum(start, ends) <= hi) & (np.maximum(start, ends) >= lo), axis=1))
-    start, seg, length, cumulative = start[near], seg[near], length[near], cumulative[near]
-    rel = flat[:, None, :] - start[None]
-    u = np.clip((rel * seg[None]).sum(-1) / np.maximum(length, 1e-12) ** 2, 0.0, 1.0)
-    gap = rel - u[..., None] * seg[None]
-    nearest = np.argmin((gap ** 2).sum(-1), axis=1)
-    s = cumulative[nearest] + u[np.arange(flat.shape[0]), nearest] * length[nearest]
-    return s.reshape(points.shape[:-1])
 
 
 def point_at(route: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

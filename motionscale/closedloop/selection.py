@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from motionscale.closedloop.route import arc_length
+from motionscale.data.route import arc_length
 from motionscale.errors import ConfigError
 
 

@@ -26,8 +26,9 @@ from typing import Protocol
 import numpy as np
 
 from motionscale.closedloop.outcomes import FailureRule, Outcome, overlaps, resolve_contacts, scenario_outcome
-from motionscale.closedloop.route import arc_length, point_at, scene_route
+from motionscale.closedloop.route import point_at, scene_route
 from motionscale.closedloop.selection import select_plan
+from motionscale.data.route import arc_length
 from motionscale.data.scene import Scene, State, Tracks
 from motionscale.errors import ConfigError, DataError
 

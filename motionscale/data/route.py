@@ -236,7 +236,7 @@ def scene_route(scene: Scene, config: RouteConfig = RouteConfig()) -> Route:
     speeds = np.hypot(*scene.tracks.state[av][scene.tracks.valid[av]][:, State.VELOCITY].T)
     ahead = max(config.min_ahead_m, config.horizon_s * float(speeds.max(initial=0.0)))
     current = min(int(np.searchsorted(steps, scene.current_index, side="right")) - 1, steps.size - 1)
-    reach = foot_arc(points, xyz[max(current, 0), :2]) + ahead  # arc length the route must reach
+    reach = float(arc_length(points, xyz[max(current, 0), :2])) + ahead  # arc length the route must reach
 
     extended = 0
     while last_lane >= 0 and polyline_length(points)[-1] < reach and extended < MAX_EXTENSION_LANES:
@@ -260,18 +260,37 @@ def scene_route(scene: Scene, config: RouteConfig = RouteConfig()) -> Route:
     return Route(points=points, source="lanes" if use_lanes else "path", lane_ids=ids)
 
 
-def foot_arc(points: np.ndarray, xy: np.ndarray, heading: float | None = None) -> float:
-    """Arc length along the polyline ``points [P, 2 or 3]`` of its point nearest ``xy``; with a
-    ``heading``, among the chords heading within 90 degrees of it (so a route that comes back
-    on the other side of the road is not taken for the way ahead), the nearest of all when none does."""
-    a, chord = points[:-1, :2], np.diff(points[:, :2], axis=0)
+def arc_length(polyline: np.ndarray, xy: np.ndarray, heading: float | None = None) -> np.ndarray:
+    """Arc length along ``polyline [P, 2 or 3]`` of its point nearest each of ``xy [..., 2]`` (the
+    projection onto the nearest chord), ``[...]``. With a ``heading``, only chords heading within
+    90 degrees of it are candidates (so a route that comes back on the other side of the road is
+    not taken for the way ahead), all of them when none does."""
+    polyline = np.asarray(polyline, np.float64)[:, :2]
+    xy = np.asarray(xy, np.float64)
+    flat = xy.reshape(-1, 2)
+    start, chord = polyline[:-1], np.diff(polyline, axis=0)
     if chord.shape[0] == 0:
-        return 0.0
-    length2 = np.maximum((chord**2).sum(axis=1), 1e-12)
-    t = np.clip(((xy - a) * chord).sum(axis=1) / length2, 0.0, 1.0)
-    distance = np.hypot(*(a + t[:, None] * chord - xy).T)
+        return np.zeros(xy.shape[:-1])
+    length = np.hypot(chord[:, 0], chord[:, 1])
+    cumulative = polyline_length(polyline)[:-1]
     if heading is not None:
         ahead = chord @ np.array([math.cos(heading), math.sin(heading)]) > 0
-        distance = np.where(ahead, distance, np.inf) if ahead.any() else distance
-    k = int(np.argmin(distance))
-    return float(polyline_length(points)[k] + t[k] * math.sqrt(length2[k]))
+        keep = np.flatnonzero(ahead) if ahead.any() else np.arange(chord.shape[0])
+    else:
+        # Only chords that can hold a nearest point: none is farther than the vertex nearest the
+        # points' box centre is from the farthest point, so chords whose box misses the points'
+        # box grown by that distance are left out (the same answer, a fraction of the cost on a
+        # long route).
+        lo, hi = flat.min(axis=0), flat.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        reach = float(np.sqrt(((polyline - centre) ** 2).sum(-1)).min() + np.hypot(*(hi - lo)) / 2)
+        lo, hi = lo - reach, hi + reach
+        ends = start + chord
+        keep = np.flatnonzero(np.all((np.minimum(start, ends) <= hi) & (np.maximum(start, ends) >= lo), axis=1))
+    start, chord, length, cumulative = start[keep], chord[keep], length[keep], cumulative[keep]
+    rel = flat[:, None, :] - start[None]
+    u = np.clip((rel * chord[None]).sum(-1) / np.maximum(length, 1e-12) ** 2, 0.0, 1.0)
+    gap = rel - u[..., None] * chord[None]
+    nearest = np.argmin((gap ** 2).sum(-1), axis=1)
+    s = cumulative[nearest] + u[np.arange(flat.shape[0]), nearest] * length[nearest]
+    return s.reshape(xy.shape[:-1])

@@ -348,16 +348,16 @@ def traffic_lights(ctx: FrameContext) -> Modality:
 def route(ctx: FrameContext) -> Modality:
     """Planning route ``[S_route, 1, 10]``: the scene's route (:func:`motionscale.data.route.route_of`,
     derived once per scene and cached) cut into chords of ``route_segment_length`` metres, in
-    path order from the AV's foot point on it (:func:`motionscale.data.route.foot_arc` with the
+    path order from the AV's foot point on it (:func:`motionscale.data.route.arc_length` with the
     AV's heading); rows past the route's end are padding."""
-    from motionscale.data.route import foot_arc, polyline_length, route_of
+    from motionscale.data.route import arc_length, polyline_length, route_of
 
     config = ctx.config
     if "route" not in ctx.cache:
         points = route_of(ctx.scene).points
         ctx.cache["route"] = (points, polyline_length(points))
     points, arc = ctx.cache["route"]
-    foot = foot_arc(points, ctx.origin[:2], ctx.heading)
+    foot = float(arc_length(points, ctx.origin[:2], ctx.heading))
     cuts = np.minimum(foot + config.route_segment_length * np.arange(config.max_route_segments + 1), arc[-1])
     xyz = ctx.points(np.stack([np.interp(cuts, arc, points[:, c]) for c in range(3)], axis=1))
     seg_start, seg_end = xyz[:-1], xyz[1:]
