@@ -43,8 +43,9 @@ def _full_sort_top_p(logits, top_p, uniform):
 
 
 @pytest.mark.parametrize("top_p", [0.5, 0.95])
-def test_top_p_equals_the_full_sort_whether_the_nucleus_fits_the_candidates_or_not(top_p):
-    # Peaked rows (nucleus inside the top candidates), flat rows (it is not) and both in one batch.
+def test_top_p_on_cpu_gives_the_tokens_of_the_full_sort(top_p):
+    # Peaked rows (a nucleus of a few tokens), flat rows (most of the vocabulary) and both mixed;
+    # the CPU path sorts probabilities without their permutation and must land on the same token.
     g = torch.Generator().manual_seed(3)
     scale = torch.cat([torch.full((300,), 12.0), torch.full((300,), 0.3), torch.rand(400, generator=g) * 12])
     for rows in (slice(0, 300), slice(300, 600), slice(0, 1000)):

@@ -119,10 +119,11 @@ class ModelPredictor:
         first, self.examples_drawn = self.examples_drawn, self.examples_drawn + batch.size
         generators = [torch.Generator(device=self.device).manual_seed(example_seed(self.seed, first + b))
                       for b in range(batch.size)]
-        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n, self.sampling, generators, log_likelihood=True)
-                 for n in chunks]
-        tokens, total = (torch.cat([part[i] for part in parts], dim=1) for i in range(2))
-        return (tokens, total) if log_likelihood else tokens
+        parts = [sample_rollouts(self.model, batch.scene, batch.agents, n, self.sampling, generators,
+                                 log_likelihood=log_likelihood) for n in chunks]
+        if not log_likelihood:
+            return torch.cat(parts, dim=1)
+        return tuple(torch.cat([part[i] for part in parts], dim=1) for i in range(2))
 
     def rollouts_world(self, arrays: dict[str, np.ndarray], rollouts: int | None = None) -> np.ndarray:
         """World positions ``[B, R, M, T, 2]`` of freshly sampled rollouts (``rollouts`` of them,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -26,12 +27,6 @@ class SamplingConfig:
             raise ConfigError(f"sampling.temperature must be > 0, got {self.temperature}")
 
 
-NUCLEUS_CANDIDATES = 32
-"""Tokens looked at first for the nucleus: a top-32 selection costs ~1/8 of sorting a 169-token
-vocabulary on CPU, and a trained model's nucleus nearly always lies inside it; rows whose top 32
-hold less than ``top_p`` are sorted in full, so the result is the same either way."""
-
-
 def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator | None = None,
                  uniform: Tensor | None = None) -> Tensor:
     """One token per row of ``logits [..., V]`` from the smallest set whose probability >= top_p.
@@ -48,24 +43,28 @@ def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator
         uniform = torch.rand(probs.shape[0], generator=generator, device=probs.device)
     uniform = uniform.reshape(-1).to(probs.dtype)
     if cfg.top_p >= 1.0:
-        return _invert_cdf(probs, None, uniform).view(logits.shape[:-1])
-    candidates = min(NUCLEUS_CANDIDATES, probs.shape[-1])
-    top, order = probs.topk(candidates, dim=-1)
-    # The nucleus lies in the top k when the mass before token k + 1 (the top k's) reaches top_p;
-    # the same sequential cumsum as the full sort's, so the test agrees with it to the last bit.
-    inside = top.cumsum(dim=-1)[:, -1] >= cfg.top_p
-    if bool(inside.all()):
-        return _invert_cdf(_nucleus(top, cfg.top_p), order, uniform).view(logits.shape[:-1])
-    if not bool(inside.any()):
+        tokens = _invert_cdf(probs, None, uniform)
+    elif probs.device.type == "cpu":
+        tokens = torch.from_numpy(_nucleus_token_cpu(probs.numpy(), cfg.top_p, uniform.numpy()))
+    else:
         ranked, order = probs.sort(dim=-1, descending=True)
-        return _invert_cdf(_nucleus(ranked, cfg.top_p), order, uniform).view(logits.shape[:-1])
-    tokens = torch.empty(probs.shape[0], dtype=torch.long, device=probs.device)
-    rows = inside.nonzero()[:, 0]
-    tokens[rows] = _invert_cdf(_nucleus(top[rows], cfg.top_p), order[rows], uniform[rows])
-    rows = (~inside).nonzero()[:, 0]
-    ranked, full_order = probs[rows].sort(dim=-1, descending=True)
-    tokens[rows] = _invert_cdf(_nucleus(ranked, cfg.top_p), full_order, uniform[rows])
+        tokens = _invert_cdf(_nucleus(ranked, cfg.top_p), order, uniform)
     return tokens.view(logits.shape[:-1])
+
+
+def _nucleus_token_cpu(probs: np.ndarray, top_p: float, uniform: np.ndarray) -> np.ndarray:
+    """The nucleus rule of :func:`top_p_sample` on CPU arrays ``probs [N, V]``, ``uniform [N]``.
+
+    ``torch.sort`` always computes the permutation, and at V = 169 that costs ~18x numpy's
+    values-only sort; so the probabilities are sorted alone, the CDF is inverted on them, and the
+    token is the one holding the sampled probability (the lowest index among exact ties, where a
+    sort's order is arbitrary anyway)."""
+    ranked = np.sort(probs, axis=-1)[:, ::-1]
+    kept = np.where(np.cumsum(ranked, axis=-1) - ranked < top_p, ranked, 0.0).astype(probs.dtype)
+    cdf = np.cumsum(kept, axis=-1)
+    index = np.minimum((cdf <= uniform[:, None] * cdf[:, -1:]).sum(axis=-1), probs.shape[-1] - 1)
+    value = ranked[np.arange(probs.shape[0]), index]
+    return np.argmax(probs == value[:, None], axis=-1)
 
 
 def _nucleus(ranked: Tensor, top_p: float) -> Tensor:
