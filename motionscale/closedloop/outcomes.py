@@ -382,7 +382,8 @@ def eta_summary(outcomes: list[Outcome], confidence: float = 0.95) -> dict:
         return round(float(np.mean([float(getattr(o, name)) for o in outcomes])), 4) if n else None
 
     metrics = {name: mean(name) for name in (
-        "collision", "contacts_not_at_fault", "offroad", "offroad_fraction", "kinematic_infeasible_fraction", "comfortable", "progress",
+        "collision", "contacts_not_at_fault", "offroad", "offroad_fraction", "kinematic_infeasible_fraction",
+        "comfortable", "progress",
         "logged_progress", "seconds", "max_abs_lon_accel", "max_abs_lat_accel", "max_abs_jerk", "max_abs_yaw_rate")}
     return {"scenarios": n, "failed": failed, "eta": round(failed / n, 4) if n else None,
             "eta_ci": [round(low, 4), round(high, 4)], "confidence": confidence,

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import html
 import math
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -252,7 +253,8 @@ def run_closedloop(study_dir: str | Path, settings: ClosedLoopSettings = ClosedL
     if len(data) != 1:
         raise ConfigError(f"the chosen runs were trained on {len(data)} different data folders; choose runs of one")
     shards = root / "planner_shards"
-    prepare_again(next(iter(data)), shards, lambda config: config.planner(), workers=1, progress=not quiet)
+    workers = spec.data.workers or os.cpu_count() or 1
+    prepare_again(next(iter(data)), shards, lambda config: config.planner(), workers=workers, progress=not quiet)
     rows = []
     for index, run in enumerate(chosen):
         if not quiet:
