@@ -126,15 +126,11 @@ def _figure(rows: list[dict], path: Path) -> Path:
 def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
     """The scene-reliance section of the study report from ``DIR/ablations/`` (None when ``study
     ablations`` has not been run): the loss per ablation and run, and the figure."""
-    from motionscale.scaling.table import read_runs
     from motionscale.study.report import _table
-    from motionscale.study.sections import ReportSection
+    from motionscale.study.sections import ReportSection, read_rows
 
     root = Path(study_dir) / ABLATIONS_DIR
-    if not (root / TABLE_CSV).exists():
-        return None
-    table = read_runs(root / TABLE_CSV)
-    rows = [{name: table.raw[name][i] for name in table.raw} for i in range(len(table))]
+    rows = read_rows(root / TABLE_CSV)
     if not rows:
         return None
     figures_dir = Path(figures_dir)

@@ -310,16 +310,12 @@ def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
 def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
     """The closed-loop section of the study report from ``DIR/closedloop/`` (None when ``study
     closedloop`` has not been run): the table per model, the fit and the eta-vs-compute figure."""
-    from motionscale.scaling.table import read_runs
     from motionscale.study.inference import _cell
     from motionscale.study.report import _table
-    from motionscale.study.sections import ReportSection
+    from motionscale.study.sections import ReportSection, read_rows
 
     root = closedloop_dir(study_dir)
-    if not (root / TABLE_CSV).exists():
-        return None
-    table = read_runs(root / TABLE_CSV)
-    rows = [{name: table.raw[name][i] for name in table.raw} for i in range(len(table))]
+    rows = read_rows(root / TABLE_CSV)
     if not rows:
         return None
     fits = read_json(root / FITS_JSON, "the closed-loop fit") if (root / FITS_JSON).exists() else _fit_from_rows(rows)

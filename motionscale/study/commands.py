@@ -180,14 +180,20 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _listed(text: str, option: str, cast) -> tuple:
+    """The comma-separated values of ``option`` as ``cast`` (int or float)."""
+    try:
+        return tuple(cast(part) for part in text.split(","))
+    except ValueError:
+        kind = "counts" if cast is int else "numbers"
+        raise ConfigError(f"{option}: expected comma-separated {kind}, got {text!r}") from None
+
+
 def _inference(args: argparse.Namespace) -> int:
     from motionscale.study.inference import InferenceSettings, run_inference
 
     study_dir = _study_dir(args)
-    try:
-        rollouts = tuple(int(part) for part in args.rollouts.split(","))
-    except ValueError:
-        raise ConfigError(f"--rollouts: expected comma-separated counts, got {args.rollouts!r}") from None
+    rollouts = _listed(args.rollouts, "--rollouts", int)
     settings = InferenceSettings(rollouts=rollouts, modes=args.modes, max_examples=args.max_examples,
                                  seed=args.seed, batch=args.batch, memory_mb=args.memory_mb, threads=args.threads,
                                  device=args.device)
@@ -225,10 +231,7 @@ def _closedloop(args: argparse.Namespace) -> int:
     from motionscale.study.closedloop import ClosedLoopSettings, headline, run_closedloop
 
     study_dir = _study_dir(args)
-    try:
-        alphas = tuple(float(part) for part in args.alphas.split(","))
-    except ValueError:
-        raise ConfigError(f"--alphas: expected comma-separated numbers, got {args.alphas!r}") from None
+    alphas = _listed(args.alphas, "--alphas", float)
     settings = ClosedLoopSettings(
         finetune_flops=args.finetune_flops, scenes=tuple(args.scenes or ()), synth_scenarios=args.synth_scenarios,
         calibration=args.calibration, evaluation=args.evaluation, alphas=alphas, target=args.target,

@@ -54,6 +54,17 @@ def section_html(section: ReportSection) -> str:
     return f"<h2>{html.escape(section.title)}</h2>{section.body_html}{figures}"
 
 
+def read_rows(path: Path) -> list[dict]:
+    """The rows of an analysis' CSV table (written with ``scaling.table.write_runs_csv``) as dicts
+    of column -> raw value; empty when the file does not exist."""
+    from motionscale.scaling.table import read_runs
+
+    if not Path(path).exists():
+        return []
+    table = read_runs(path)
+    return [{name: table.raw[name][i] for name in table.raw} for i in range(len(table))]
+
+
 def collect_sections(study_dir: Path, figures_dir: Path, formats: tuple[str, ...],
                      modules: tuple[str, ...] = SECTION_MODULES) -> list[ReportSection]:
     """The sections of every analysis that has results in ``study_dir``, in ``modules`` order."""
