@@ -71,6 +71,8 @@ class ClosedLoopSettings:
     target: float = 1.0
     """The more/less-progress failure ratio every model's alpha is calibrated to."""
     agents: str = "log"
+    collisions: str = "at-fault"
+    """Which collisions fail a scenario (``sim run --collisions``): at-fault or any."""
     rollouts: int = 64
     replan_every: int = 5
     seconds: float = 30.0
@@ -85,6 +87,8 @@ class ClosedLoopSettings:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if not self.alphas:
             raise ConfigError("--alphas: give at least one alpha")
+        if self.collisions not in ("at-fault", "any"):
+            raise ConfigError(f"--collisions must be at-fault or any, got {self.collisions!r}")
         if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
             raise ConfigError(f"--synth-scenarios {self.synth_scenarios} is fewer than --calibration "
                               f"{self.calibration} + --evaluation {self.evaluation}")
@@ -141,7 +145,8 @@ def _finetune(run, shards: Path, budget: float, directory: Path, seed: int, thre
 
 
 def _sim_options(settings: ClosedLoopSettings, scenes: list[str], quiet: bool) -> list[str]:
-    return ["--agents", settings.agents, "--data", *scenes, "--rollouts", str(settings.rollouts),
+    return ["--agents", settings.agents, "--collisions", settings.collisions, "--data", *scenes,
+            "--rollouts", str(settings.rollouts),
             "--replan-every", str(settings.replan_every), "--seconds", repr(settings.seconds),
             "--seed", str(settings.seed), "--threads", str(settings.threads), *(["--no-progress"] if quiet else [])]
 
@@ -335,7 +340,8 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
             f"{settings['target']:g} on {settings['calibration']} scenes, then simulated on the next "
             f"{settings['evaluation']} ({settings['seconds']:g} s, R = {settings['rollouts']}, a replan every "
             f"{settings['replan_every']} steps, {html.escape(settings['agents'])} agents). eta is the share of failed "
-            f"scenarios (a collision, or progress significantly off the logged driver's). "
+            f"scenarios ({'an at-fault' if settings.get('collisions') == 'at-fault' else 'a'} collision, or progress "
+            f"significantly off the logged driver's). "
             f"<b>{html.escape(headline(fits))}</b>. From <code>motionscale study closedloop</code> "
             f"(<code>{html.escape(str(root / TABLE_CSV))}</code>); docs/closedloop.md.</p>")
     return ReportSection(key="closedloop", title="Closed-loop planning (eta against pretraining compute)",

@@ -235,8 +235,8 @@ def _closedloop(args: argparse.Namespace) -> int:
     settings = ClosedLoopSettings(
         finetune_flops=args.finetune_flops, scenes=tuple(args.scenes or ()), synth_scenarios=args.synth_scenarios,
         calibration=args.calibration, evaluation=args.evaluation, alphas=alphas, target=args.target,
-        agents=args.agents, rollouts=args.rollouts, replan_every=args.replan_every, seconds=args.seconds,
-        seed=args.seed, threads=args.threads)
+        agents=args.agents, collisions=args.collisions, rollouts=args.rollouts, replan_every=args.replan_every,
+        seconds=args.seconds, seed=args.seed, threads=args.threads)
     result = run_closedloop(study_dir, settings, runs=args.runs.split(",") if args.runs else None,
                             sizes=args.sizes.split(",") if args.sizes else None, quiet=args.quiet)
     for row in result["rows"]:
@@ -381,6 +381,8 @@ def register(subparsers) -> None:
     closedloop.add_argument("--alphas", default="0,0.5,1,2", help="alphas to calibrate over (0,0.5,1,2)")
     closedloop.add_argument("--target", type=float, default=1.0, help="more/less-progress failure ratio to meet (1)")
     closedloop.add_argument("--agents", default="log", help="other agents: log, sumo or model:RUN (log)")
+    closedloop.add_argument("--collisions", choices=("at-fault", "any"), default="at-fault",
+                            help="which collisions fail a scenario: those the ego causes, or every contact (at-fault)")
     closedloop.add_argument("--rollouts", type=int, default=64, help="ego rollouts per replan (64; the report: 128)")
     closedloop.add_argument("--replan-every", type=int, default=5,
                             help="0.1 s steps between replans (5, i.e. 2 Hz; the report: 1)")
