@@ -112,11 +112,26 @@ def test_default_is_the_run_nearest_each_bands_vertex(study):
     [band] = isoflop_from_table(read_runs(study / "runs.csv")).bands
     assert len(chosen) == 1
     params = [float(p) for p in read_runs(study / "runs.csv").raw["params"]]
-    if band.x_opt is None:
+    if band.x_opt is None or {"non_positive_curvature", "vertex_outside_range"} & set(band.flags):
         assert "lowest validation loss" in chosen[0].reason
     else:
         assert chosen[0].params == min(params, key=lambda p: abs(np.log(p / band.x_opt)))
         assert "iso-FLOP vertex" in chosen[0].reason
+
+
+def test_a_band_without_a_bracketed_minimum_gives_its_lowest_loss_run():
+    from motionscale.study.inference import _optimal
+
+    def band(budget, params, losses):
+        return [{"params": n, "examples": budget / (6 * n), "compute": budget, "loss": loss, "band": budget}
+                for n, loss in zip(params, losses)]
+
+    # 1e12: loss rises with N and bends down (concave): its vertex is a maximum beyond the range.
+    # 4e12: a convex band with its minimum at the middle size.
+    rows = band(1e12, [1e4, 2e4, 5e4], [1.20, 1.24, 1.28]) + band(4e12, [1e4, 3e4, 9e4], [1.20, 1.10, 1.21])
+    (low, low_reason), (high, high_reason) = _optimal(rows)
+    assert low["params"] == 1e4 and "lowest validation loss" in low_reason and "no minimum bracketed" in low_reason
+    assert high["params"] == 3e4 and "iso-FLOP vertex" in high_reason
 
 
 @pytest.mark.slow  # the tiny study: about a minute of training and sampling

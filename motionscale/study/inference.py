@@ -117,8 +117,9 @@ def _finished(study_dir: Path) -> list[dict]:
 
 
 def _optimal(done: list[dict]) -> list[tuple[dict, str]]:
-    """Per budget, the run nearest the iso-FLOP vertex of the validation loss in ln N."""
-    from motionscale.scaling.isoflop import isoflop_from_table
+    """Per budget, the run nearest the iso-FLOP vertex of the validation loss in ln N, or the
+    band's lowest-loss run where the vertex is no minimum inside its sizes."""
+    from motionscale.scaling.isoflop import NON_POSITIVE_CURVATURE, VERTEX_OUTSIDE_RANGE, isoflop_from_table
     from motionscale.scaling.table import RunsTable
 
     rows = [r for r in done if r.get("loss") is not None and math.isfinite(float(r["loss"]))]
@@ -128,9 +129,13 @@ def _optimal(done: list[dict]) -> list[tuple[dict, str]]:
     picks = []
     for band in isoflop_from_table(table).bands:
         members = [rows[i] for i in band.rows]
-        if band.x_opt is None:
+        # A vertex picks a run only when it is a minimum inside the sizes run: a concave band's
+        # vertex is its worst point, and one beyond the range says the optimum was not bracketed.
+        unbracketed = {NON_POSITIVE_CURVATURE, VERTEX_OUTSIDE_RANGE} & set(band.flags)
+        if band.x_opt is None or unbracketed:
             best = min(members, key=lambda r: float(r["loss"]))
-            picks.append((best, f"lowest validation loss of band C = {band.compute:.3g} (no iso-FLOP vertex: "
+            why = "no iso-FLOP vertex" if band.x_opt is None else "no minimum bracketed"
+            picks.append((best, f"lowest validation loss of band C = {band.compute:.3g} ({why}: "
                                 f"{', '.join(band.flags)})"))
             continue
         best = min(members, key=lambda r: abs(math.log(float(r["params"]) / band.x_opt)))
