@@ -297,7 +297,9 @@ def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
     high = np.array([float(r["eta_high"]) for r in points])
     ax.errorbar(c, eta, yerr=[eta - low, high - eta], fmt="o", color="C0", capsize=3, label="eta, 95% Wilson interval")
     for r, x, y in zip(points, c, eta):
-        ax.annotate(r["label"], (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
+        # Below the point near the top, where a label above would leave the axes.
+        ax.annotate(r["label"], (x, y), textcoords="offset points", xytext=(5, -12 if y > 0.9 else 5), fontsize=8)
+    ax.margins(x=0.12)
     if "fit" in fits:
         f = fits["fit"]
         grid = np.geomspace(c.min() / 1.5, c.max() * 1.5, 100)
