@@ -84,11 +84,16 @@ def test_padded_agents_do_not_influence_real_ones(model, batch):
     assert torch.isfinite(b).all()
 
 
+@pytest.mark.parametrize("padded", [True, False])
 @pytest.mark.parametrize("rollouts", [1, 3])
-def test_kv_cache_matches_full_forward(model, batch, rollouts):
+def test_kv_cache_matches_full_forward(model, batch, rollouts, padded):
+    # Padded slots take the staircase mask; with every slot filled the decode skips the mask.
     scene, agents, tokens = batch
     valid = agents.valid.clone()
-    valid[1, 2:] = False
+    if padded:
+        valid[1, 2:] = False
+    else:
+        valid[:] = True
     agents = dataclasses.replace(agents, valid=valid)
     with torch.no_grad():
         full = model(scene, agents, tokens).repeat_interleave(rollouts, dim=0)
