@@ -137,7 +137,7 @@ def _rear_ended(collisions: str, ego_speed: float = 3.0):
 
 
 def test_being_run_into_is_no_failure_unless_every_contact_counts():
-    excused = _rear_ended("at_fault")
+    excused = _rear_ended("at-fault")
     assert not excused.failed and not excused.collision and excused.contacts_not_at_fault == 1
     counted = _rear_ended("any")
     assert counted.failed and counted.failure == "collision" and counted.collision_kind == "rear"

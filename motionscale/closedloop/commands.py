@@ -35,6 +35,7 @@ HELP = {
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
     from motionscale.cli import non_negative_int
+    from motionscale.closedloop.outcomes import COLLISION_RULES
 
     parser.add_argument("--agents", default="log", help=HELP["agents"])
     parser.add_argument("--data", nargs="+", required=True, metavar="PATH", help=HELP["data"])
@@ -47,7 +48,7 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=non_negative_int, default=None, help=HELP["limit"])
     parser.add_argument("--relative", type=float, default=0.2, help=HELP["relative"] + " (default 0.2)")
     parser.add_argument("--margin", type=float, default=5.0, help=HELP["margin"] + " (default 5)")
-    parser.add_argument("--collisions", choices=("at-fault", "any"), default="at-fault",
+    parser.add_argument("--collisions", choices=COLLISION_RULES, default="at-fault",
                         help=HELP["collisions"] + " (default at-fault)")
     parser.add_argument("--threads", type=int, default=1, help=HELP["threads"])
     parser.add_argument("--no-progress", action="store_true", help=HELP["no_progress"])
@@ -67,7 +68,7 @@ def _config(args: argparse.Namespace, alpha: float):
 
     return SimConfig(seconds=args.seconds, rollouts=args.rollouts, replan_every=args.replan_every, alpha=alpha,
                      seed=args.seed, rule=FailureRule(relative=args.relative, margin=args.margin,
-                                                       collisions=args.collisions.replace("-", "_")))
+                                                       collisions=args.collisions))
 
 
 def _agents(args: argparse.Namespace):

@@ -52,7 +52,7 @@ from motionscale.metrics.trajectory_types import wrap_angle
 
 STEP_SECONDS = 0.1
 FAILURE_KINDS = ("collision", "more_progress", "less_progress")
-COLLISION_RULES = ("at_fault", "any")
+COLLISION_RULES = ("at-fault", "any")
 STOPPED_SPEED = 0.05
 """m/s: below it an agent is stopped (nuPlan's ``stopped_speed_threshold``)."""
 BUMPER_DEPTH = 0.2
@@ -79,8 +79,8 @@ class FailureRule:
     margin: float = 5.0
     max_lane_distance: float = 6.0
     """Metres: a box corner farther than this from every lane centre is off-road."""
-    collisions: str = "at_fault"
-    """``at_fault``: only collisions the ego causes fail a scenario (module doc); ``any``: every contact."""
+    collisions: str = "at-fault"
+    """``at-fault``: only collisions the ego causes fail a scenario (module doc); ``any``: every contact."""
 
     def __post_init__(self) -> None:
         if self.collisions not in COLLISION_RULES:

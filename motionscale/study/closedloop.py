@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from motionscale.closedloop.outcomes import COLLISION_RULES
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import read_json, write_json
 
@@ -87,8 +88,8 @@ class ClosedLoopSettings:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if not self.alphas:
             raise ConfigError("--alphas: give at least one alpha")
-        if self.collisions not in ("at-fault", "any"):
-            raise ConfigError(f"--collisions must be at-fault or any, got {self.collisions!r}")
+        if self.collisions not in COLLISION_RULES:
+            raise ConfigError(f"--collisions must be one of {', '.join(COLLISION_RULES)}, got {self.collisions!r}")
         if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
             raise ConfigError(f"--synth-scenarios {self.synth_scenarios} is fewer than --calibration "
                               f"{self.calibration} + --evaluation {self.evaluation}")

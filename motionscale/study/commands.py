@@ -249,6 +249,8 @@ def _closedloop(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Add the ``study`` command group."""
+    from motionscale.closedloop.outcomes import COLLISION_RULES
+
     study = subparsers.add_parser(
         "study", help="plan, run, collect and report an iso-FLOP scaling study",
         description="An iso-FLOP scaling study from one spec (TOML, or a preset: cpu-mini, paper): plan the runs, "
@@ -381,7 +383,7 @@ def register(subparsers) -> None:
     closedloop.add_argument("--alphas", default="0,0.5,1,2", help="alphas to calibrate over (0,0.5,1,2)")
     closedloop.add_argument("--target", type=float, default=1.0, help="more/less-progress failure ratio to meet (1)")
     closedloop.add_argument("--agents", default="log", help="other agents: log, sumo or model:RUN (log)")
-    closedloop.add_argument("--collisions", choices=("at-fault", "any"), default="at-fault",
+    closedloop.add_argument("--collisions", choices=COLLISION_RULES, default="at-fault",
                             help="which collisions fail a scenario: those the ego causes, or every contact (at-fault)")
     closedloop.add_argument("--rollouts", type=int, default=64, help="ego rollouts per replan (64; the report: 128)")
     closedloop.add_argument("--replan-every", type=int, default=5,
