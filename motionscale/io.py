@@ -59,6 +59,26 @@ def read_json(path: str | os.PathLike, what: str):
         raise DataError(f"cannot read {what}: {getattr(exc, 'strerror', None) or exc}", path=path) from None
 
 
+def differing_keys(saved: dict, wanted: dict) -> list[str]:
+    """The keys, sorted, whose values differ between two settings dicts (missing on one side counts)."""
+    return sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+
+
+def keep_settings(path: str | os.PathLike, settings: dict, what: str, remedy: str) -> None:
+    """Record ``settings`` in the JSON file ``path`` if it does not exist yet; otherwise refuse,
+    with a :class:`~motionscale.errors.ConfigError` naming the keys that differ, settings other
+    than the recorded ones (``what``: what the folder holds; ``remedy``: what the user can do)."""
+    from motionscale.errors import ConfigError
+
+    path = Path(path)
+    if not path.is_file():
+        write_json(path, settings)
+        return
+    differing = differing_keys(read_json(path, f"the settings of {what}"), settings)
+    if differing:
+        raise ConfigError(f"{path.parent} holds {what} made with other settings ({', '.join(differing)}); {remedy}")
+
+
 @contextlib.contextmanager
 def exclusive_lock(folder: str | os.PathLike, what: str) -> Iterator[None]:
     """Hold an exclusive lock on ``folder`` (a ``.lock`` file in it, flock'd) while the block

@@ -20,7 +20,7 @@ from motionscale.closedloop.outcomes import Outcome, eta_summary
 from motionscale.closedloop.simulator import Agents, Planner, SimConfig, Timer, run_scenario
 from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, DataError
-from motionscale.io import atomic_write, read_json, write_json
+from motionscale.io import atomic_write, keep_settings, write_json
 
 CSV_NAME = "scenarios.csv"
 SETTINGS_NAME = "settings.json"
@@ -63,15 +63,9 @@ def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agen
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings_path, csv_path = out / SETTINGS_NAME, out / CSV_NAME
-    if settings_path.is_file():
-        saved = read_json(settings_path, "the closed-loop settings")
-        if saved != settings:
-            differing = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
-            raise ConfigError(f"{out} holds a closed-loop run with other settings ({', '.join(differing)}); use the "
-                              "same settings to resume, or another --out")
-    else:
-        write_json(settings_path, settings)
+    csv_path = out / CSV_NAME
+    keep_settings(out / SETTINGS_NAME, settings, "a closed-loop run",
+                  "use the same settings to resume, or another --out")
     outcomes = _read_rows(csv_path) if csv_path.is_file() else []
     done = {o.scenario_id for o in outcomes}
     skipped: dict[str, str] = {}

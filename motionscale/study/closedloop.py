@@ -41,7 +41,7 @@ import numpy as np
 
 from motionscale.closedloop.outcomes import COLLISION_RULES
 from motionscale.errors import ConfigError, MotionscaleError
-from motionscale.io import read_json, write_json
+from motionscale.io import keep_settings, read_json, write_json
 
 CLOSEDLOOP_DIR = "closedloop"
 TABLE_CSV = "table.csv"
@@ -245,16 +245,8 @@ def run_closedloop(study_dir: str | Path, settings: ClosedLoopSettings = ClosedL
     root = closedloop_dir(study_dir)
     budget = settings.finetune_flops or min(float(r.budget) for r in select_runs(study_dir, ["all"])) / 10
     scenes = _scenes(spec, settings, root, quiet)
-    recorded = settings.recorded(budget, scenes)
-    settings_path = root / SETTINGS_JSON
-    if settings_path.exists():
-        saved = read_json(settings_path, "the closed-loop study settings")
-        differing = sorted(k for k in set(saved) | set(recorded) if saved.get(k) != recorded.get(k))
-        if differing:
-            raise ConfigError(f"{root} was made with other settings ({', '.join(differing)}); give the same ones to "
-                              f"resume, or remove {root} to start over")
-    else:
-        write_json(settings_path, recorded)
+    keep_settings(root / SETTINGS_JSON, settings.recorded(budget, scenes), "a closed-loop study",
+                  f"give the same ones to resume, or remove {root} to start over")
     data = {run.data for run in chosen}
     if len(data) != 1:
         raise ConfigError(f"the chosen runs were trained on {len(data)} different data folders; choose runs of one")

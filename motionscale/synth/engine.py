@@ -29,7 +29,7 @@ from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.data.sources import (SYNTH_MANIFEST_FORMAT, SYNTH_MANIFEST_NAME, SYNTH_SHARD_BASENAME,
                                       synth_shard_path)
-from motionscale.io import exclusive_lock, write_json
+from motionscale.io import differing_keys, exclusive_lock, write_json
 from motionscale.synth.build import SimulationError, build_run_files
 from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, sample_run_params, urban_levers
 from motionscale.synth.runtime import sumo_version
@@ -225,7 +225,7 @@ def _load_manifest(out_dir: Path, config: SynthConfig) -> dict:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: unreadable manifest ({exc}); remove it to start over") from None
     on_disk = manifest.get("settings", {})
-    differing = [k for k in sorted(set(settings) | set(on_disk)) if on_disk.get(k) != settings.get(k)]
+    differing = differing_keys(on_disk, settings)
     if differing:
         raise ConfigError(f"{out_dir} holds a dataset made with other settings ({', '.join(differing)}); "
                           "use the same settings to resume, or another --out")
