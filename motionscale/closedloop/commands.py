@@ -34,7 +34,7 @@ HELP = {
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    from motionscale.cli import non_negative_int
+    from motionscale.cliargs import non_negative_int
     from motionscale.closedloop.outcomes import COLLISION_RULES
 
     parser.add_argument("--agents", default="log", help=HELP["agents"])

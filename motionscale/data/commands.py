@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 
-from motionscale.cli import add_read_options, report_skipped
+from motionscale.cliargs import add_read_options, report_skipped
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:

@@ -6,7 +6,7 @@ import argparse
 import json
 import math
 
-from motionscale.cli import non_negative_int
+from motionscale.cliargs import non_negative_int
 
 
 def register(subparsers) -> None:

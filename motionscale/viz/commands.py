@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from motionscale.cli import add_read_options, positive_float, report_skipped
+from motionscale.cliargs import add_read_options, positive_float, report_skipped
 
 
 def cmd_show(args: argparse.Namespace) -> int:
