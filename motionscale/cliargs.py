@@ -49,3 +49,50 @@ def report_skipped(stats) -> None:
         print(f"motionscale: skipped {stats.skipped} corrupt record(s):", file=sys.stderr)
         for reason in stats.skipped_reasons:
             print(f"  {reason}", file=sys.stderr)
+
+
+def _element_type(annotation: str):
+    """The argparse ``type`` of a settings field's annotation (``"int"``, ``"float | None"``, ...)."""
+    name = annotation.replace(" | None", "").strip()
+    return {"int": int, "float": float, "str": str}[name]
+
+
+def comma_list(kind):
+    """argparse ``type``: a comma-separated list of ``kind`` values as a tuple (``8,16,32``)."""
+    def parse(text: str) -> tuple:
+        try:
+            return tuple(kind(part) for part in text.split(",") if part.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
+    parse.__name__ = f"list of {kind.__name__}"
+    return parse
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser, cls: type, *, sections: dict[str, str] | None = None,
+                           skip: tuple[str, ...] = ()) -> None:
+    """One flag per field of the settings dataclass ``cls`` (``--field-name``), its help and
+    choices from the field's metadata (:func:`motionscale.settings.setting`), its default shown but
+    left None in the namespace, so :func:`motionscale.settings.overrides` sees only what was given.
+    Fields of a section in ``sections`` go into an argument group titled by it; ``bool`` fields
+    are switches that turn the setting on; ``tuple[...]`` fields take comma-separated values."""
+    import dataclasses
+
+    groups = {name: parser.add_argument_group(f"{name} settings", about) for name, about in (sections or {}).items()}
+    for f in dataclasses.fields(cls):
+        if f.name in skip or not f.metadata.get("flag", True):
+            continue
+        target = groups.get(f.metadata.get("section", ""), parser)
+        flag = "--" + f.name.replace("_", "-")
+        text = f.metadata["help"].replace("%", "%%")
+        if f.type == "bool":
+            target.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=text)
+            continue
+        if f.type.startswith("tuple["):
+            kind = comma_list(_element_type(f.type.removeprefix("tuple[").split(",")[0]))
+            shown = ",".join(str(v) for v in f.default)
+        else:
+            kind = _element_type(f.type)
+            shown = f.default
+        if shown not in ("", None, ()):
+            text += f" (default {shown})"
+        target.add_argument(flag, dest=f.name, type=kind, default=None, choices=f.metadata.get("choices"), help=text)

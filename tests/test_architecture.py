@@ -6,7 +6,7 @@ from pathlib import Path
 
 import motionscale
 
-LEAVES = {"errors", "io", "metrics", "cliargs", "(root)"}
+LEAVES = {"errors", "io", "metrics", "cliargs", "settings", "(root)"}
 UPSTREAM = {
     "data": set(),
     "synth": {"data"},

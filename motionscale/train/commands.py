@@ -3,21 +3,21 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
-from motionscale.train.config import SECTIONS, TrainConfig, field_help
+from motionscale.cliargs import add_settings_arguments
+from motionscale.train.config import SECTIONS, TrainConfig
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Plan the run from the budget, train, evaluate, checkpoint, and print the summary."""
     from motionscale.errors import ConfigError
+    from motionscale.settings import overrides as settings_overrides
     from motionscale.train.config import from_dict, load_config_file
     from motionscale.train.checkpoint import load_run_config
     from motionscale.train.runtime import is_main_process
     from motionscale.train.trainer import train
 
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-                 if getattr(args, f.name) is not None}
+    overrides = settings_overrides(TrainConfig, vars(args))
     if args.resume:
         if overrides or args.config:
             raise ConfigError("--resume continues a run with its saved config; give no other settings")
@@ -51,13 +51,5 @@ def register(subparsers) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML or JSON file of settings")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    groups = {name: parser.add_argument_group(f"{name} settings", about) for name, about in SECTIONS.items()}
-    for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        group = groups[f.metadata["section"]]
-        if f.type == "bool":
-            group.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=field_help(f))
-        else:
-            kind = {"int": int, "float": float, "str": str}[f.type]
-            group.add_argument(flag, dest=f.name, type=kind, default=None, help=field_help(f) + (f" (default {f.default})" if f.default != "" else ""))
+    add_settings_arguments(parser, TrainConfig, sections=SECTIONS)
     parser.set_defaults(func=cmd_train)

@@ -11,11 +11,12 @@ import json
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from motionscale.errors import ConfigError
+from motionscale.settings import setting
 
 
 SECTIONS = {
@@ -29,12 +30,6 @@ SECTIONS = {
 """The sections of :class:`TrainConfig`: each field belongs to one (``motionscale train --help``
 groups the flags by them; a config file may give them as ``[train.SECTION]`` or ``[SECTION]``
 tables)."""
-
-
-def _setting(default: Any, help: str, section: str) -> Any:
-    """A TrainConfig field with its help text (shown by ``motionscale train --help``) and section."""
-    assert section in SECTIONS, section
-    return field(default=default, metadata={"help": help, "section": section})
 
 
 @dataclass(frozen=True)
@@ -51,44 +46,44 @@ class TrainConfig:
     same number of steps — or of this run's own planned steps when that is 0.
     """
 
-    data: str = _setting("", "prepared shard directory (motionscale data prepare)", "run")
-    out: str = _setting("runs/run", "run directory to create", "run")
-    budget_flops: float = _setting(1e13, "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)", "run")
-    batch: int = _setting(512, "global batch size (split across ranks)", "run")
-    seed: int = _setting(0, "random seed (model init, shuffling)", "run")
-    max_steps: int = _setting(0, "stop after this many steps even if the budget allows more (0: no cap)", "run")
-    init: str = _setting("", "fine-tune from this finished run's weights into a route-conditioned planner "
+    data: str = setting("", "prepared shard directory (motionscale data prepare)", "run")
+    out: str = setting("runs/run", "run directory to create", "run")
+    budget_flops: float = setting(1e13, "training compute budget C in FLOPs (C = 3 x forward FLOPs x examples)", "run")
+    batch: int = setting(512, "global batch size (split across ranks)", "run")
+    seed: int = setting(0, "random seed (model init, shuffling)", "run")
+    max_steps: int = setting(0, "stop after this many steps even if the budget allows more (0: no cap)", "run")
+    init: str = setting("", "fine-tune from this finished run's weights into a route-conditioned planner "
                              "(docs/training.md#planner-fine-tune)", "run")
 
-    layers: int = _setting(2, "layers per stack L (n = m = L)", "model")
-    width: int = _setting(64, "hidden width d", "model")
-    heads: int = _setting(0, "attention heads (0: heads of size 64, see ModelConfig)", "model")
-    latent_queries: int = _setting(0, "compress the scene to this many latent queries (0: off)", "model")
-    input_scaling: bool = _setting(False, "divide every input feature by its modality's declared scale "
+    layers: int = setting(2, "layers per stack L (n = m = L)", "model")
+    width: int = setting(64, "hidden width d", "model")
+    heads: int = setting(0, "attention heads (0: heads of size 64, see ModelConfig)", "model")
+    latent_queries: int = setting(0, "compress the scene to this many latent queries (0: off)", "model")
+    input_scaling: bool = setting(False, "divide every input feature by its modality's declared scale "
                                           "(docs/diagnostics.md)", "model")
 
-    peak_lr: float = _setting(2e-4, "peak learning rate after warm-up", "optim")
-    min_lr: float = _setting(2e-5, "learning rate at the last planned step", "optim")
-    weight_decay: float = _setting(0.01, "AdamW weight decay on matrices", "optim")
-    beta1: float = _setting(0.9, "AdamW beta1", "optim")
-    beta2: float = _setting(0.95, "AdamW beta2", "optim")
-    grad_clip: float = _setting(1.0, "clip the global gradient norm to this (0: off)", "optim")
+    peak_lr: float = setting(2e-4, "peak learning rate after warm-up", "optim")
+    min_lr: float = setting(2e-5, "learning rate at the last planned step", "optim")
+    weight_decay: float = setting(0.01, "AdamW weight decay on matrices", "optim")
+    beta1: float = setting(0.9, "AdamW beta1", "optim")
+    beta2: float = setting(0.95, "AdamW beta2", "optim")
+    grad_clip: float = setting(1.0, "clip the global gradient norm to this (0: off)", "optim")
 
-    warmup_steps: int = _setting(3000, "warm-up steps before the cap (the report's 3000)", "schedule")
-    warmup_cap: float = _setting(0.1, "cap the warm-up at this fraction of the reference steps (0: no cap)", "schedule")
-    warmup_reference_steps: int = _setting(0, "steps the cap refers to: the shortest run of the study band (0: this run's own)", "schedule")
+    warmup_steps: int = setting(3000, "warm-up steps before the cap (the report's 3000)", "schedule")
+    warmup_cap: float = setting(0.1, "cap the warm-up at this fraction of the reference steps (0: no cap)", "schedule")
+    warmup_reference_steps: int = setting(0, "steps the cap refers to: the shortest run of the study band (0: this run's own)", "schedule")
 
-    eval_every: int = _setting(0, "steps between validation passes (0: 5 per run)", "cadence")
-    eval_batches: int = _setting(0, "validation batches per pass (0: the whole split)", "cadence")
-    checkpoint_every: int = _setting(0, "steps between checkpoints (0: 10 per run)", "cadence")
-    checkpoint_every_s: float = _setting(900.0, "also checkpoint when this many seconds passed since the last one (0: off)", "cadence")
-    log_every: int = _setting(10, "steps between metric lines", "cadence")
+    eval_every: int = setting(0, "steps between validation passes (0: 5 per run)", "cadence")
+    eval_batches: int = setting(0, "validation batches per pass (0: the whole split)", "cadence")
+    checkpoint_every: int = setting(0, "steps between checkpoints (0: 10 per run)", "cadence")
+    checkpoint_every_s: float = setting(900.0, "also checkpoint when this many seconds passed since the last one (0: off)", "cadence")
+    log_every: int = setting(10, "steps between metric lines", "cadence")
 
-    num_workers: int = _setting(0, "DataLoader worker processes", "runtime")
-    device: str = _setting("auto", "auto, cpu or cuda", "runtime")
-    precision: str = _setting("auto", "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16", "runtime")
-    compile: bool = _setting(False, "torch.compile the model", "runtime")
-    threads: int = _setting(0, "torch CPU threads (0: torch's default)", "runtime")
+    num_workers: int = setting(0, "DataLoader worker processes", "runtime")
+    device: str = setting("auto", "auto, cpu or cuda", "runtime")
+    precision: str = setting("auto", "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16", "runtime")
+    compile: bool = setting(False, "torch.compile the model", "runtime")
+    threads: int = setting(0, "torch CPU threads (0: torch's default)", "runtime")
 
     def __post_init__(self) -> None:
         positive = ("layers", "width", "batch", "log_every")
@@ -129,11 +124,6 @@ class TrainConfig:
     def replace(self, **changes: Any) -> "TrainConfig":
         """A copy with ``changes`` applied (validated; unknown names refused)."""
         return from_dict({**self.to_dict(), **changes})
-
-
-def field_help(f: dataclasses.Field) -> str:
-    """The help text of a TrainConfig field (its ``metadata["help"]``), for the CLI and docs."""
-    return f.metadata["help"].replace("%", "%%")  # argparse formats help with %
 
 
 def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
