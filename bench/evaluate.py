@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-from motionscale.evaluate.evaluator import run_evaluation, stack_arrays
+from motionscale.evaluate.evaluator import run_evaluation
+from motionscale.examples import stack_arrays
 from motionscale.predict.predictors import BaselinePredictor, ModelPredictor, rollout_bytes, rollout_chunks
 from motionscale.evaluate.sources import open_eval_data
 from motionscale.examples import preset

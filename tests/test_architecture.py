@@ -18,7 +18,7 @@ UPSTREAM = {
     "train": {"data", "examples", "shards", "model"},
     "predict": {"data", "tokens", "examples", "model"},
     "evaluate": {"data", "tokens", "examples", "shards", "predict", "viz"},
-    "closedloop": {"data", "synth", "viz", "tokens", "examples", "model", "predict", "evaluate"},
+    "closedloop": {"data", "synth", "viz", "tokens", "examples", "model", "predict"},
     "scaling": {"viz"},
 }
 ROOT = Path(motionscale.__file__).parent

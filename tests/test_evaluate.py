@@ -10,7 +10,8 @@ import pytest
 
 from motionscale import cli
 from motionscale.errors import ConfigError
-from motionscale.evaluate.evaluator import GROUPS, stack_arrays
+from motionscale.evaluate.evaluator import GROUPS
+from motionscale.examples import stack_arrays
 from motionscale.evaluate.frames import future_truth
 from motionscale.predict.frames import decode_rollouts, frame_to_world
 from motionscale.predict.predictors import ModelPredictor, rollout_chunks

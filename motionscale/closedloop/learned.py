@@ -41,7 +41,7 @@ class ModelAgents:
 
     def advance(self, world: World, ego_next: np.ndarray | None) -> None:
         """Replan when due, then move every model-driven agent 0.1 s along its rollout."""
-        from motionscale.evaluate.evaluator import stack_arrays
+        from motionscale.examples import stack_arrays
         from motionscale.examples import SceneExample, Skipped, build_example
 
         if ego_next is None:

@@ -309,7 +309,7 @@ class ModelPlanner:
 
     def act(self, world: World) -> np.ndarray:
         """Replan when due, then the state 0.1 s further along the current plan."""
-        from motionscale.evaluate.evaluator import stack_arrays
+        from motionscale.examples import stack_arrays
         from motionscale.examples import SceneExample, Skipped, build_example
 
         k = world.step

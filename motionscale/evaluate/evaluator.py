@@ -26,7 +26,7 @@ from motionscale.data.scene import AGENT_GROUPS, agent_group
 from motionscale.errors import ConfigError
 from motionscale.evaluate.frames import future_truth, womd_ground_truth
 from motionscale.evaluate.results import GroupDisplacement, Metrics, WomdMetrics
-from motionscale.examples import SceneExample
+from motionscale.examples import SceneExample, stack_arrays
 from motionscale.metrics import MotionMetricsAccumulator, average_displacement
 from motionscale.metrics.womd import REPORTED_OBJECT_TYPES
 
@@ -83,12 +83,6 @@ class DisplacementAccumulator:
                 "min_fde": float(self.sums[g, 1] / n_end) if n_end else None,
             }
         return out
-
-
-def stack_arrays(items: Sequence[SceneExample]) -> dict[str, np.ndarray]:
-    """The examples' arrays stacked on a new batch axis."""
-    arrays = [item.example.arrays() for item in items]
-    return {key: np.stack([a[key] for a in arrays]) for key in arrays[0]}
 
 
 def womd_inputs(items: Sequence[SceneExample], modes: AgentModes, tracks: np.ndarray,

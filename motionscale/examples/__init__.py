@@ -13,6 +13,7 @@ from motionscale.examples.builder import (
     SkipReason,
     build_example,
     build_examples,
+    stack_arrays,
     window_currents,
 )
 from motionscale.examples.config import PRESETS, ExampleConfig, preset
@@ -21,5 +22,5 @@ from motionscale.examples.modalities import MODALITIES, FrameContext, Modality, 
 __all__ = [
     "MODALITIES", "PRESETS", "Example", "ExampleConfig", "FrameContext", "Modality", "ModeledAgents",
     "SceneExample", "SkipReason", "Skipped", "build_example", "build_examples", "preset", "register_modality",
-    "window_currents",
+    "stack_arrays", "window_currents",
 ]

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,6 +123,12 @@ class SceneExample:
 
     scene: Scene
     example: Example
+
+
+def stack_arrays(items: Sequence[SceneExample]) -> dict[str, np.ndarray]:
+    """The examples' arrays (:meth:`Example.arrays`) stacked on a new batch axis."""
+    arrays = [item.example.arrays() for item in items]
+    return {key: np.stack([a[key] for a in arrays]) for key in arrays[0]}
 
 
 def window_currents(scene: Scene, config: ExampleConfig) -> list[int]:

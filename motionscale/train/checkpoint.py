@@ -1,11 +1,7 @@
 """A run directory and its checkpoint: what is saved, how it is read back, and what is refused.
 
-    config.json      the resolved settings: train, examples, model, plan (written once)
-    metrics.jsonl    one JSON object per logged step / validation pass
-    tb/              TensorBoard event files with the same scalars
-    checkpoint.pt    the last good state, written atomically
-    summary.json     written when the run is complete
-    .lock            held by the process training the run
+The run folder's files are named in :mod:`motionscale.train.run_paths`; ``.lock`` is held by the
+process training the run.
 
 The checkpoint stores model, optimiser, loader position, RNG state, the loss window, the last
 logged losses and a copy of the settings that decide the result. Reading a run compares that copy
@@ -29,6 +25,7 @@ from motionscale.io import atomic_write, read_json
 from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.train.config import TrainConfig, from_dict
 from motionscale.train.events import EventWriter
+from motionscale.train.run_paths import RunPaths
 
 RUNTIME_SETTINGS = ("data", "out", "threads", "num_workers", "device", "compile", "log_every", "eval_every",
                     "eval_batches", "checkpoint_every", "checkpoint_every_s")
@@ -36,16 +33,8 @@ RUNTIME_SETTINGS = ("data", "out", "threads", "num_workers", "device", "compile"
 runs, how often it logs); every other setting is part of the run's identity."""
 
 
-class RunDirectory:
-    """Paths and atomic writers of one run directory."""
-
-    def __init__(self, root: str | os.PathLike) -> None:
-        self.root = Path(root)
-        self.config = self.root / "config.json"
-        self.metrics = self.root / "metrics.jsonl"
-        self.checkpoint = self.root / "checkpoint.pt"
-        self.summary = self.root / "summary.json"
-        self.tensorboard = self.root / "tb"
+class RunDirectory(RunPaths):
+    """A run folder's paths (:class:`RunPaths`) with the checkpoint's atomic writer and checked reader."""
 
     def saved_config(self) -> dict[str, Any]:
         """config.json as written when the run started."""
