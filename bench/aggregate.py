@@ -39,13 +39,14 @@ def main() -> None:
     for rollouts in (64, 1024):
         walks = rng.normal(0, 1.5, (args.batch, rollouts, args.agents, 16, 2)).cumsum(axis=3)
         for kind in ("marginal", "joint"):
+            aggregation = agg.AggregationConfig(kind=kind)
             row = {"rollouts": rollouts, "aggregation": kind}
             picks = {}
             for name, limit in (("batched", 2**62), ("incremental", 0)):
                 agg.BATCHED_NMS_ENTRIES = limit
-                picks[name] = agg.aggregate(walks, None, args.modes, kind=kind)
-                row[f"{name}_examples_per_s"] = rate(lambda: agg.aggregate(walks, None, args.modes, kind=kind),
-                                                     args.batch, args.seconds)
+                picks[name] = agg.aggregate(walks, None, args.modes, aggregation=aggregation)
+                row[f"{name}_examples_per_s"] = rate(
+                    lambda: agg.aggregate(walks, None, args.modes, aggregation=aggregation), args.batch, args.seconds)
             assert np.array_equal(picks["batched"].trajectories, picks["incremental"].trajectories)
             row["incremental_speedup"] = row["incremental_examples_per_s"] / row["batched_examples_per_s"]
             rows.append(row)

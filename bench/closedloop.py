@@ -40,7 +40,8 @@ def untrained_planner(width: int, layers: int):
 
 def main() -> None:
     """Run the benchmark and print its JSON."""
-    from motionscale.closedloop.simulator import LogAgents, ModelPlanner, SimConfig, Timer, run_scenario
+    from motionscale.closedloop.settings import SimSettings
+    from motionscale.closedloop.simulator import LogAgents, ModelPlanner, Timer, run_scenario
     from motionscale.data.sources import read_scenes
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -70,7 +71,7 @@ def main() -> None:
 
     model.encode = timed_encode  # the sampler calls model.encode once per replan; time it apart
     planner = ModelPlanner(model, config, rollouts=args.rollouts, alpha=0.0, replan_every=args.replan_every,
-                           seed=0, timer=timer)
+                           timer=timer)
     if args.agents == "sumo":
         from motionscale.closedloop.sumo import SumoAgents, SynthIndex
 
@@ -78,15 +79,19 @@ def main() -> None:
     else:
         agents = LogAgents()
     scene = next(iter(read_scenes([args.data])))
-    cfg = SimConfig(seconds=args.seconds, rollouts=args.rollouts, replan_every=args.replan_every)
+    settings = SimSettings(agents=args.agents, seconds=args.seconds, rollouts=args.rollouts,
+                           replan_every=args.replan_every)
     # Warm-up (first-call costs of torch and the featurisers), then the timed run.
-    run_scenario(scene, planner, agents, SimConfig(seconds=0.3, rollouts=args.rollouts), pad=config.future_span + 1)
-    timer.seconds.clear()
-    started = time.perf_counter()
-    outcome, world = run_scenario(scene, planner, agents, cfg, pad=config.future_span + 1, timer=timer)
-    wall = time.perf_counter() - started
-    if hasattr(agents, "release"):
-        agents.release()
+    try:
+        run_scenario(scene, planner, agents, SimSettings(seconds=0.3, rollouts=args.rollouts),
+                     pad=config.future_span + 1)
+        timer.seconds.clear()
+        started = time.perf_counter()
+        outcome, world = run_scenario(scene, planner, agents, settings, pad=config.future_span + 1, timer=timer)
+        wall = time.perf_counter() - started
+    finally:
+        planner.close()
+        agents.close()
     steps = outcome.steps
     replans = len(range(0, steps, args.replan_every))
     parts = dict(timer.seconds)

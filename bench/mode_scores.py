@@ -25,6 +25,7 @@ import numpy as np
 from motionscale.evaluate.evaluator import run_evaluation, summarize
 from motionscale.evaluate.sources import open_eval_data
 from motionscale.metrics.trajectory_types import NUM_TRAJECTORY_TYPES
+from motionscale.predict.aggregate import AggregationConfig
 from motionscale.predict.predictors import ModelPredictor
 from motionscale.train.checkpoint import load_trained_model
 
@@ -72,10 +73,10 @@ def reliability(accumulator, horizon: int = -1) -> dict:
             "mean_probability": float(score.mean()), "ece": ece, "bins": rows}
 
 
-def parse_option(text: str) -> tuple[str, float]:
-    """``shares`` -> (shares, 1.0); ``likelihood@8`` -> (likelihood, 8.0)."""
+def parse_option(text: str) -> AggregationConfig:
+    """``shares`` -> shares at T = 1; ``likelihood@8`` -> likelihood scores at T = 8."""
     scores, _, temperature = text.partition("@")
-    return scores, float(temperature or 1.0)
+    return AggregationConfig(mode_scores=scores, score_temperature=float(temperature or 1.0))
 
 
 def main() -> None:
@@ -100,7 +101,7 @@ def main() -> None:
     out = {"checkpoint": args.checkpoint, "data": args.data, "rollouts": args.rollouts, "seed": args.seed,
            "examples": None, "options": {}}
     for option in args.options.split(","):
-        predictor.mode_scores, predictor.score_temperature = parse_option(option)
+        predictor.aggregation = parse_option(option)
         predictor.calls = 0
         start = time.perf_counter()
         result = run_evaluation(items, predictor, config=config, batch_size=args.batch, max_examples=args.max_examples)

@@ -206,7 +206,7 @@ def main() -> int:
     try:
         cpu_start = _cpu_seconds()
         start = time.perf_counter()
-        manifest = generate_dataset(config, out, workers=args.workers, show_progress=False)
+        synth = generate_dataset(config, out, workers=args.workers, show_progress=False)
         wall = time.perf_counter() - start
         cpu = _cpu_seconds() - cpu_start
         agents = np.array([s.num_tracks for s in read_scenes([out])])
@@ -219,12 +219,12 @@ def main() -> int:
         files = build_run_files(params, Path(tmp), params.warmup_seconds + READ_STEPS * 0.1 + 1)
         bare, subscription, per_object = (_readout_ms(files, params, m) for m in ("bare", "subscription", "per_object"))
 
-    scenario_seconds = manifest["totals"]["scenarios"] * args.segment_seconds
+    scenario_seconds = synth.scenarios * args.segment_seconds
     result = {
         "benchmark": "synth",
         "sumo_version": sumo_version(),
         "preset": args.preset,
-        "scenarios": manifest["totals"]["scenarios"],
+        "scenarios": synth.scenarios,
         "segment_seconds": args.segment_seconds,
         "workers": args.workers,
         "cpu_count": os.cpu_count(),
@@ -232,11 +232,11 @@ def main() -> int:
         "scenario_seconds_per_second_per_worker": round(scenario_seconds / wall / args.workers, 1),
         "cpu_seconds": round(cpu, 2),
         "scenario_seconds_per_cpu_second": round(scenario_seconds / cpu, 1),
-        "simulated_seconds_per_second_per_worker": round(manifest["totals"]["simulated_seconds"] / wall / args.workers, 1),
+        "simulated_seconds_per_second_per_worker": round(synth.simulated_seconds / wall / args.workers, 1),
         "goal_scenario_seconds_per_second_per_core": 60.0,
         "agents_per_scenario": {"mean": round(float(agents.mean()), 1), "min": int(agents.min()), "max": int(agents.max())},
-        "runs": manifest["totals"]["runs"],
-        "failed_runs": manifest["totals"]["failed_runs"],
+        "runs": synth.runs,
+        "failed_runs": synth.failed_runs,
         "megabytes_per_scenario": round(size / 1e6 / max(len(agents), 1), 3),
         "readout_ms_per_step": {
             "step_only": round(bare, 3),

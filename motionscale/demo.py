@@ -3,16 +3,18 @@
 SUMO scenarios -> data stats and a picture -> training shards -> a compute-budgeted training run
 -> evaluation of the model and the constant-velocity baseline on the validation split, with a
 side-by-side table and pictures of the predicted modes.
-Each stage is the ordinary CLI command, so the demo doubles as a worked example of them; a re-run
-with the same --out picks up where an interrupted one stopped.
+Each stage is the library function behind its command (``generate_dataset``, ``prepare``,
+``train``, ``evaluate``), so the demo doubles as a worked example of the stage APIs; a re-run with
+the same --out picks up where an interrupted one stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
-DEMO_INPUTS = ["--max-agents", "32", "--max-roadgraph-segments", "128", "--max-traffic-lights", "8"]
+DEMO_INPUTS = {"max_agents": 32, "max_roadgraph_segments": 128, "max_traffic_lights": 8}
 """Smaller scene inputs than the womd preset (E = 169 scene tokens instead of 593), for CPU training."""
 
 
@@ -38,54 +40,65 @@ def comparison_table(reports: dict) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Run every stage, printing each one's output; return the first non-zero status."""
-    from motionscale.cli import main
+    """Run every stage, printing each one's output."""
+    from motionscale.data.sources import read_scenes
+    from motionscale.evaluate import EvaluationSettings, evaluate
+    from motionscale.evaluate.report import format_report
+    from motionscale.shards import PrepareSettings, prepare
+    from motionscale.synth.engine import SynthConfig, generate_dataset
+    from motionscale.synth.stats import dataset_stats, format_stats
+    from motionscale.train.checkpoint import load_run_config
+    from motionscale.train.config import TrainConfig
+    from motionscale.train.run_paths import RunPaths
+    from motionscale.train.trainer import train
+    from motionscale.viz.scene_plot import save_scene_plot
 
     out = Path(args.out)
-    sumo, shards, run = out / "sumo", out / "shards", out / "run"
-    quiet = ["--quiet"] if args.quiet else []
-    stages = [
-        (f"simulate {args.scenarios} SUMO scenarios of {args.segment_seconds:g} s (urban preset)",
-         ["data", "synth", "--out", str(sumo), "--preset", "urban", "--scenarios", str(args.scenarios),
-          "--seed", str(args.seed), "--segment-seconds", str(args.segment_seconds), *quiet]),
-        ("what the data holds", ["data", "stats", str(sumo)]),
-        ("one scene", ["data", "show", str(sumo), "--out", str(out / "scene.png"), "--radius", "70"]),
-        ("training examples (womd preset, 0.5 s window stride, CPU-sized inputs)",
-         ["data", "prepare", str(sumo), "--preset", "womd", "--window-stride", "0.5", *DEMO_INPUTS,
-          "--val-fraction", "0.15", "--out", str(shards), *(["--no-progress"] if args.quiet else [])]),
-    ]
-    if (run / "summary.json").exists():
-        print(f"\n(training already finished: {run / 'summary.json'})")
-    elif (run / "checkpoint.pt").exists():
-        stages.append(("resume training", ["train", "--resume", str(run), *quiet]))
-    else:
-        stages.append((f"train L={args.layers} d={args.width} under {args.budget_flops:.1e} FLOPs",
-                       ["train", "--data", str(shards), "--layers", str(args.layers), "--width", str(args.width),
-                        "--batch", "16", "--budget-flops", str(args.budget_flops), "--seed", str(args.seed),
-                        "--out", str(run), *quiet]))
-    evaluations = out / "evaluation"
-    progress = ["--no-progress"] if args.quiet else []
-    stages += [
-        (f"evaluate the model ({args.rollouts} rollouts per example)",
-         ["evaluate", "--checkpoint", str(run), "--data", str(shards), "--rollouts", str(args.rollouts),
-          "--seed", str(args.seed), "--out", str(evaluations / "model.json"), "--plots", str(evaluations / "plots"),
-          "--plot-examples", "2", *progress]),
-        ("evaluate the constant-velocity baseline",
-         ["evaluate", "--baseline", "constant-velocity", "--data", str(shards),
-          "--out", str(evaluations / "constant_velocity.json"), *progress]),
-    ]
-    for title, argv in stages:
-        _stage(title)
-        status = main(argv)
-        if status:
-            return status
-    _stage("model vs constant velocity (validation split)")
-    from motionscale.evaluate.results import EvaluationReport
+    sumo, shards, run = out / "sumo", out / "shards", RunPaths(out / "run")
+    progress = not args.quiet
 
-    reports = {name: EvaluationReport.read(evaluations / f"{file}.json")
-               for name, file in (("model", "model"), ("constant velocity", "constant_velocity"))}
+    _stage(f"simulate {args.scenarios} SUMO scenarios of {args.segment_seconds:g} s (urban preset)")
+    synth = SynthConfig(scenarios=args.scenarios, seed=args.seed, preset="urban", segment_seconds=args.segment_seconds)
+    print(generate_dataset(synth, sumo, show_progress=progress).describe())
+
+    _stage("what the data holds")
+    print(format_stats(dataset_stats(read_scenes([sumo]))))
+
+    _stage("one scene")
+    scene = next(iter(read_scenes([sumo])))
+    save_scene_plot(scene, out / "scene.png", radius=70.0)
+    print(f"wrote {out / 'scene.png'} (scenario {scene.scenario_id}, step {scene.current_index})")
+
+    _stage("training examples (womd preset, 0.5 s window stride, CPU-sized inputs)")
+    examples = PrepareSettings(sources=(str(sumo),), preset="womd", window_stride=0.5, val_fraction=0.15, **DEMO_INPUTS)
+    print(prepare(examples, shards, progress=progress).describe())
+
+    if run.summary.exists():
+        print(f"\n(training already finished: {run.summary})")
+    else:
+        resume = run.checkpoint.exists()
+        _stage("resume training" if resume else f"train L={args.layers} d={args.width} under {args.budget_flops:.1e} FLOPs")
+        config = load_run_config(run.root).replace(out=str(run.root)) if resume else TrainConfig(
+            data=str(shards), out=str(run.root), layers=args.layers, width=args.width, batch=16,
+            budget_flops=args.budget_flops, seed=args.seed)
+        print(json.dumps(train(config, resume=resume, progress=progress), indent=2))
+
+    evaluations = out / "evaluation"
+    reports = {}
+    _stage(f"evaluate the model ({args.rollouts} rollouts per example)")
+    reports["model"] = evaluate(EvaluationSettings(
+        checkpoint=str(run.root), data=(str(shards),), rollouts=(args.rollouts,), seed=args.seed,
+        out=str(evaluations / "model.json"), plots=str(evaluations / "plots"), plot_examples=2), progress=progress)
+    print(format_report(reports["model"]))
+    _stage("evaluate the constant-velocity baseline")
+    reports["constant velocity"] = evaluate(EvaluationSettings(
+        baseline="constant-velocity", data=(str(shards),), out=str(evaluations / "constant_velocity.json")),
+        progress=progress)
+    print(format_report(reports["constant velocity"]))
+
+    _stage("model vs constant velocity (validation split)")
     print(comparison_table(reports))
-    print(f"\ndone: {out}/scene.png, {evaluations}/plots/, run directory {run} (summary.json, metrics.jsonl, tb/)")
+    print(f"\ndone: {out}/scene.png, {evaluations}/plots/, run directory {run.root} (summary.json, metrics.jsonl, tb/)")
     return 0
 
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from motionscale.predict.aggregate import aggregate, aggregate_marginal, aggregate_rollouts
+from motionscale.predict.aggregate import AggregationConfig, aggregate, aggregate_marginal, aggregate_rollouts
 from motionscale.errors import ConfigError, SchemaError
 
 T = 16
@@ -49,7 +49,7 @@ def test_two_clusters_are_found_with_their_shares():
 def test_nms_picks_the_densest_rollout_first():
     # Endpoints at x = 0, 2, 4, 10: with a 2.3 m threshold only the rollout at 2 covers three.
     rollouts = np.stack([_line(x, 0) for x in (0.0, 2.0, 4.0, 10.0)])[None]
-    modes = aggregate_rollouts(rollouts, num_modes=2, iterations=0)
+    modes = aggregate_rollouts(rollouts, num_modes=2, aggregation=AggregationConfig(iterations=0))
     np.testing.assert_allclose(modes.trajectories[0, :, 0, -1], [[2.0, 0.0], [10.0, 0.0]])
     np.testing.assert_allclose(modes.probabilities[0], [0.75, 0.25])
 
@@ -61,7 +61,8 @@ def test_joint_coverage_needs_every_agent_within_the_threshold():
     rollouts = np.stack([a] * 6 + [b] * 4)[None]
     modes = aggregate_rollouts(rollouts, num_modes=3)
     np.testing.assert_allclose(modes.probabilities[0], [0.6, 0.4, 0.0])
-    wide = aggregate_rollouts(rollouts, num_modes=3, threshold=6.0, iterations=0)
+    wide = aggregate_rollouts(rollouts, num_modes=3,
+                              aggregation=AggregationConfig(threshold=6.0, iterations=0))
     # One centre covers all; the next one goes to the farthest rollout, so the split survives.
     np.testing.assert_allclose(wide.probabilities[0], [0.6, 0.4, 0.0])
     np.testing.assert_allclose(wide.trajectories[0, 0], a)
@@ -90,8 +91,10 @@ def test_bad_arguments():
         aggregate_rollouts(np.zeros((2, 3, T, 2)))
     with pytest.raises(SchemaError, match="agent_valid"):
         aggregate_rollouts(np.zeros((1, 3, 2, T, 2)), agent_valid=np.ones((1, 3), bool))
-    with pytest.raises(ConfigError, match="threshold"):
-        aggregate_rollouts(np.zeros((1, 3, 2, T, 2)), threshold=0.0)
+    with pytest.raises(ConfigError, match="aggregation.threshold"):
+        AggregationConfig(threshold=0.0)
+    with pytest.raises(ConfigError, match="aggregation.iterations"):
+        AggregationConfig(iterations=-1)
 
 
 @settings(max_examples=25, deadline=None)
@@ -99,7 +102,7 @@ def test_bad_arguments():
 def test_probabilities_are_shares_of_the_rollouts(num_rollouts, num_modes, iterations, seed):
     rng = np.random.default_rng(seed)
     rollouts = rng.normal(scale=3.0, size=(2, num_rollouts, 2, T, 2)).cumsum(axis=3)
-    modes = aggregate_rollouts(rollouts, num_modes=num_modes, iterations=iterations)
+    modes = aggregate_rollouts(rollouts, num_modes=num_modes, aggregation=AggregationConfig(iterations=iterations))
     assert modes.trajectories.shape == (2, num_modes, 2, T, 2)
     np.testing.assert_allclose(modes.probabilities.sum(axis=1), 1.0)
     counts = modes.probabilities * num_rollouts
@@ -152,7 +155,7 @@ def test_joint_modes_cannot_separate_independent_agents():
     # Two joint modes for four equally real joint outcomes: some agent's cluster gets lost or merged,
     # which is why per-agent metrics use marginal modes.
     rollouts, _ = _independent_agents()
-    joint = aggregate(rollouts, num_modes=2, kind="joint")
+    joint = aggregate(rollouts, num_modes=2, aggregation=AggregationConfig(kind="joint"))
     assert joint.joint and joint.trajectories.shape == (1, 2, 2, T, 2)
     np.testing.assert_allclose(joint.probabilities[0, 0], joint.probabilities[0, 1])  # one p per joint mode
     marginal = aggregate(rollouts, num_modes=2)
@@ -163,8 +166,8 @@ def test_joint_modes_cannot_separate_independent_agents():
 @given(st.integers(1, 30), st.integers(1, 8), st.integers(0, 3), st.integers(0, 2**31 - 1))
 def test_joint_and_marginal_agree_for_one_agent(num_rollouts, num_modes, iterations, seed):
     rollouts = np.random.default_rng(seed).normal(0, 5, (3, num_rollouts, 1, T, 2))
-    marginal = aggregate(rollouts, num_modes=num_modes, iterations=iterations)
-    joint = aggregate(rollouts, num_modes=num_modes, iterations=iterations, kind="joint")
+    marginal = aggregate(rollouts, num_modes=num_modes, aggregation=AggregationConfig(iterations=iterations))
+    joint = aggregate(rollouts, num_modes=num_modes, aggregation=AggregationConfig(iterations=iterations, kind="joint"))
     np.testing.assert_array_equal(marginal.trajectories, joint.trajectories)
     np.testing.assert_array_equal(marginal.probabilities, joint.probabilities)
     np.testing.assert_array_equal(marginal.valid, joint.valid)
@@ -179,8 +182,8 @@ def test_marginal_leaves_invalid_agents_out():
 
 
 def test_unknown_aggregation_is_refused():
-    with pytest.raises(ConfigError, match="aggregation"):
-        aggregate(np.zeros((1, 3, 2, T, 2)), kind="pairs")
+    with pytest.raises(ConfigError, match="aggregation.kind"):
+        AggregationConfig(kind="pairs")
 
 
 @settings(max_examples=25, deadline=None)

@@ -17,7 +17,7 @@ UPSTREAM = {
     "model": {"data", "examples"},
     "train": {"data", "examples", "shards", "model"},
     "predict": {"data", "tokens", "examples", "model"},
-    "evaluate": {"data", "tokens", "examples", "shards", "predict", "viz"},
+    "evaluate": {"data", "tokens", "examples", "shards", "model", "train", "predict", "viz"},
     "closedloop": {"data", "synth", "viz", "tokens", "examples", "model", "predict"},
     "scaling": {"viz"},
 }

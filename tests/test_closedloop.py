@@ -7,13 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from motionscale.closedloop.evaluation import CalibrationPoint, choose_alpha
+from motionscale.closedloop.calibration import CalibrationPoint, calibrate_alpha, choose_alpha
 from motionscale.closedloop.outcomes import (FailureRule, collision_kind, eta_summary, first_collision,
                                              kinematic_infeasible, offroad_steps, scenario_outcome, wilson_interval)
 from motionscale.closedloop.route import extend_route, point_at
 from motionscale.closedloop.selection import select_plan
+from motionscale.closedloop.settings import SimSettings
 from motionscale.closedloop.simulator import (ConstantVelocityPlanner, LogAgents, LogPlanner, ModelPlanner,
-                                              SimConfig, run_scenario, spline_states)
+                                              run_scenario, scenario_seed, spline_states)
 from motionscale.data.route import arc_length
 from motionscale.data.scene import MapFeatures, MapFeatureType, Scene, State, Tracks
 from motionscale.errors import ConfigError
@@ -272,10 +273,10 @@ def test_log_replay_and_constant_velocity_on_a_womd_scenario(womd_scenario_path)
     from motionscale.data.sources import read_scenes
 
     scene = next(iter(read_scenes([womd_scenario_path])))
-    log, _ = run_scenario(scene, LogPlanner(), LogAgents(), SimConfig())
+    log, _ = run_scenario(scene, LogPlanner(), LogAgents(), SimSettings())
     assert log.steps == 80 and log.seconds == 8.0  # WOMD: 9.1 s logs, 8 s after the history
     assert not log.failed and log.progress == pytest.approx(log.logged_progress)
-    cv, _ = run_scenario(scene, ConstantVelocityPlanner(), LogAgents(), SimConfig(seconds=3.0))
+    cv, _ = run_scenario(scene, ConstantVelocityPlanner(), LogAgents(), SimSettings(seconds=3.0))
     assert cv.steps == 30
 
 
@@ -300,8 +301,8 @@ def test_model_planner_is_deterministic_for_a_seed():
     scene = _road_scene()
 
     def run(seed):
-        planner = ModelPlanner(model, config, rollouts=8, alpha=0.0, replan_every=2, seed=seed)
-        outcome, world = run_scenario(scene, planner, LogAgents(), SimConfig(seconds=1.0, rollouts=8, seed=seed),
+        planner = ModelPlanner(model, config, rollouts=8, alpha=0.0, replan_every=2)
+        outcome, world = run_scenario(scene, planner, LogAgents(), SimSettings(seconds=1.0, rollouts=8, seed=seed),
                                       pad=config.future_span + 1, record_plans=True)
         return outcome, world.state[world.ego, world.start:world.step + 1].copy(), world
 
@@ -325,7 +326,7 @@ def test_learned_agents_take_over_the_modeled_agents():
 
     model, config = _tiny_planner(agents=3)
     scene = _road_scene()
-    _, world = run_scenario(scene, LogPlanner(), ModelAgents(model, config), SimConfig(seconds=1.0),
+    _, world = run_scenario(scene, LogPlanner(), ModelAgents(model, config), SimSettings(seconds=1.0),
                             pad=config.future_span + 1)
     window = slice(world.start + 1, world.step + 1)
     assert world.valid[1:, window].all()
@@ -341,8 +342,8 @@ def test_gif_and_key_frames(tmp_path):
     from motionscale.closedloop.render import save_animation, save_strip
 
     model, config = _tiny_planner()
-    planner = ModelPlanner(model, config, rollouts=4, alpha=0.0, replan_every=5, seed=0)
-    _, world = run_scenario(_road_scene(), planner, LogAgents(), SimConfig(seconds=1.0), pad=config.future_span + 1,
+    planner = ModelPlanner(model, config, rollouts=4, alpha=0.0, replan_every=5)
+    _, world = run_scenario(_road_scene(), planner, LogAgents(), SimSettings(seconds=1.0), pad=config.future_span + 1,
                             record_plans=True)
     gif = save_animation(world, tmp_path / "loop.gif", every=5)
     with Image.open(gif) as image:
@@ -366,6 +367,111 @@ def test_sim_run_cli_writes_the_table_resumes_and_refuses_other_settings(tmp_pat
     assert "other settings (seconds)" in capsys.readouterr().err
 
 
+class _Straight:
+    """A planner of the protocol (none of the simulator's classes): on at 5 m/s along +x; records its calls."""
+
+    name = "straight"
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def prepare(self, world, seed: int) -> None:
+        self.calls.append(("prepare", world.log.scenario_id, seed))
+
+    def act(self, world) -> np.ndarray:
+        self.calls.append(("act", world.step))
+        state = world.state[world.ego, world.step].copy()
+        state[State.XY] += [0.5, 0.0]
+        state[State.VELOCITY] = [5.0, 0.0]
+        return state
+
+    def close(self) -> None:
+        self.calls.append(("close",))
+
+
+class _Frozen:
+    """Agents of the protocol: every other agent stands where it was at the start step."""
+
+    name = "frozen"
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def prepare(self, world, seed: int) -> None:
+        self.calls.append(("prepare", seed))
+        world.take_over(world.others)
+
+    def advance(self, world, ego_next) -> None:
+        self.calls.append(("advance", world.step))
+        for row in world.others:
+            world.write(row, world.step + 1, world.state[row, world.step])
+
+    def close(self) -> None:
+        self.calls.append(("close",))
+
+
+def test_run_scenario_takes_any_planner_and_agents_of_the_protocol():
+    scene = _road_scene(steps=200)
+    planner, agents = _Straight(), _Frozen()
+    outcome, world = run_scenario(scene, planner, agents, SimSettings(seconds=1.0, seed=7), alpha=0.25)
+    assert planner.calls[0] == ("prepare", scene.scenario_id, 7) and agents.calls[0] == ("prepare", 7)
+    assert [c[1] for c in planner.calls[1:]] == list(range(10, 20)) == [c[1] for c in agents.calls[1:]]
+    assert (outcome.planner, outcome.agents, outcome.alpha, outcome.steps) == ("straight", "frozen", 0.25, 10)
+    np.testing.assert_allclose(world.state[0, 20, :2] - world.state[0, 10, :2], [5.0, 0.0])
+    np.testing.assert_array_equal(world.state[1:, 20], world.state[1:, 10])  # frozen, not the log
+    # The car 40 m ahead stands still: the ego drives into it (with its bumper: at fault), which ends the scenario.
+    crash, world = run_scenario(scene, _Straight(), _Frozen(), SimSettings(seconds=15.0))
+    assert crash.end == "collision" and crash.failure == "collision" and crash.collision_kind == "front"
+    assert 60 < crash.steps < 80
+    # run_scenario leaves closing to the owner: one planner and agents serve many scenarios.
+    assert ("close",) not in planner.calls + agents.calls
+
+
+def test_calibrate_alpha_gives_the_alphas_of_sim_calibrate(tmp_path, capsys, monkeypatch, womd_scenario_path):
+    import motionscale.train.checkpoint as checkpoint
+    from motionscale.cli import main
+
+    tiny = _tiny_planner()
+    monkeypatch.setattr(checkpoint, "load_trained_model", lambda run_dir, device="cpu": tiny)
+    planner = str(tmp_path / "tiny")
+    assert main(["sim", "calibrate", "--planner", planner, "--data", str(womd_scenario_path), "--out",
+                 str(tmp_path / "cli"), "--alphas", "2,0", "--seconds", "1", "--rollouts", "4", "--replan-every", "5",
+                 "--no-progress", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    result = calibrate_alpha([planner], [str(womd_scenario_path)], tmp_path / "function",
+                             SimSettings(seconds=1.0, rollouts=4, replan_every=5), load_model=lambda name: tiny,
+                             alphas=(0.0, 2.0), progress=False)
+    assert result.to_dict() == printed == json.loads((tmp_path / "cli" / "calibration.json").read_text())
+    chosen = result.planners[planner]
+    assert chosen.alpha == printed["planners"][planner]["alpha"] and [p.alpha for p in chosen.points] == [0.0, 2.0]
+    for point, summary in zip(chosen.points, chosen.summaries):
+        folder = f"tiny/alpha_{point.alpha:g}"
+        assert summary["scenarios"] == point.scenarios == 1
+        assert summary == json.loads((tmp_path / "cli" / folder / "summary.json").read_text())
+        assert (tmp_path / "function" / folder / "scenarios.csv").read_text() == \
+            (tmp_path / "cli" / folder / "scenarios.csv").read_text()
+
+
+def test_simulate_gives_the_summary_of_sim_run_with_its_defaults(tmp_path, capsys, womd_scenario_path):
+    from motionscale.cli import main
+    from motionscale.closedloop.evaluation import simulate
+
+    def no_model(name):
+        raise AssertionError(f"a baseline loads no model ({name})")
+
+    assert main(["sim", "run", "--planner", "constant-velocity", "--data", str(womd_scenario_path), "--out",
+                 str(tmp_path / "cli"), "--seconds", "2", "--no-progress", "--json"]) == 0
+    capsys.readouterr()
+    result = simulate("constant-velocity", [str(womd_scenario_path)], tmp_path / "function", SimSettings(seconds=2.0),
+                      load_model=no_model, progress=False)
+    assert result.summary == json.loads((tmp_path / "cli" / "summary.json").read_text())
+    assert result.pictures == ()
+    # Flags left out are SimSettings' defaults: the report's R = 128, a replan every 0.1 s.
+    recorded = result.summary["settings"]
+    assert (recorded["rollouts"], recorded["replan_every"]) == (128, 1) == (SimSettings().rollouts,
+                                                                           SimSettings().replan_every)
+
+
 @pytest.mark.slow
 def test_sumo_agents_replay_the_log_and_react(tmp_path):
     """A tiny synth run replayed in the loop: with the logged ego the SUMO agents retrace their
@@ -380,7 +486,7 @@ def test_sumo_agents_replay_the_log_and_react(tmp_path):
                      show_progress=False)
     scene = next(iter(read_scenes([tmp_path])))
     agents = SumoAgents(SynthIndex(tmp_path))
-    cfg = SimConfig(seconds=4.0)
+    cfg = SimSettings(agents="sumo", seconds=4.0)
     log, world = run_scenario(scene, LogPlanner(), agents, cfg)
     window = slice(world.start, world.step + 1)
     both = world.valid[world.others, window] & scene.tracks.valid[world.others, window]
@@ -389,4 +495,4 @@ def test_sumo_agents_replay_the_log_and_react(tmp_path):
     assert np.median(gap[both & vehicles[:, None]]) < 0.05
     expert, _ = run_scenario(scene, SumoPlanner(), agents, cfg)
     assert expert.progress == pytest.approx(log.logged_progress, abs=0.5)
-    agents.release()
+    agents.close()

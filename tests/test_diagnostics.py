@@ -15,7 +15,7 @@ from motionscale.cli import main
 from motionscale.examples.modalities import MODALITIES
 from motionscale.model import MotionLM
 from motionscale.model.inputs import model_config_for, modality_names, to_model_batch
-from motionscale.predict.aggregate import aggregate, aggregate_rollouts, mode_probabilities
+from motionscale.predict.aggregate import AggregationConfig, aggregate, aggregate_rollouts, mode_probabilities
 from motionscale.predict.sampling import sample_rollouts
 
 
@@ -166,6 +166,7 @@ def test_ablation_report_section_has_the_table_and_figure_and_is_absent_without_
                                                                                        monkeypatch):
     import motionscale.study.inference as inference
     from motionscale.study import sections
+    from motionscale.study.page import section_html
     from motionscale.study.ablations import report_section, run_ablations
 
     root, chosen, _ = ablation_study
@@ -178,7 +179,7 @@ def test_ablation_report_section_has_the_table_and_figure_and_is_absent_without_
     assert [p.name for p in section.figures] == ["ablations.png", "ablations.svg"]
     assert all(p.stat().st_size > 0 for p in section.figures)
     assert set(section.fits) == {"scene", "other_agents", "roadgraph", "traffic_lights"}
-    assert "<h2>Scene reliance" in sections.section_html(section)
+    assert "<h2>Scene reliance" in section_html(section)
 
 
 # -- mode scores -------------------------------------------------------------------------------
@@ -198,17 +199,19 @@ def test_temperature_one_is_the_shares_and_scores_rerank_without_changing_the_mo
     rollouts, _ = _mixture(rng, 20, 32, [0.5, 0.3, 0.2])
     log_likelihood = rng.normal(0.0, 3.0, (20, 32, 1))
     shares = aggregate(rollouts, num_modes=3)
-    assert np.array_equal(aggregate(rollouts, num_modes=3, score_temperature=1.0).probabilities, shares.probabilities)
+    plain = aggregate(rollouts, num_modes=3, aggregation=AggregationConfig(score_temperature=1.0))
+    assert np.array_equal(plain.probabilities, shares.probabilities)
     one_hot = np.eye(3)[rng.integers(0, 3, (5, 32))]
     np.testing.assert_allclose(mode_probabilities(one_hot), one_hot.mean(axis=1))
 
     def mode_set(modes):
         return sorted(map(tuple, modes.trajectories[:, 0].reshape(60, -1).round(6).tolist()))
 
-    options = {"shares, T = 3": aggregate(rollouts, num_modes=3, score_temperature=3.0),
-               "likelihood": aggregate(rollouts, num_modes=3, scores="likelihood", log_likelihood=log_likelihood),
-               "likelihood, T = 4": aggregate(rollouts, num_modes=3, scores="likelihood", log_likelihood=log_likelihood,
-                                              score_temperature=4.0)}
+    options = {name: aggregate(rollouts, num_modes=3, aggregation=aggregation, log_likelihood=log_likelihood)
+               for name, aggregation in (("shares, T = 3", AggregationConfig(score_temperature=3.0)),
+                                         ("likelihood", AggregationConfig(mode_scores="likelihood")),
+                                         ("likelihood, T = 4", AggregationConfig(mode_scores="likelihood",
+                                                                                 score_temperature=4.0)))}
     for name, modes in options.items():
         assert mode_set(modes) == mode_set(shares), name
         np.testing.assert_allclose(modes.probabilities.sum(axis=-1), 1.0)
@@ -225,7 +228,8 @@ def test_likelihood_scores_favour_the_mode_of_the_likely_rollouts():
     rollouts, _ = _mixture(rng, 1, 12, [0.75, 0.25])
     far = rollouts[0, :, 0, -1, 0] > 15.0
     log_likelihood = np.where(far, 0.0, -5.0)[None, :, None]  # the rare mode's rollouts are the likely ones
-    modes = aggregate(rollouts, num_modes=2, scores="likelihood", log_likelihood=log_likelihood)
+    modes = aggregate(rollouts, num_modes=2, aggregation=AggregationConfig(mode_scores="likelihood"),
+                      log_likelihood=log_likelihood)
     assert modes.trajectories[0, 0, 0, -1, 0] > 15.0 and modes.probabilities[0, 0, 0] > 0.9
 
 
@@ -245,4 +249,6 @@ def test_shares_are_calibrated_when_the_rollouts_are_samples_of_the_truth():
     modes = aggregate_rollouts(rollouts, num_modes=3)
     assert _calibration_error(modes, truth) < 0.04
     for temperature in (1 / 3, 3.0):  # over- and under-confident
-        assert _calibration_error(aggregate_rollouts(rollouts, num_modes=3, score_temperature=temperature), truth) > 0.08
+        sharpened = aggregate_rollouts(rollouts, num_modes=3,
+                                       aggregation=AggregationConfig(score_temperature=temperature))
+        assert _calibration_error(sharpened, truth) > 0.08

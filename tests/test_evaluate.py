@@ -281,7 +281,7 @@ def test_nested_rollout_sweep_matches_separate_evaluations_and_oracle_min_ade_fa
 # -- the loss of a checkpoint on any shards, with ablations --------------------------------------
 
 def test_loss_of_a_checkpoint_equals_the_trainers_and_ablations_change_it(sumo_run, tmp_path):
-    from motionscale.train.loss_eval import evaluate_loss
+    from motionscale.evaluate.loss import evaluate_loss
 
     result = evaluate_loss(sumo_run["run"], sumo_run["shards"], ablations=["scene", "roadgraph", "other_agents"],
                            batch_size=7)
@@ -294,7 +294,7 @@ def test_loss_of_a_checkpoint_equals_the_trainers_and_ablations_change_it(sumo_r
 
 def test_av_flag_is_hidden_only_from_runs_that_never_trained_it(sumo_run):
     from motionscale.examples.config import preset
-    from motionscale.train.loss_eval import evaluate_loss, resolve_av_flag
+    from motionscale.evaluate.loss import evaluate_loss, resolve_av_flag
 
     assert resolve_av_flag("auto", preset("womd")) == "data"
     assert resolve_av_flag("auto", preset("womd", include_av=False)) == "hidden"
@@ -317,3 +317,77 @@ def test_loss_on_shards_the_model_cannot_read_is_refused_by_field(sumo_run, tmp_
     assert code == 2 and "scene input 'agents'" in err
     code, out, err = _run(capsys, "--checkpoint", sumo_run["run"], "--data", sumo_run["shards"], "--ablate", "agents")
     assert code == 2 and "other_agents" in err
+
+
+# -- the evaluation as a function -----------------------------------------------------------------
+
+def _untimed(report: dict) -> dict:
+    """A report dict without its wall times (here and in every nested sweep entry)."""
+    metrics = {k: v for k, v in report["metrics"].items() if k != "timing"}
+    if "by_rollouts" in metrics:
+        metrics["by_rollouts"] = {r: {k: v for k, v in m.items() if k != "timing"}
+                                  for r, m in metrics["by_rollouts"].items()}
+    return {**report, "metrics": metrics}
+
+
+def test_evaluate_gives_the_report_of_the_command_line(sumo_run, capsys, tmp_path):
+    from motionscale.evaluate import EvaluationSettings, evaluate
+
+    flags = ["--checkpoint", sumo_run["run"], "--data", sumo_run["shards"], "--rollouts", "2,4", "--modes", 3,
+             "--womd-modes", 3, "--max-examples", 4, "--batch", 3, "--threads", 1, "--seed", 2,
+             "--aggregation", "joint"]
+    command = _evaluate_json(capsys, *flags, "--out", tmp_path / "cli.json")
+    settings = EvaluationSettings(checkpoint=sumo_run["run"], data=[sumo_run["shards"]], rollouts=(4, 2), modes=3,
+                                  womd_modes=3, max_examples=4, batch=3, threads=1, seed=2, aggregation="joint",
+                                  out=tmp_path / "function.json")
+    report = evaluate(settings)
+    assert _untimed(report.to_dict()) == _untimed(command)
+    assert _untimed(json.loads((tmp_path / "function.json").read_text())) == _untimed(command)
+    assert report.settings["rollout_counts"] == [2, 4] and report.settings["aggregation"] == "joint"
+    baseline = EvaluationSettings(baseline="ctrv", data=(str(sumo_run["shards"]),), max_examples=2)
+    assert _untimed(evaluate(baseline).to_dict()) == _untimed(
+        _evaluate_json(capsys, "--baseline", "ctrv", "--data", sumo_run["shards"], "--max-examples", 2))
+
+
+def test_the_flags_and_their_defaults_are_the_settings_fields():
+    import dataclasses
+
+    from motionscale.evaluate import EvaluationSettings
+    from motionscale.settings import overrides
+
+    parser = cli.build_parser()
+    args = parser.parse_args(["evaluate", "--data", "x", "--baseline", "ctrv"])
+    fields = {f.name for f in dataclasses.fields(EvaluationSettings)}
+    assert fields <= set(vars(args))
+    assert EvaluationSettings(**overrides(EvaluationSettings, vars(args))) == EvaluationSettings(data=("x",),
+                                                                                               baseline="ctrv")
+    given = parser.parse_args(["evaluate", "--data", "x", "y", "--checkpoint", "r", "--rollouts", "16,8,16",
+                               "--score-temperature", "1", "--mode-scores", "likelihood", "--max-examples", "5"])
+    settings = EvaluationSettings(**overrides(EvaluationSettings, vars(given)))
+    assert settings.data == ("x", "y") and settings.rollouts == (8, 16) and settings.max_examples == 5
+    assert settings.aggregation_config().mode_scores == "likelihood"
+    assert settings.aggregation_config().score_temperature == 1.0
+
+
+@pytest.mark.parametrize("values, field", [
+    ({}, "evaluate.checkpoint"),
+    ({"checkpoint": "r", "baseline": "ctrv"}, "exactly one of --checkpoint"),
+    ({"baseline": "ctrv", "data": ()}, "evaluate.data"),
+    ({"baseline": "ctrv", "womd_modes": 8}, "--womd-modes 8"),
+    ({"baseline": "ctrv", "modes": 0}, "evaluate.modes"),
+    ({"baseline": "ctrv", "rollouts": (8, 0)}, "evaluate.rollouts"),
+    ({"baseline": "ctrv", "top_p": 1.5}, "evaluate.top_p"),
+    ({"baseline": "ctrv", "memory_mb": 0}, "evaluate.memory_mb"),
+    ({"baseline": "ctrv", "max_examples": 0}, "evaluate.max_examples"),
+    ({"baseline": "ctrv", "agents": "all"}, "evaluate.agents"),
+    ({"baseline": "ctrv", "aggregation": "pairs"}, "evaluate.aggregation"),
+    ({"baseline": "ctrv", "threshold": 0.0}, "threshold"),
+    ({"baseline": "ctrv", "score_temperature": -1.0}, "score_temperature"),
+    ({"baseline": "kalman"}, "evaluate.baseline"),
+    ({"checkpoint": "r", "preset": "womd"}, "evaluate.preset"),
+])
+def test_settings_refuse_bad_values_by_field(values, field):
+    from motionscale.evaluate import EvaluationSettings
+
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.").replace("-", r"\-")):
+        EvaluationSettings(**{"data": ("x",), **values})

@@ -367,7 +367,7 @@ def test_finetuned_planner_drives_where_the_route_says(fork_data, pretrained, tm
     from motionscale.shards import open_shards
     from motionscale.shards.loader import ShardLoader
     from motionscale.train.checkpoint import load_run
-    from motionscale.train.loss_eval import ablate
+    from motionscale.evaluate.loss import ablate
     from motionscale.train.runtime import Distributed
     from motionscale.train.step import validation_loss
 

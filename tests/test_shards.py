@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,8 @@ from motionscale.data.scene import MapFeatures, MapFeatureType, Scene, Tracks
 from motionscale.data.sources import read_scenes, write_scenes
 from motionscale.errors import ConfigError, CorruptRecordError, DataError
 from motionscale.examples import Example, build_examples, preset
-from motionscale.shards import SPLITS, config_hash, open_shards, prepare_shards, split_of
+from motionscale.settings import overrides
+from motionscale.shards import SPLITS, PrepareSettings, config_hash, open_shards, prepare, prepare_shards, split_of
 from motionscale.shards.commands import register_data_commands
 from motionscale.shards.loader import ShardLoader, epoch_permutation, rank_batch_positions
 
@@ -211,6 +214,76 @@ def test_cli_prepare(generated, tmp_path, capsys):
     assert open_shards(tmp_path / "out").config == preset("womd")
     miles = summary["miles"]["train"]
     assert miles["demonstrated"] > 0 and miles["total"] == pytest.approx(miles["demonstrated"] + miles["observed"])
+
+
+def _prepare_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser()
+    register_data_commands(parser.add_subparsers())
+    return parser
+
+
+def test_prepare_gives_the_shards_of_the_command_line_and_of_prepare_shards(generated, tmp_path, capsys):
+    settings = PrepareSettings(sources=(generated / "a.tfrecord", str(generated / "b.tfrecord")), preset="womd",
+                               window_stride=0.5, **SMALL, val_fraction=0.25, examples_per_shard=5)
+    result = prepare(settings, tmp_path / "function")
+    args = _prepare_parser().parse_args(
+        ["prepare", str(generated / "a.tfrecord"), str(generated / "b.tfrecord"), "--preset", "womd",
+         "--window-stride", "0.5", "--max-agents", "16", "--max-roadgraph-segments", "32", "--max-traffic-lights",
+         "4", "--val-fraction", "0.25", "--examples-per-shard", "5", "--out", str(tmp_path / "cli"), "--json",
+         "--no-progress"])
+    assert args.func(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert {**summary, "out": ""} == {**dataclasses.asdict(result), "out": ""}
+    config = preset("womd", window_stride_s=0.5, **SMALL)
+    manifest = prepare_shards(settings.sources, config, tmp_path / "library", val_fraction=0.25, examples_per_shard=5,
+                              progress=False)
+    assert result.config_hash == config_hash(config) == manifest["config_hash"]
+    assert (result.examples, result.train, result.validation) == (manifest["counts"]["examples"],
+                                                                  manifest["counts"]["train"],
+                                                                  manifest["counts"]["validation"])
+    assert result.examples == 24 and result.skipped == {"no_valid_av": 1, "non_finite_state": 1}
+    assert result.shards == len(manifest["shards"])
+    for folder in ("cli", "library"):
+        assert _files(tmp_path / folder).keys() == _files(tmp_path / "function").keys()
+        assert {k: v[1] for k, v in _files(tmp_path / folder).items()} == \
+            {k: v[1] for k, v in _files(tmp_path / "function").items()}
+        assert (tmp_path / folder / "index.npz").read_bytes() == (tmp_path / "function" / "index.npz").read_bytes()
+    assert result.describe().splitlines()[0].startswith(f"wrote {result.examples} examples ({result.train} train")
+
+
+def test_prepare_flags_default_to_the_settings_defaults(capsys):
+    parser = _prepare_parser()
+    args = parser.parse_args(["prepare", "x.tfrecord", "--preset", "womd", "--out", "o"])
+    settings = PrepareSettings(**overrides(PrepareSettings, vars(args)))
+    assert settings == PrepareSettings(sources=("x.tfrecord",), preset="womd")
+    assert settings.example_config() == preset("womd") and settings.workers == 1 and settings.val_fraction == 0.1
+    args = parser.parse_args(["prepare", "x.tfrecord", "y", "--preset", "paper", "--out", "o", "--planner",
+                              "--skip-corrupt", "--workers", "3", "--window-stride", "2", "--max-agents", "40"])
+    settings = PrepareSettings(**overrides(PrepareSettings, vars(args)))
+    assert settings == PrepareSettings(sources=("x.tfrecord", "y"), preset="paper", planner=True, skip_corrupt=True,
+                                       workers=3, window_stride=2.0, max_agents=40)
+    assert settings.example_config() == preset("paper", window_stride_s=2.0, max_agents=40).planner()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["prepare", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    for name in ("val_fraction", "examples_per_shard", "workers"):
+        default = next(f.default for f in dataclasses.fields(PrepareSettings) if f.name == name)
+        assert f"(default {default})" in shown, name
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"workers": 0}, "prepare.workers must be a positive integer"),
+    ({"examples_per_shard": 2.5}, "prepare.examples_per_shard must be a positive integer"),
+    ({"val_fraction": 1.5}, "prepare.val_fraction must be within 0..1"),
+    ({"sources": ()}, "prepare.sources must be a non-empty list"),
+    ({"sources": "a.tfrecord"}, "prepare.sources must be a non-empty list"),
+    ({"preset": "moon"}, "unknown examples preset 'moon'"),
+    ({"max_agents": 0}, "examples.max_agents must be a positive integer"),
+    ({"window_stride": -1.0}, "examples.window_stride_s must be positive"),
+])
+def test_prepare_settings_refuse_bad_values_by_field(change, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        PrepareSettings(**{"sources": ("a.tfrecord",), "preset": "womd", **change})
 
 
 def _run(loader: ShardLoader, batches: int | None = None) -> list[dict]:

@@ -5,6 +5,7 @@ and the report on a synthetic runs table with known exponents, checked in headle
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import shutil
@@ -20,7 +21,7 @@ import pytest
 from motionscale.cli import main
 from motionscale.errors import ConfigError
 from motionscale.study.plan import plan_study
-from motionscale.study.runner import study_lock
+from motionscale.study.folder import StudyFolder
 from motionscale.study.spec import PRESETS, build_spec, load_spec, preset_spec
 
 TINY = {
@@ -122,8 +123,80 @@ def test_plan_is_deterministic_and_ids_follow_the_resolved_config(capsys):
     assert {"id", "layers", "width", "params", "budget_flops", "examples", "epochs", "steps"} <= set(payload["runs"][0])
 
 
+# A study folder records its spec's digest and names its runs by their ids: the presets' resolved
+# TOML, digests and plans (sha256 of the runs' JSON, keys sorted) must not move.
+PRESET_PINS = {
+    "": ("b4045266d5667ad4", "89a8bb01da9f0a0d", "57e4693c33428cfc"),
+    "cpu-mini": ("ebec2c911157c520", "59fe4a8622255e84", "6682aeed306d4bf4"),
+    "cpu-mini-transfer": ("7340667a81a1bcb6", "1e45af5035a1b115", "bc84991f44117626"),
+    "paper": ("b1c1a75f6ff690d4", "5ea2af079cadfc07", "d8055adb9825b05d"),
+}
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def test_presets_keep_their_spec_text_digest_and_plan():
+    assert set(PRESET_PINS) == {"", *PRESETS}
+    for name, (digest, toml, plan) in PRESET_PINS.items():
+        spec = preset_spec(name) if name else build_spec({})
+        assert (spec.digest(), _sha(spec.to_toml())) == (digest, toml), name
+        assert _sha(json.dumps([r.to_dict() for r in plan_study(spec)], sort_keys=True)) == plan, name
+
+
+def test_recipe_is_train_config_settings_checked_by_train_config(tmp_path):
+    for name, section in (("layers", "grid"), ("width", "grid"), ("seed", "seeds"), ("budget_flops", "budgets"),
+                          ("data", "data"), ("out", "folder"), ("warmup_reference_steps", "band")):
+        with pytest.raises(ConfigError, match=rf"recipe\.{name} is not the recipe's to set: .*{section}"):
+            build_spec({"recipe": {name: 1}})
+    for values, message in (({"min_lr": 1.0}, r"recipe\.min_lr \(1\.0\) must be in \(0, peak_lr"),
+                            ({"batch": 0}, r"recipe\.batch must be >= 1"), ({"beta1": 1.5}, r"recipe\.beta1"),
+                            ({"compile": "yes"}, r"recipe\.compile must be true or false"),
+                            ({"device": "tpu"}, r"recipe\.device must be auto, cpu or cuda"),
+                            ({"max_epochs": 0}, r"recipe\.max_epochs must be > 0")):
+        with pytest.raises(ConfigError, match=message):
+            build_spec({"recipe": values})
+    mini = build_spec({"preset": "cpu-mini"})
+    # A setting at TrainConfig's default is the spec without it; another value is another spec and other runs.
+    assert build_spec({"preset": "cpu-mini", "recipe": {"beta2": 0.95, "peak_lr": 2e-3}}) == mini
+    tuned = build_spec({"preset": "cpu-mini", "recipe": {"beta2": 0.9, "checkpoint_every_s": 60}})
+    assert tuned.digest() != mini.digest() and "beta2 = 0.9\ncheckpoint_every_s = 60.0\n" in tuned.to_toml()
+    path = tmp_path / "tuned.toml"
+    path.write_text(tuned.to_toml())
+    assert load_spec(path) == tuned
+    runs, base = plan_study(tuned), plan_study(mini)
+    assert [{**r.train, "beta2": 0.95, "checkpoint_every_s": 900.0} for r in base] == \
+        [{**r.train, "checkpoint_every_s": 900.0, "beta2": 0.95} for r in runs]
+    assert not {r.id for r in runs} & {r.id for r in base}
+    assert {r.train["batch"] for r in base} == {mini.recipe.batch} == {16} and mini.recipe.precision == "auto"
+
+
+def test_data_step_prepares_the_sources_as_data_prepare_does(data_dir, tmp_path, capsys):
+    from motionscale.study.data import READY, data_ready, prepare_data
+    from motionscale.study.plan import data_digest
+
+    spec = build_spec({"data": {"sources": [str(data_dir / "womd")], "workers": 1}})
+    shards = prepare_data(spec, tmp_path / "study", quiet=True)
+    assert shards == tmp_path / "study" / "data" / "shards" and data_ready(spec, tmp_path / "study")
+    assert json.loads((tmp_path / "study" / READY).read_text()) == {"digest": data_digest(spec), "shards": str(shards)}
+    assert capsys.readouterr().out.startswith("wrote 3 examples")
+    d = spec.data
+    assert main(["data", "prepare", str(data_dir / "womd"), "--preset", d.example_preset, "--out",
+                 str(tmp_path / "cli"), "--val-fraction", str(d.val_fraction), "--workers", "1", "--window-stride",
+                 str(d.window_stride_s), "--max-agents", str(d.max_agents), "--max-roadgraph-segments",
+                 str(d.max_roadgraph_segments), "--max-traffic-lights", str(d.max_traffic_lights),
+                 "--no-progress"]) == 0
+    ours, cli = (json.loads((folder / "manifest.json").read_text()) for folder in (shards, tmp_path / "cli"))
+    assert ours["config_hash"] == cli["config_hash"] and ours["counts"] == cli["counts"]
+    for shard in ours["shards"]:
+        assert (shards / "shards" / shard["file"]).read_bytes() == (tmp_path / "cli" / "shards" / shard["file"]).read_bytes()
+    capsys.readouterr()
+    assert prepare_data(spec, tmp_path / "study", quiet=True) == shards and capsys.readouterr().out == ""
+
+
 def test_second_study_run_on_a_locked_folder_exits_2_naming_the_holder(tmp_path, capsys):
-    with study_lock(tmp_path / "study"):
+    with StudyFolder(tmp_path / "study").lock():
         assert main(["study", "run", "--preset", "cpu-mini", "--out", str(tmp_path / "study"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and f"in use by pid {os.getpid()}" in err
@@ -204,12 +277,15 @@ def synthetic_report(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("synthetic")
     law = _synthetic_study(folder)
-    return law, write_report(folder, bootstrap=4, formats=("png", "svg"))
+    return law, write_report(StudyFolder(folder), bootstrap=4, formats=("png", "svg"))
 
 
 def test_report_recovers_known_exponents_from_a_synthetic_table(synthetic_report):
     law, paths = synthetic_report
     fits = json.loads(Path(paths["fits"]).read_text())
+    # The fits the report gave before its split into fits, figures and page (test_study_folder.py).
+    assert fits == json.loads((Path(__file__).parent / "data" / "study_folder" / "expected" / "synthetic_fits.json")
+                              .read_text())
     for key, truth in (("n_opt", law.n_opt_exponent), ("d_opt", law.d_opt_exponent)):
         assert abs(fits[key]["exponent"] - truth) < 3 * fits[key]["error"] + 0.01, (key, fits[key], truth)
     assert [b["usable"] for b in fits["bands"]] == [True] * 4

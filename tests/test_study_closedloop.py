@@ -52,6 +52,25 @@ def test_wilson_sigma_is_positive_at_zero_and_one_failures():
         assert wilson_sigma(low, high) > 0.02
 
 
+def test_study_closedloop_simulates_with_the_settings_and_defaults_of_sim():
+    from motionscale.cli import build_parser
+    from motionscale.closedloop.settings import SimSettings
+    from motionscale.study.closedloop import ClosedLoopSettings
+
+    # One default for both: the report's R = 128, a replan every 0.1 s, 30 s.
+    assert ClosedLoopSettings().sim == SimSettings() == SimSettings(rollouts=128, replan_every=1, seconds=30.0)
+    parser = build_parser()
+    study = vars(parser.parse_args(["study", "closedloop", "DIR", "--rollouts", "8", "--margin", "2"]))
+    sim = vars(parser.parse_args(["sim", "run", "--planner", "log", "--data", "D", "--out", "O", "--rollouts", "8",
+                                  "--margin", "2"]))
+    names = [name for name in SimSettings.__dataclass_fields__]
+    assert {n: study[n] for n in names} == {n: sim[n] for n in names}
+    settings = ClosedLoopSettings(sim=SimSettings(rollouts=8, margin=2.0))
+    recorded = settings.recorded(1e9, ["D"])
+    assert (recorded["rollouts"], recorded["margin"], recorded["replan_every"]) == (8, 2.0, 1)
+    assert "threads" not in recorded and "sim" not in recorded
+
+
 # --- the whole chain on a tiny study ------------------------------------------------------------
 
 CHAIN = ("--synth-scenarios", "3", "--calibration", "1", "--evaluation", "2", "--alphas", "0,1", "--seconds", "2",

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from motionscale.data.scene import LaneState, MapFeatures, MapFeatureType, ObjectType
 from motionscale.data.sources import read_scenes
 from motionscale.errors import ConfigError, MotionscaleError
+from motionscale.settings import overrides
 from motionscale.synth import engine, runtime
 from motionscale.synth.build import SimulationError
 from motionscale.data.sources import synth_shard_path as shard_path
@@ -38,8 +39,8 @@ SMALL = SynthConfig(scenarios=6, seed=7, segment_seconds=9.1, shard_size=2, pres
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    manifest = generate_dataset(SMALL, out, show_progress=False)
-    return out, manifest
+    result = generate_dataset(SMALL, out, show_progress=False)
+    return out, result
 
 
 def _recording(agent, step, x, y, angle, speed, extent, vclass=("passenger",)) -> Recording:
@@ -148,6 +149,42 @@ def test_config_rejects_bad_settings():
     assert config.num_shards == 3 and [config.shard_quota(k) for k in range(3)] == [24, 23, 23]
 
 
+def _synth_parser() -> argparse.ArgumentParser:
+    from motionscale.synth.commands import register_data_commands
+
+    parser = argparse.ArgumentParser()
+    register_data_commands(parser.add_subparsers())
+    return parser
+
+
+def _synth_config(args: argparse.Namespace) -> SynthConfig:
+    """The config ``data synth`` builds from its flags (as cmd_synth does)."""
+    from motionscale.synth.presets import parse_lever
+
+    return SynthConfig(**overrides(SynthConfig, vars(args)), levers=tuple(sorted(map(parse_lever, args.set or ()))))
+
+
+def test_synth_flags_default_to_the_config_defaults(capsys):
+    parser = _synth_parser()
+    args = parser.parse_args(["synth", "--out", "x", "--scenarios", "3"])
+    assert _synth_config(args) == SynthConfig(scenarios=3) and (args.workers, args.quiet) == (1, False)
+    args = parser.parse_args(["synth", "--out", "x", "--scenarios", "5", "--seed", "2", "--preset", "urban",
+                              "--segment-seconds", "9.1", "--shard-size", "4", "--set", "curvature=0.1", "--workers",
+                              "2"])
+    assert _synth_config(args) == SynthConfig(scenarios=5, seed=2, segment_seconds=9.1, shard_size=4,
+                                              levers=(("curvature", 0.1),))
+    with pytest.raises(SystemExit):
+        parser.parse_args(["synth", "--out", "x"])  # --scenarios is required
+    with pytest.raises(SystemExit):
+        parser.parse_args(["synth", "--out", "x", "--scenarios", "1", "--preset", "moon"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["synth", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    for flag, default in (("seed", 0), ("segment-seconds", 30.0), ("shard-size", 32), ("preset", "urban")):
+        assert f"--{flag}" in shown and f"(default {default})" in shown, flag
+
+
 def test_missing_sumo_gives_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "sumo", None)
     monkeypatch.setitem(sys.modules, "libsumo", None)
@@ -168,10 +205,12 @@ def test_missing_sumo_gives_install_hint(monkeypatch):
 
 @needs_sumo
 def test_generated_scenes_read_back_through_the_womd_reader(small_dataset):
-    out, manifest = small_dataset
+    out, result = small_dataset
     scenes = list(read_scenes([out]))
-    assert len(scenes) == 6 == manifest["totals"]["scenarios"]
-    assert manifest["complete"] and manifest["sumo_version"] == "1.28.0"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert len(scenes) == 6 == result.scenarios == manifest["totals"]["scenarios"]
+    assert result.complete and result.shards == 3 and manifest["sumo_version"] == "1.28.0"
+    assert result.agents == manifest["totals"]["agents"] == sum(s.num_tracks for s in scenes)
     assert len({s.scenario_id for s in scenes}) == 6
     for scene in scenes:
         tracks = scene.tracks
@@ -236,10 +275,10 @@ def test_resume_rewrites_only_the_missing_shard(small_dataset):
     before = [p.stat().st_mtime_ns for p in paths]
     original = paths[1].read_bytes()
     paths[1].unlink()
-    manifest = generate_dataset(SMALL, out, show_progress=False)
+    result = generate_dataset(SMALL, out, show_progress=False)
     assert paths[1].read_bytes() == original
     assert [paths[0].stat().st_mtime_ns, paths[2].stat().st_mtime_ns] == [before[0], before[2]]
-    assert manifest["complete"] and manifest["totals"]["scenarios"] == 6
+    assert result.complete and result.scenarios == 6
     with pytest.raises(ConfigError, match="other settings"):
         generate_dataset(SynthConfig(scenarios=6, seed=8, segment_seconds=9.1, shard_size=2, preset="city"), out,
                          show_progress=False)
@@ -258,10 +297,25 @@ def test_failed_runs_are_retried_with_the_next_seed_and_counted(tmp_path, monkey
 
     monkeypatch.setattr(engine, "simulate_scenes", flaky)
     config = SynthConfig(scenarios=2, seed=3, segment_seconds=2.0, preset="city")
-    manifest = generate_dataset(config, tmp_path, show_progress=False)
-    assert manifest["totals"]["failed_runs"] == 1 and manifest["totals"]["scenarios"] == 2
+    result = generate_dataset(config, tmp_path, show_progress=False)
+    assert result.failed_runs == 1 and result.scenarios == 2
     assert len(set(calls)) == 2  # the retry used another seed
     assert len(list(read_scenes([tmp_path]))) == 2
+
+
+@needs_sumo
+def test_synth_command_writes_and_prints_what_generate_dataset_does(tmp_path, capsys):
+    config = SynthConfig(scenarios=2, seed=3, segment_seconds=2.0, preset="city")
+    result = generate_dataset(config, tmp_path / "function", show_progress=False)
+    args = _synth_parser().parse_args(["synth", "--out", str(tmp_path / "cli"), "--scenarios", "2", "--seed", "3",
+                                       "--segment-seconds", "2.0", "--preset", "city", "--quiet"])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out.strip()
+    assert printed == result.describe().replace(str(tmp_path / "function"), str(tmp_path / "cli"))
+    assert printed.startswith(f"wrote 2 scenarios ({result.agents} tracks) in 1 shard(s) to ")
+    manifests = [json.loads((tmp_path / name / "manifest.json").read_text()) for name in ("function", "cli")]
+    assert manifests[0]["settings"] == manifests[1]["settings"] and manifests[0]["totals"] == manifests[1]["totals"]
+    assert shard_path(tmp_path / "cli", 0, 1).read_bytes() == shard_path(tmp_path / "function", 0, 1).read_bytes()
 
 
 def test_a_shard_that_keeps_failing_is_never_written(tmp_path, monkeypatch):
@@ -292,8 +346,6 @@ def test_stats_command_reports_types_speeds_and_buckets(small_dataset, capsys):
     assert stats["speed_mps"]["pedestrian"]["p90"] < 3.0
     buckets = stats["tracks_to_predict"]["buckets"]
     assert sum(buckets.values()) == pytest.approx(1.0, abs=1e-3)
-    parsed = parser.parse_args(["synth", "--out", "x", "--scenarios", "3", "--preset", "highway"])
-    assert (parsed.scenarios, parsed.preset, parsed.segment_seconds, parsed.seed) == (3, "highway", 30.0, 0)
 
 
 def test_stats_buckets_of_a_hand_made_scene():

@@ -1,10 +1,15 @@
-"""Closed-loop evaluation over many scenarios: the per-scenario CSV, eta, and alpha calibration.
+"""Closed-loop evaluation over many scenarios: the per-scenario CSV, eta, and ``sim run``.
 
 An output folder holds ``settings.json`` (what was simulated), ``scenarios.csv`` (one
 :class:`~motionscale.closedloop.outcomes.Outcome` per row, rewritten atomically after every
 scenario) and, when all are done, ``summary.json`` (:func:`~motionscale.closedloop.outcomes.eta_summary`
 plus the settings). A re-run with the same settings skips the scenarios already in the CSV; other
 settings in the same folder are refused.
+
+:func:`evaluate_closed_loop` runs given planner and agents objects over given scenes;
+:func:`simulate` is ``sim run``: the planner and agents named as on the command line (a run
+directory becomes a model through the caller's ``load_model``, e.g.
+``motionscale.train.checkpoint.load_trained_model``), the scenes read from files.
 """
 
 from __future__ import annotations
@@ -12,15 +17,21 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 from motionscale.closedloop.outcomes import Outcome, eta_summary
-from motionscale.closedloop.simulator import Agents, Planner, SimConfig, Timer, run_scenario
+from motionscale.closedloop.settings import SimSettings
+from motionscale.closedloop.simulator import Agents, Planner, Timer, run_scenario
 from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, DataError
 from motionscale.io import atomic_write, keep_settings, write_json
+
+ModelLoader = Callable[[str], tuple]
+"""How a run directory becomes ``(model, example config)`` (``train.checkpoint.load_trained_model``)."""
+
+BASELINES = ("log", "constant-velocity", "sumo")
+"""The planners that are no run directory (docs/closedloop.md#baselines)."""
 
 CSV_NAME = "scenarios.csv"
 SETTINGS_NAME = "settings.json"
@@ -51,20 +62,21 @@ def _write_rows(path: Path, outcomes: Sequence[Outcome]) -> None:
         handle.write(text.getvalue())
 
 
-def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agents, cfg: SimConfig, out: str | Path,
-                         settings: dict, *, pad: int = 1, limit: int | None = None, progress: bool = True,
-                         timer: Timer | None = None, record_plans: bool = False,
+def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agents, settings: SimSettings,
+                         out: str | Path, recorded: dict, *, alpha: float = 0.0, pad: int = 1, limit: int | None = None,
+                         progress: bool = True, timer: Timer | None = None, record_plans: bool = False,
                          on_scenario: Callable | None = None) -> dict:
-    """Simulate every scene (up to ``limit``), writing the folder of the module doc; returns the
-    summary. ``settings`` (JSON) identifies the run for resuming; ``on_scenario(world, outcome)``
-    is called after each newly simulated scenario (pictures), with the ego's plans recorded in
-    the world when ``record_plans``."""
+    """Simulate every scene (up to ``limit``) with ``planner`` at progress bonus ``alpha``,
+    writing the folder of the module doc; returns the summary. ``recorded`` (JSON) identifies the
+    run for resuming; ``on_scenario(world, outcome)`` is called after each newly simulated
+    scenario (pictures), with the ego's plans recorded in the world when ``record_plans``. The
+    caller closes ``planner`` and ``agents``."""
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / CSV_NAME
-    keep_settings(out / SETTINGS_NAME, settings, "a closed-loop run",
+    keep_settings(out / SETTINGS_NAME, recorded, "a closed-loop run",
                   "use the same settings to resume, or another --out")
     outcomes = _read_rows(csv_path) if csv_path.is_file() else []
     done = {o.scenario_id for o in outcomes}
@@ -79,7 +91,8 @@ def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agen
         if scene.scenario_id in done:
             continue
         try:
-            outcome, world = run_scenario(scene, planner, agents, cfg, pad=pad, timer=timer, record_plans=record_plans)
+            outcome, world = run_scenario(scene, planner, agents, settings, alpha=alpha, pad=pad, timer=timer,
+                                          record_plans=record_plans)
         except DataError as exc:
             skipped[scene.scenario_id] = str(exc)
             continue
@@ -89,54 +102,129 @@ def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agen
         if on_scenario is not None:  # after the row is safe: a failed picture loses no result
             on_scenario(world, outcome)
     bar.close()
-    release = getattr(agents, "release", None)
-    if release is not None:
-        release()
-    summary = {**eta_summary(outcomes), "skipped": skipped, "settings": settings,
-               "note": simulated_length_note(outcomes, cfg)}
+    summary = {**eta_summary(outcomes), "skipped": skipped, "settings": recorded,
+               "note": simulated_length_note(outcomes, settings.seconds)}
     write_json(out / SUMMARY_NAME, summary)
     return summary
 
 
-def simulated_length_note(outcomes: Sequence[Outcome], cfg: SimConfig) -> str:
-    """A line saying how long the scenarios ran against the length asked for (a WOMD log gives 8 s
-    after its history, not 30 s; a collision or the ego leaving SUMO ends a scenario early)."""
+def simulated_length_note(outcomes: Sequence[Outcome], seconds: float) -> str:
+    """A line saying how long the scenarios ran against the ``seconds`` asked for (a WOMD log
+    gives 8 s after its history, not 30 s; a collision or the ego leaving SUMO ends a scenario
+    early)."""
     if not outcomes:
         return "no scenario simulated"
-    seconds = sorted(o.seconds for o in outcomes)
+    simulated = sorted(o.seconds for o in outcomes)
     ends = {}
     for o in outcomes:
         ends[o.end] = ends.get(o.end, 0) + 1
-    capped = " (a log's length caps it: WOMD gives 8 s)" if any(o.end == "completed" and o.seconds < cfg.seconds
+    capped = " (a log's length caps it: WOMD gives 8 s)" if any(o.end == "completed" and o.seconds < seconds
                                                                   for o in outcomes) else ""
-    return (f"asked for {cfg.seconds:g} s; simulated {seconds[0]:g}-{seconds[-1]:g} s, median "
-            f"{seconds[len(seconds) // 2]:g} s{capped}; ends: " + ", ".join(f"{k} {v}" for k, v in sorted(ends.items())))
+    return (f"asked for {seconds:g} s; simulated {simulated[0]:g}-{simulated[-1]:g} s, median "
+            f"{simulated[len(simulated) // 2]:g} s{capped}; ends: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(ends.items())))
+
+
+def make_planner(name: str, settings: SimSettings, alpha: float, load_model: ModelLoader,
+                 timer: Timer | None = None) -> tuple[Planner, int]:
+    """The planner ``name`` (a :data:`BASELINES` name or a run directory, loaded by
+    ``load_model``) and the padding its examples need."""
+    from motionscale.closedloop import simulator
+
+    baselines = {"log": simulator.LogPlanner, "constant-velocity": simulator.ConstantVelocityPlanner,
+                 "sumo": simulator.SumoPlanner}
+    if name in baselines:
+        return baselines[name](), 1
+    model, examples = load_model(name)
+    planner = simulator.ModelPlanner(model, examples, rollouts=settings.rollouts, alpha=alpha,
+                                     replan_every=settings.replan_every, name=str(name), timer=timer)
+    return planner, examples.future_span + 1
+
+
+def make_agents(spec: str, data: Sequence[str], load_model: ModelLoader) -> tuple[Agents, int]:
+    """The agents of ``spec`` (``log``, ``sumo`` replaying the `data synth` folder ``data``, or
+    ``model:RUN`` loaded by ``load_model``) and the padding their examples need."""
+    from motionscale.closedloop.simulator import LogAgents
+
+    if spec == "log":
+        return LogAgents(), 1
+    if spec == "sumo":
+        from motionscale.closedloop.sumo import SumoAgents, SynthIndex
+
+        if len(data) != 1:
+            raise ConfigError("--agents sumo takes one `data synth` folder as --data")
+        return SumoAgents(SynthIndex(data[0])), 1
+    if spec.startswith("model:"):
+        from motionscale.closedloop.learned import ModelAgents
+
+        model, examples = load_model(spec.removeprefix("model:"))
+        return ModelAgents(model, examples, name=spec), examples.future_span + 1
+    raise ConfigError(f"--agents must be log, sumo or model:RUN, got {spec!r}")
+
+
+def read_slice(data: Sequence[str], offset: int = 0, limit: int | None = None) -> Iterator[Scene]:
+    """The scenes of ``data`` from the ``offset``-th on (at most ``limit`` of them)."""
+    import itertools
+
+    from motionscale.data.sources import read_scenes
+
+    return itertools.islice(read_scenes(data), offset, None if limit is None else offset + limit)
+
+
+def recorded_settings(planner: str, data: Sequence[str], settings: SimSettings, alpha: float, offset: int,
+                      limit: int | None) -> dict:
+    """What a ``sim run`` folder's settings.json records: what its results depend on."""
+    sim = settings.recorded()
+    return {"planner": planner, "agents": sim["agents"], "data": [str(p) for p in data], "offset": offset,
+            "limit": limit, "rollouts": sim["rollouts"], "replan_every": sim["replan_every"],
+            "seconds": sim["seconds"], "alpha": alpha, "seed": sim["seed"], "relative": sim["relative"],
+            "margin": sim["margin"], "collisions": sim["collisions"]}
 
 
 @dataclasses.dataclass(frozen=True)
-class CalibrationPoint:
-    """The progress failures of one alpha on the calibration set."""
+class SimulationResult:
+    """What :func:`simulate` did: the folder's summary and the pictures it drew."""
 
-    alpha: float
-    more: int
-    less: int
-    scenarios: int
-
-    @property
-    def log_ratio(self) -> float:
-        """ln((more + 0.5) / (less + 0.5)): the more/less ratio, kept finite when a count is 0."""
-        return math.log((self.more + 0.5) / (self.less + 0.5))
+    summary: dict
+    pictures: tuple[Path, ...] = ()
+    """The GIFs drawn (each beside its key-frame strip, the same name with ``.png``)."""
 
 
-def choose_alpha(evaluate_at: Callable[[float], CalibrationPoint], alphas: Sequence[float],
-                 target: float = 1.0) -> tuple[float, list[CalibrationPoint]]:
-    """The alpha of ``alphas`` whose more/less ratio (:attr:`CalibrationPoint.log_ratio`) lies
-    nearest ``target`` in log space (ties: the smaller alpha), and every point evaluated."""
-    if not alphas:
-        raise ConfigError("calibration needs at least one alpha")
-    if not target > 0:
-        raise ConfigError(f"the target more/less ratio must be > 0, got {target}")
-    points = [evaluate_at(float(a)) for a in sorted(alphas)]
-    goal = math.log(target)
-    best = min(points, key=lambda p: (abs(p.log_ratio - goal), p.alpha))
-    return best.alpha, points
+def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSettings = SimSettings(), *,
+             load_model: ModelLoader, alpha: float = 0.0, offset: int = 0, limit: int | None = None, gif: int = 0,
+             progress: bool = True) -> SimulationResult:
+    """``sim run``: simulate the scenes of ``data`` (from the ``offset``-th, at most ``limit``)
+    with ``planner`` (a :data:`BASELINES` name or a run directory) at progress bonus ``alpha``
+    among ``settings.agents``, into the folder ``out`` (module doc; resumes); the first ``gif``
+    newly simulated scenarios are drawn in ``out/render/``."""
+    import torch
+
+    from motionscale.errors import check_output_dir
+
+    torch.set_num_threads(max(settings.threads, 1))
+    out = check_output_dir(out, "--out")
+    ego, pad_planner = make_planner(planner, settings, alpha, load_model)
+    if planner == "sumo" and settings.agents != "sumo":
+        raise ConfigError("--planner sumo needs --agents sumo (SUMO drives that ego)")
+    agents, pad_agents = make_agents(settings.agents, data, load_model)
+    pictures: list[Path] = []
+
+    def draw(world, outcome) -> None:
+        from motionscale.closedloop.render import save_animation, save_strip
+
+        if len(pictures) >= gif:
+            return
+        folder = out / "render"
+        folder.mkdir(parents=True, exist_ok=True)
+        pictures.append(save_animation(world, folder / f"{outcome.scenario_id}.gif"))
+        save_strip(world, folder / f"{outcome.scenario_id}.png")
+
+    try:
+        summary = evaluate_closed_loop(read_slice(data, offset), ego, agents, settings, out,
+                                       recorded_settings(planner, data, settings, alpha, offset, limit), alpha=alpha,
+                                       pad=max(pad_planner, pad_agents), limit=limit, progress=progress,
+                                       on_scenario=draw if gif else None, record_plans=bool(gif))
+    finally:
+        ego.close()
+        agents.close()
+    return SimulationResult(summary, tuple(pictures))

@@ -21,22 +21,23 @@ from motionscale.errors import ConfigError
 class ModelAgents:
     """The other agents driven by a multi-agent model (see the module doc)."""
 
-    def __init__(self, model, config, *, replan_every: int = 5, seed: int = 0, name: str = "model") -> None:
+    def __init__(self, model, config, *, replan_every: int = 5, name: str = "model") -> None:
         from motionscale.predict import ModelPredictor
 
         if config.num_modeled_agents < 2:
             raise ConfigError("--agents model:RUN needs a multi-agent model (its examples model one agent)")
-        self.predictor = ModelPredictor(model, config, rollouts=1, seed=seed)
+        # Seeded per scenario by prepare.
+        self.predictor = ModelPredictor(model, config, rollouts=1)
         self.config = config
         self.replan_every = replan_every
-        self.seed = seed
         self.name = name
         self._plans: dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def prepare(self, world: World) -> None:
-        """Forget the previous scenario's plans; seed sampling from this scenario."""
+    def prepare(self, world: World, seed: int) -> None:
+        """Forget the previous scenario's plans; seed sampling from ``seed`` and the scenario (apart
+        from the planner's: ``seed + 1``)."""
         self._plans = {}
-        self.predictor.seed = scenario_seed(self.seed + 1, world.log.scenario_id)
+        self.predictor.seed = scenario_seed(seed + 1, world.log.scenario_id)
         self.predictor.examples_drawn = 0
 
     def advance(self, world: World, ego_next: np.ndarray | None) -> None:

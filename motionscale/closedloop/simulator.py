@@ -7,11 +7,14 @@ invalid after the start step and overwritten as the simulation executes them. Th
 inputs are the ordinary example builder's output for that scene at the current step, so the
 planner sees exactly what training examples hold.
 
-Each step ``k -> k + 1``: the planner gives the ego's state at ``k + 1``
-(:meth:`Planner.act`; ``None`` when the agents' simulator drives the ego itself), then the other
-agents advance (:meth:`Agents.advance`: log playback, SUMO in the loop, or a learned model).
-Plans are 2 Hz trajectories; a state 0.1 s into one comes from the C1 cubic Hermite spline
-through the plan's origin state and its points (:func:`spline_states`).
+The ego policy (:class:`Planner`) and the other agents (:class:`Agents`) are protocols of three
+calls: ``prepare(world, seed)`` before a scenario's first step (a policy that samples seeds itself
+from the run's seed and the scenario, :func:`scenario_seed`), one call per step, and ``close()``
+when no more scenarios come. Each step ``k -> k + 1``: the planner gives the ego's state at
+``k + 1`` (:meth:`Planner.act`; ``None`` when the agents' simulator drives the ego itself), then
+the other agents advance (:meth:`Agents.advance`: log playback, SUMO in the loop, or a learned
+model). Plans are 2 Hz trajectories; a state 0.1 s into one comes from the C1 cubic Hermite
+spline through the plan's origin state and its points (:func:`spline_states`).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import dataclasses
 import hashlib
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -28,6 +31,7 @@ import numpy as np
 from motionscale.closedloop.outcomes import FailureRule, Outcome, overlaps, resolve_contacts, scenario_outcome
 from motionscale.closedloop.route import point_at, scene_route
 from motionscale.closedloop.selection import select_plan
+from motionscale.closedloop.settings import SimSettings
 from motionscale.data.route import arc_length
 from motionscale.data.scene import Scene, State, Tracks
 from motionscale.errors import ConfigError, DataError
@@ -40,33 +44,6 @@ EXCUSE_STEPS = 10
 MIN_HEADING_SPEED = 0.5
 """m/s: below this the heading of an executed state is kept, not taken from its velocity (the
 direction of a near-zero velocity is noise)."""
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """Settings of one closed-loop evaluation."""
-
-    seconds: float = 30.0
-    rollouts: int = 128
-    replan_every: int = 1
-    """Simulated steps between ego replans (1: every 0.1 s, as the report)."""
-    alpha: float = 0.0
-    seed: int = 0
-    agent_replan_every: int = 5
-    """Simulated steps between replans of learned sim agents (5: 2 Hz)."""
-    rule: FailureRule = field(default_factory=FailureRule)
-
-    def __post_init__(self) -> None:
-        if not self.seconds > 0:
-            raise ConfigError(f"--seconds must be > 0, got {self.seconds}")
-        for name in ("rollouts", "replan_every", "agent_replan_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-
-    @property
-    def steps(self) -> int:
-        """Simulated steps asked for."""
-        return int(round(self.seconds / STEP_SECONDS))
 
 
 def spline_states(origin_xy: np.ndarray, origin_v: np.ndarray, points: np.ndarray, times: np.ndarray,
@@ -198,9 +175,15 @@ class Planner(Protocol):
 
     name: str
 
+    def prepare(self, world: World, seed: int) -> None:
+        """Start the scenario of ``world`` (before its first step) in a run seeded ``seed``."""
+
     def act(self, world: World) -> np.ndarray | None:
         """The ego's state ``[9]`` at ``world.step + 1``, or None when the agents' simulator drives
         the ego (the ``sumo`` expert)."""
+
+    def close(self) -> None:
+        """Release what the planner holds (after the last scenario)."""
 
 
 class Agents(Protocol):
@@ -208,15 +191,15 @@ class Agents(Protocol):
 
     name: str
 
-    def prepare(self, world: World) -> None:
-        """Set up for a new scenario (before the first step)."""
+    def prepare(self, world: World, seed: int) -> None:
+        """Start the scenario of ``world`` (before its first step) in a run seeded ``seed``."""
 
     def advance(self, world: World, ego_next: np.ndarray | None) -> None:
         """Write the agents' states at ``world.step + 1`` (the ego's too when ``ego_next`` is None);
         ``ego_next`` is the ego's state there, for agents that react to it."""
 
     def close(self) -> None:
-        """Release what :meth:`prepare` opened."""
+        """Release what the agents hold (after the last scenario)."""
 
 
 class EndOfScenario(Exception):
@@ -243,7 +226,17 @@ class Timer:
         return _Part()
 
 
-class LogPlanner:
+class Stateless:
+    """``prepare`` and ``close`` of a policy that keeps nothing from one scenario to the next."""
+
+    def prepare(self, world: World, seed: int) -> None:
+        """Nothing to set up."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class LogPlanner(Stateless):
     """The logged driver (expert replay): the ego follows its log exactly."""
 
     name = "log"
@@ -256,7 +249,7 @@ class LogPlanner:
         return world.log.tracks.state[world.ego, nxt].copy()
 
 
-class ConstantVelocityPlanner:
+class ConstantVelocityPlanner(Stateless):
     """Constant speed (the AV's speed at the start) along the route, heading along the route."""
 
     name = "constant-velocity"
@@ -274,7 +267,7 @@ class ConstantVelocityPlanner:
         return state
 
 
-class SumoPlanner:
+class SumoPlanner(Stateless):
     """SUMO's own driver model as the ego (the reactive expert); only with SUMO agents."""
 
     name = "sumo"
@@ -289,11 +282,12 @@ class ModelPlanner:
     for the AV's slot from the example of the current simulated scene, picks one by
     :func:`~motionscale.closedloop.selection.select_plan` and executes it along its spline."""
 
-    def __init__(self, model, config, *, rollouts: int, alpha: float, replan_every: int, seed: int,
-                 name: str = "model", timer: Timer | None = None) -> None:
+    def __init__(self, model, config, *, rollouts: int, alpha: float, replan_every: int, name: str = "model",
+                 timer: Timer | None = None) -> None:
         from motionscale.predict import ModelPredictor
 
-        self.predictor = ModelPredictor(model, config, rollouts=rollouts, seed=seed)
+        # Seeded per scenario by prepare.
+        self.predictor = ModelPredictor(model, config, rollouts=rollouts)
         self.config = config
         self.alpha = alpha
         self.replan_every = replan_every
@@ -301,11 +295,15 @@ class ModelPlanner:
         self.timer = timer or Timer()
         self._plan: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def reset(self, seed: int) -> None:
-        """Start a scenario: sampling seeded by ``seed`` (so scenarios do not depend on their order)."""
-        self.predictor.seed = seed
+    def prepare(self, world: World, seed: int) -> None:
+        """Forget the previous scenario's plan; seed sampling from ``seed`` and the scenario (so
+        scenarios do not depend on their order)."""
+        self.predictor.seed = scenario_seed(seed, world.log.scenario_id)
         self.predictor.examples_drawn = 0
         self._plan = None
+
+    def close(self) -> None:
+        """Nothing to release."""
 
     def act(self, world: World) -> np.ndarray:
         """Replan when due, then the state 0.1 s further along the current plan."""
@@ -337,68 +335,60 @@ class ModelPlanner:
         return state_from(world.state[world.ego, k], xy[0], v[0])
 
 
-class LogAgents:
-    """Log playback: every other agent follows its log (non-reactive)."""
+class LogAgents(Stateless):
+    """Log playback: every other agent follows its log (non-reactive; the working scene holds it)."""
 
     name = "log"
-
-    def prepare(self, world: World) -> None:
-        """Nothing to set up: the working scene holds the log."""
 
     def advance(self, world: World, ego_next: np.ndarray | None) -> None:
         """Nothing to do: the logged states are in place."""
         if ego_next is None:
             raise ConfigError("the sumo planner needs --agents sumo (SUMO drives that ego)")
 
-    def close(self) -> None:
-        """Nothing to release."""
 
-
-def run_scenario(log: Scene, planner: Planner, agents: Agents, cfg: SimConfig, *, pad: int = 1,
-                 record_plans: bool = False, timer: Timer | None = None) -> tuple[Outcome, World]:
-    """Simulate one scenario; returns its outcome and the final world (for pictures)."""
+def run_scenario(log: Scene, planner: Planner, agents: Agents, settings: SimSettings, *, alpha: float = 0.0,
+                 pad: int = 1, record_plans: bool = False, timer: Timer | None = None) -> tuple[Outcome, World]:
+    """Simulate one scenario; returns its outcome (recording ``alpha``, the planner's progress
+    bonus) and the final world (for pictures). The caller closes ``planner`` and ``agents`` when
+    its last scenario is done."""
     timer = timer or Timer()
-    world = World(log, cfg.steps, pad)
+    world = World(log, settings.steps, pad)
     world.record_plans = record_plans
-    if isinstance(planner, ModelPlanner):
-        planner.reset(scenario_seed(cfg.seed, log.scenario_id))
+    rule = settings.rule
+    planner.prepare(world, settings.seed)
+    agents.prepare(world, settings.seed)
     others = world.others
     end = "completed"
-    agents.prepare(world)
-    try:
-        while world.step < world.end:
-            try:
-                with timer.part("plan"):
-                    ego_next = planner.act(world)
-                with timer.part("agents"):
-                    agents.advance(world, ego_next)
-            except EndOfScenario as stop:
-                end = str(stop)
-                break
-            nxt = world.step + 1
-            if ego_next is not None:
-                world.write(world.ego, nxt, ego_next)
-            world.step = nxt
-            with timer.part("check"):
-                pair, columns = [world.start, nxt], [0, nxt - world.start]
-                hit, _, _, contacts = resolve_contacts(
-                    world.state[world.ego, pair], world.state[others][:, pair], world.valid[others][:, pair],
-                    world.excused[:, columns] | world.contacts[:, columns], cfg.rule)
-                for _, row, _ in contacts:
-                    world.contacts[row, nxt - world.start:] = True
-            if hit >= 0:
-                end = "collision"
-                break
-    finally:
-        agents.close()
+    while world.step < world.end:
+        try:
+            with timer.part("plan"):
+                ego_next = planner.act(world)
+            with timer.part("agents"):
+                agents.advance(world, ego_next)
+        except EndOfScenario as stop:
+            end = str(stop)
+            break
+        nxt = world.step + 1
+        if ego_next is not None:
+            world.write(world.ego, nxt, ego_next)
+        world.step = nxt
+        with timer.part("check"):
+            pair, columns = [world.start, nxt], [0, nxt - world.start]
+            hit, _, _, contacts = resolve_contacts(
+                world.state[world.ego, pair], world.state[others][:, pair], world.valid[others][:, pair],
+                world.excused[:, columns] | world.contacts[:, columns], rule)
+            for _, row, _ in contacts:
+                world.contacts[row, nxt - world.start:] = True
+        if hit >= 0:
+            end = "collision"
+            break
     steps = slice(world.start, world.step + 1)
     logged = world.log.tracks.state[world.ego, world.start:world.step + 1]
     outcome = scenario_outcome(
-        scenario_id=log.scenario_id, planner=planner.name, agents=agents.name, alpha=cfg.alpha,
+        scenario_id=log.scenario_id, planner=planner.name, agents=agents.name, alpha=alpha,
         ego=world.state[world.ego, steps], others=world.state[others, steps], others_valid=world.valid[others, steps],
         others_ids=log.tracks.ids[others], logged_ego=logged, excused=world.excused[:, :world.step - world.start + 1],
-        route=world.route, features=log.map_features,
-        rule=cfg.rule, end=end)
+        route=world.route, features=log.map_features, rule=rule, end=end)
     return outcome, world
 
 

@@ -122,11 +122,13 @@ class SumoAgents:
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._run: tuple[int, int] | None = None
 
-    def prepare(self, world: World) -> None:
-        """Replay the scene's run up to its current step and map SUMO ids to scene tracks."""
+    def prepare(self, world: World, seed: int) -> None:
+        """Close the previous scenario's SUMO, replay this scene's run up to its current step and
+        map SUMO ids to scene tracks (SUMO's run is seeded by the synth folder, not ``seed``)."""
         from motionscale.synth.build import SimulationError
         from motionscale.synth.runtime import load_libsumo
 
+        self._close_sumo()
         cfg = self.index.config
         origin = self.index.origin(world.log.scenario_id)
         target = origin.segment * cfg.num_steps + world.start + 1  # SUMO steps after the warm-up
@@ -254,7 +256,7 @@ class SumoAgents:
 
         key = (origin.shard, origin.attempt)
         if self._run != key:
-            self.release()
+            self.close()
             cfg = self.index.config
             self._params = cfg.run_params(derive_seed(cfg.seed, cfg.preset, origin.shard, origin.attempt))
             self._tmp = tempfile.TemporaryDirectory(prefix="motionscale-closedloop-")
@@ -265,8 +267,7 @@ class SumoAgents:
             self._run = key
         return self._command
 
-    def close(self) -> None:
-        """Close SUMO (the run's files stay for the next scene of the same run; :meth:`release`)."""
+    def _close_sumo(self) -> None:
         if self._ls is not None:
             try:
                 self._ls.close()
@@ -274,9 +275,9 @@ class SumoAgents:
                 pass
             self._ls = None
 
-    def release(self) -> None:
-        """Close SUMO and remove the current run's files."""
-        self.close()
+    def close(self) -> None:
+        """Close SUMO and remove the current run's files (kept between the scenes of one run)."""
+        self._close_sumo()
         if self._tmp is not None:
             self._tmp.cleanup()
         self._tmp, self._run = None, None

@@ -10,9 +10,9 @@
 Evaluation and the closed-loop planner consume predictors; nothing here imports them.
 """
 
-from motionscale.predict.aggregate import AGGREGATIONS, AgentModes, AggregatedModes
+from motionscale.predict.aggregate import AGGREGATIONS, AgentModes, AggregatedModes, AggregationConfig
 from motionscale.predict.predictors import BASELINES, BaselinePredictor, ModelPredictor, Predictor
 
 # ``aggregate`` (the function) is not re-exported: it would shadow the submodule of that name.
-__all__ = ["AGGREGATIONS", "BASELINES", "AgentModes", "AggregatedModes", "BaselinePredictor", "ModelPredictor",
-           "Predictor"]
+__all__ = ["AGGREGATIONS", "BASELINES", "AgentModes", "AggregatedModes", "AggregationConfig", "BaselinePredictor",
+           "ModelPredictor", "Predictor"]

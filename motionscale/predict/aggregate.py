@@ -11,7 +11,8 @@ Two questions, two aggregations of the same rollouts:
   (interactive) metrics. With M = 1 both are the same.
 
 The scheme of MultiPath++ / Wayformer (App. C), as the report uses it (§5.1), applied to the
-agents clustered together (all M for joint, one for marginal):
+agents clustered together (all M for joint, one for marginal), with the settings of one
+:class:`AggregationConfig`:
 
 1. **Greedy NMS.** Rollout ``r`` *covers* rollout ``s`` when every valid agent's trajectory
    endpoint (the last step) in ``r`` lies within ``threshold`` metres of its endpoint in ``s``
@@ -26,7 +27,7 @@ agents clustered together (all M for joint, one for marginal):
    centre with rollouts becomes their mean.
 3. **Probabilities** (:data:`MODE_SCORES`): by default the share of rollouts assigned to each
    mode (in the last assignment); ``likelihood`` weighs every member rollout by its likelihood
-   under the model (the sampler's summed token log-probabilities); a ``score_temperature`` T turns
+   under the model (the sampler's summed token log-probabilities); a score temperature T turns
    either mass into ``mass^(1/T)``, renormalised (T = 1: unchanged). Scores re-rank the modes,
    never change them (docs/diagnostics.md measures which earns the best mAP).
 
@@ -43,14 +44,44 @@ import numpy as np
 
 from motionscale.errors import ConfigError, SchemaError
 
-DEFAULT_THRESHOLD = 2.3
-DEFAULT_ITERATIONS = 3
 MODE_SCORES = ("shares", "likelihood")
 """How a mode's probability is scored from its member rollouts (see the module doc)."""
+AGGREGATIONS = ("marginal", "joint")
+"""Modes per agent or per joint future of all agents (see the module doc)."""
+
+
+@dataclass(frozen=True)
+class AggregationConfig:
+    """How R rollouts become K modes: the NMS coverage radius ``threshold`` (m) of the
+    endpoints, the k-means rounds ``iterations`` after NMS (0: the NMS centres), modes per agent
+    or per joint future (``kind``, one of :data:`AGGREGATIONS`; :func:`aggregate` reads it), and
+    the mode probabilities: ``mode_scores`` (one of :data:`MODE_SCORES`) sharpened by
+    ``score_temperature`` (1: unchanged, see :func:`mode_probabilities`)."""
+
+    threshold: float = 2.3
+    iterations: int = 3
+    kind: str = "marginal"
+    mode_scores: str = "shares"
+    score_temperature: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.threshold > 0:
+            raise ConfigError(f"aggregation.threshold must be positive, got {self.threshold}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ConfigError(f"aggregation.iterations must be an integer >= 0, got {self.iterations!r}")
+        if self.kind not in AGGREGATIONS:
+            raise ConfigError(f"aggregation.kind must be one of {', '.join(AGGREGATIONS)}, got {self.kind!r}")
+        if self.mode_scores not in MODE_SCORES:
+            raise ConfigError(f"aggregation.mode_scores must be one of {', '.join(MODE_SCORES)}, "
+                              f"got {self.mode_scores!r}")
+        if not self.score_temperature > 0:
+            raise ConfigError(f"aggregation.score_temperature must be positive, got {self.score_temperature}")
+
+
 EVALUATION_SCORE_TEMPERATURE = 0.5
 """The score temperature ``motionscale evaluate`` uses unless told: on the demo's SUMO validation
 split it earned the best mean WOMD mAP at 8 s of the options measured, on two sampling seeds
-(docs/diagnostics.md); the functions here default to the plain shares (T = 1)."""
+(docs/diagnostics.md); :class:`AggregationConfig` defaults to the plain shares (T = 1)."""
 
 
 @dataclass(frozen=True)
@@ -212,37 +243,27 @@ def mode_probabilities(assignment: np.ndarray, log_likelihood: np.ndarray | None
     return mass / mass.sum(axis=1, keepdims=True)
 
 
-def aggregate_rollouts(
-    rollouts: np.ndarray,
-    agent_valid: np.ndarray | None = None,
-    num_modes: int = 6,
-    threshold: float = DEFAULT_THRESHOLD,
-    iterations: int = DEFAULT_ITERATIONS,
-    log_likelihood: np.ndarray | None = None,
-    score_temperature: float = 1.0,
-) -> AggregatedModes:
+def aggregate_rollouts(rollouts: np.ndarray, agent_valid: np.ndarray | None = None, num_modes: int = 6, *,
+                       aggregation: AggregationConfig = AggregationConfig(),
+                       log_likelihood: np.ndarray | None = None) -> AggregatedModes:
     """Aggregate ``rollouts [B, R, M, T, 2]`` (R joint samples of M agents over T steps) into
-    ``num_modes`` joint modes per example (see the module doc for the algorithm).
+    ``num_modes`` joint modes per example (see the module doc for the algorithm), with the NMS
+    threshold, k-means rounds and mode scores of ``aggregation`` (its ``kind`` is for
+    :func:`aggregate`: these are joint modes).
 
     ``agent_valid [B, M]`` (default: all valid) masks agents that are padding or absent: they
-    neither count in the distances nor need to be finite. ``threshold`` (m) is the NMS coverage
-    radius of the endpoints, ``iterations`` the number of k-means rounds (0: the NMS centres).
-    Invalid agents come back as zeros in the modes. ``log_likelihood [B, R]`` (each joint
-    rollout's) and ``score_temperature`` score the modes (:func:`mode_probabilities`; default:
-    the shares).
+    neither count in the distances nor need to be finite. Invalid agents come back as zeros in
+    the modes. ``log_likelihood [B, R]`` (each joint rollout's) is what ``likelihood`` mode
+    scores weigh the rollouts by (:func:`mode_probabilities`); shares ignore it.
     """
     rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
     num_b, num_r, num_m, num_t, _ = rollouts.shape
-    if log_likelihood is not None and np.shape(log_likelihood) != (num_b, num_r):
-        raise SchemaError(f"shape {np.shape(log_likelihood)}, expected {(num_b, num_r)}", field="log_likelihood")
+    weights = _likelihood_weights(aggregation, log_likelihood, (num_b, num_r))
     if num_modes < 1:
         raise ConfigError(f"num_modes must be at least 1, got {num_modes}")
-    if not threshold > 0:
-        raise ConfigError(f"threshold must be positive, got {threshold}")
-    if iterations < 0:
-        raise ConfigError(f"iterations must be >= 0, got {iterations}")
     if num_r < 1:
         raise SchemaError("at least one rollout is needed", field="rollouts")
+    threshold, iterations = aggregation.threshold, aggregation.iterations
 
     mask = agent_valid[:, None, :, None, None]
     # Invalid agents become zeros, so they add no distance. World coordinates (kilometres from
@@ -273,7 +294,7 @@ def aggregate_rollouts(
         flat_centres = np.where(members[..., None] > 0, means, flat_centres)
     centres = (flat_centres.reshape(num_b, num_centres, num_m, num_t, 2) + offset).astype(rollouts.dtype)
 
-    probabilities = mode_probabilities(one_hot, log_likelihood, score_temperature)  # [B, C]
+    probabilities = mode_probabilities(one_hot, weights, aggregation.score_temperature)  # [B, C]
     rows = np.arange(num_b)[:, None]
     order = np.argsort(-probabilities, axis=1, kind="stable")
     probabilities = np.take_along_axis(probabilities, order, axis=1)
@@ -287,59 +308,54 @@ def aggregate_rollouts(
     return AggregatedModes(trajectories=centres, probabilities=probabilities, valid=valid)
 
 
-def aggregate_marginal(
-    rollouts: np.ndarray,
-    agent_valid: np.ndarray | None = None,
-    num_modes: int = 6,
-    threshold: float = DEFAULT_THRESHOLD,
-    iterations: int = DEFAULT_ITERATIONS,
-    log_likelihood: np.ndarray | None = None,
-    score_temperature: float = 1.0,
-) -> AgentModes:
+def _likelihood_weights(aggregation: AggregationConfig, log_likelihood, shape: tuple[int, ...]) -> np.ndarray | None:
+    """The rollouts' log-likelihoods ``shape`` the mode scores of ``aggregation`` weigh by (None:
+    shares), or a :class:`ConfigError` / :class:`SchemaError` when likelihood scores lack them."""
+    if aggregation.mode_scores != "likelihood":
+        return None
+    if log_likelihood is None:
+        raise ConfigError("likelihood mode scores need the rollouts' log-likelihoods")
+    if np.shape(log_likelihood) != shape:
+        raise SchemaError(f"shape {np.shape(log_likelihood)}, expected {shape}", field="log_likelihood")
+    return np.asarray(log_likelihood, np.float64)
+
+
+def aggregate_marginal(rollouts: np.ndarray, agent_valid: np.ndarray | None = None, num_modes: int = 6, *,
+                       aggregation: AggregationConfig = AggregationConfig(),
+                       log_likelihood: np.ndarray | None = None) -> AgentModes:
     """Aggregate ``rollouts [B, R, M, T, 2]`` into ``num_modes`` modes **per agent**: the NMS +
     k-means of :func:`aggregate_rollouts` run on each agent's R trajectories alone (coverage by
     that agent's endpoint only). ``agent_valid [B, M]`` marks the agents to aggregate; others
     come back as zeros. ``log_likelihood [B, R, M]`` holds each agent's own part of each
-    rollout's log-likelihood, which scores that agent's modes."""
+    rollout's log-likelihood, which likelihood mode scores weigh that agent's modes by."""
     rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
     num_b, num_r, num_m, num_t, _ = rollouts.shape
     # Every (example, agent) becomes an example of one agent.
     single = np.moveaxis(rollouts, 2, 1).reshape(num_b * num_m, num_r, 1, num_t, 2)
-    if log_likelihood is not None:
-        if np.shape(log_likelihood) != (num_b, num_r, num_m):
-            raise SchemaError(f"shape {np.shape(log_likelihood)}, expected {(num_b, num_r, num_m)}",
-                              field="log_likelihood")
-        log_likelihood = np.moveaxis(np.asarray(log_likelihood), 2, 1).reshape(num_b * num_m, num_r)
-    modes = aggregate_rollouts(single, agent_valid.reshape(-1, 1), num_modes, threshold, iterations,
-                               log_likelihood, score_temperature)
+    weights = _likelihood_weights(aggregation, log_likelihood, (num_b, num_r, num_m))
+    if weights is not None:
+        weights = np.moveaxis(weights, 2, 1).reshape(num_b * num_m, num_r)
+    modes = aggregate_rollouts(single, agent_valid.reshape(-1, 1), num_modes, aggregation=aggregation,
+                               log_likelihood=weights)
     k = modes.probabilities.shape[1]
     return AgentModes(trajectories=modes.trajectories.reshape(num_b, num_m, k, num_t, 2),
                       probabilities=modes.probabilities.reshape(num_b, num_m, k),
                       valid=modes.valid.reshape(num_b, num_m, k), joint=False)
 
 
-AGGREGATIONS = ("marginal", "joint")
-
-
 def aggregate(rollouts: np.ndarray, agent_valid: np.ndarray | None = None, num_modes: int = 6, *,
-              kind: str = "marginal", threshold: float = DEFAULT_THRESHOLD,
-              iterations: int = DEFAULT_ITERATIONS, scores: str = "shares",
-              log_likelihood: np.ndarray | None = None, score_temperature: float = 1.0) -> AgentModes:
-    """Modes of ``rollouts [B, R, M, T, 2]`` in the per-agent layout, by the aggregation ``kind``
-    (one of :data:`AGGREGATIONS`), scored by ``scores`` (one of :data:`MODE_SCORES`; ``likelihood``
-    needs the rollouts' per-agent ``log_likelihood [B, R, M]``, summed over the valid agents for
-    joint modes) and ``score_temperature``."""
-    if scores not in MODE_SCORES:
-        raise ConfigError(f"mode scores must be one of {', '.join(MODE_SCORES)}, got {scores!r}")
-    if scores == "likelihood" and log_likelihood is None:
-        raise ConfigError("likelihood mode scores need the rollouts' log-likelihoods")
-    weights = np.asarray(log_likelihood, np.float64) if scores == "likelihood" else None
-    if kind == "marginal":
-        return aggregate_marginal(rollouts, agent_valid, num_modes, threshold, iterations, weights, score_temperature)
-    if kind == "joint":
-        if weights is not None:
-            _, valid = _checked_inputs(rollouts, agent_valid)
-            weights = np.where(valid[:, None], weights, 0.0).sum(axis=2)
-        return per_agent(aggregate_rollouts(rollouts, agent_valid, num_modes, threshold, iterations, weights,
-                                            score_temperature))
-    raise ConfigError(f"aggregation must be one of {', '.join(AGGREGATIONS)}, got {kind!r}")
+              aggregation: AggregationConfig = AggregationConfig(),
+              log_likelihood: np.ndarray | None = None) -> AgentModes:
+    """Modes of ``rollouts [B, R, M, T, 2]`` in the per-agent layout, by ``aggregation``: per agent
+    (:func:`aggregate_marginal`) or per joint future (:func:`aggregate_rollouts`) as its ``kind``
+    says. Likelihood mode scores need the rollouts' per-agent ``log_likelihood [B, R, M]``, summed
+    over the valid agents for joint modes."""
+    if aggregation.kind == "marginal":
+        return aggregate_marginal(rollouts, agent_valid, num_modes, aggregation=aggregation,
+                                  log_likelihood=log_likelihood)
+    rollouts, agent_valid = _checked_inputs(rollouts, agent_valid)
+    weights = _likelihood_weights(aggregation, log_likelihood, agent_valid.shape[:1] + rollouts.shape[1:3])
+    if weights is not None:
+        weights = np.where(agent_valid[:, None], weights, 0.0).sum(axis=2)
+    return per_agent(aggregate_rollouts(rollouts, agent_valid, num_modes, aggregation=aggregation,
+                                        log_likelihood=weights))

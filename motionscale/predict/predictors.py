@@ -12,14 +12,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 from collections.abc import Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from motionscale.errors import ConfigError
 from motionscale.examples import ExampleConfig, SceneExample
-from motionscale.predict.aggregate import (AGGREGATIONS, DEFAULT_ITERATIONS, DEFAULT_THRESHOLD, MODE_SCORES, AgentModes,
-                                           aggregate)
+from motionscale.predict.aggregate import AgentModes, AggregationConfig, aggregate
 from motionscale.predict.frames import decode_rollouts
 from motionscale.tokens.tokenizer import VerletTokenizer
 
@@ -30,6 +29,16 @@ class Predictor(Protocol):
     def predict(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
                 num_modes: Sequence[int]) -> list[AgentModes]:
         """Per-agent world-frame modes of a batch, once per entry of ``num_modes``."""
+
+    def settings(self, modes: int, womd_modes: int, rollout_counts: Sequence[int]) -> dict[str, Any]:
+        """What this predictor does when asked for ``modes`` (distance metrics) and ``womd_modes``
+        (WOMD metrics) modes over the sorted ``rollout_counts``, under the names of an evaluation
+        report's settings: ``modes``, ``womd_modes``, ``rollout_counts`` (the nested sweep it
+        evaluates, None for one prediction per batch) and those of its own it has among
+        ``rollouts``, ``inference_flops_per_example``, ``top_p``, ``temperature``, ``seed``,
+        ``threshold``, ``iterations``, ``aggregation``, ``mode_scores``, ``score_temperature``,
+        ``memory_mb``."""
+
 
 BASELINES = ("constant-velocity", "ctrv")
 
@@ -59,9 +68,9 @@ def rollout_chunks(examples: int, rollouts: int, row_bytes: int, memory_bytes: i
 
 class ModelPredictor:
     """R joint rollouts per example from a :class:`~motionscale.model.motionlm.MotionLM`, decoded
-    to the world frame and aggregated (NMS + k-means) into modes, per agent (``aggregation =
-    "marginal"``, the default) or per joint future (``"joint"``), the modes scored by
-    ``mode_scores`` and ``score_temperature`` (:func:`~motionscale.predict.aggregate.mode_probabilities`).
+    to the world frame and aggregated (NMS + k-means) into modes as ``aggregation`` says (an
+    :class:`~motionscale.predict.aggregate.AggregationConfig`: per agent by default, threshold,
+    rounds and mode scores).
 
     Every example gets its own ``torch.Generator``, seeded from ``seed`` and the example's
     position in the order examples are predicted, so a run is deterministic for a seed on one
@@ -71,8 +80,7 @@ class ModelPredictor:
 
     def __init__(self, model, config: ExampleConfig, *, rollouts: int = 64, top_p: float = 0.95,
                  temperature: float = 1.0, seed: int = 0, device: str = "cpu", memory_mb: float = 1024.0,
-                 threshold: float = DEFAULT_THRESHOLD, iterations: int = DEFAULT_ITERATIONS,
-                 aggregation: str = "marginal", mode_scores: str = "shares", score_temperature: float = 1.0) -> None:
+                 aggregation: AggregationConfig = AggregationConfig()) -> None:
         import torch
 
         from motionscale.predict.sampling import SamplingConfig
@@ -91,17 +99,25 @@ class ModelPredictor:
         self.device = torch.device(device)
         self.seed = seed
         self.examples_drawn = 0
-        self.memory_bytes = memory_mb * 2**20
-        self.threshold = threshold
-        self.iterations = iterations
-        if aggregation not in AGGREGATIONS:
-            raise ConfigError(f"--aggregation must be one of {', '.join(AGGREGATIONS)}, got {aggregation!r}")
+        self.memory_mb = memory_mb
         self.aggregation = aggregation
-        if mode_scores not in MODE_SCORES:
-            raise ConfigError(f"--mode-scores must be one of {', '.join(MODE_SCORES)}, got {mode_scores!r}")
-        if not score_temperature > 0:
-            raise ConfigError(f"--score-temperature must be positive, got {score_temperature}")
-        self.mode_scores, self.score_temperature = mode_scores, score_temperature
+
+    def settings(self, modes: int, womd_modes: int, rollout_counts: Sequence[int]) -> dict[str, Any]:
+        """Every setting :meth:`Predictor.settings` names: the modes asked for, the largest R
+        sampled and the sweep's counts (None for one R), the model's and the aggregation's FLOPs
+        per example for each R (docs/evaluate.md), the sampling and aggregation settings."""
+        from motionscale.model.accounting import inference_flops
+
+        flops = {str(r): inference_flops(self.model.cfg, r, womd_modes, iterations=self.aggregation.iterations,
+                                         marginal=self.aggregation.kind == "marginal") for r in rollout_counts}
+        return {"modes": modes, "womd_modes": womd_modes, "rollouts": self.rollouts,
+                "rollout_counts": list(rollout_counts) if len(rollout_counts) > 1 else None,
+                "inference_flops_per_example": {r: {"model": f.model, "aggregation": f.aggregation, "total": f.total}
+                                                for r, f in flops.items()},
+                "top_p": self.sampling.top_p, "temperature": self.sampling.temperature, "seed": self.seed,
+                "threshold": self.aggregation.threshold, "iterations": self.aggregation.iterations,
+                "aggregation": self.aggregation.kind, "mode_scores": self.aggregation.mode_scores,
+                "score_temperature": self.aggregation.score_temperature, "memory_mb": self.memory_mb}
 
     def sample_tokens(self, arrays: dict[str, np.ndarray], rollouts: int | None = None, log_likelihood: bool = False):
         """Rollout tokens ``[B, R, M, T]`` (torch, on the device) for stacked example arrays,
@@ -115,7 +131,8 @@ class ModelPredictor:
 
         batch = to_model_batch({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
                                modality_names(arrays), self.device)
-        chunks = rollout_chunks(batch.size, rollouts or self.rollouts, rollout_bytes(self.model.cfg), self.memory_bytes)
+        chunks = rollout_chunks(batch.size, rollouts or self.rollouts, rollout_bytes(self.model.cfg),
+                                 self.memory_mb * 2**20)
         first, self.examples_drawn = self.examples_drawn, self.examples_drawn + batch.size
         generators = [torch.Generator(device=self.device).manual_seed(example_seed(self.seed, first + b))
                       for b in range(batch.size)]
@@ -147,9 +164,8 @@ class ModelPredictor:
         rollouts = decode_rollouts(tokens, arrays, self.tokenizer)
         log_likelihood = log_likelihood.cpu().numpy()
         valid = np.asarray(arrays["modeled/valid"], bool)
-        return {r: [aggregate(rollouts[:, :r], valid, k, kind=self.aggregation, threshold=self.threshold,
-                              iterations=self.iterations, scores=self.mode_scores, log_likelihood=log_likelihood[:, :r],
-                              score_temperature=self.score_temperature) for k in num_modes] for r in counts}
+        return {r: [aggregate(rollouts[:, :r], valid, k, aggregation=self.aggregation,
+                              log_likelihood=log_likelihood[:, :r]) for k in num_modes] for r in counts}
 
 
 class BaselinePredictor:
@@ -162,6 +178,10 @@ class BaselinePredictor:
             raise ConfigError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")
         self.name = name
         self.config = config
+
+    def settings(self, modes: int, womd_modes: int, rollout_counts: Sequence[int]) -> dict[str, Any]:
+        """One mode whatever is asked, no rollouts and no sweep."""
+        return {"modes": 1, "womd_modes": 1, "rollout_counts": None}
 
     def predict(self, items: Sequence[SceneExample], arrays: dict[str, np.ndarray],
                 num_modes: Sequence[int]) -> list[AgentModes]:

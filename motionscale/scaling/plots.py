@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from motionscale.viz.figures import save_figure
 from motionscale.scaling.isoflop import IsoflopResult
 from motionscale.scaling.isoloss import CrossoverResult, IsolossResult
+from motionscale.viz.figures import colors, pyplot, save_plot
 
 AXIS_LABELS = {
     "params": "non-embedding parameters N",
@@ -22,32 +22,15 @@ AXIS_LABELS = {
 }
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _label(name: str) -> str:
     return AXIS_LABELS.get(name, name)
 
 
-def _save(fig, path: Path) -> Path:
-    return save_figure(fig, path, dpi=130, bbox_inches="tight")
-
-
-def _colors(n: int):
-    return _pyplot().get_cmap("viridis")(np.linspace(0.0, 0.9, max(n, 1)))
-
-
 def plot_bands(result: IsoflopResult, path: str | os.PathLike) -> Path:
     """Loss against x per iso-FLOP band: runs, parabolas with ±3 sigma bands, vertices."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 5))
-    for band, color in zip(result.bands, _colors(len(result.bands))):
+    for band, color in zip(result.bands, colors(len(result.bands))):
         x = np.exp(band.ln_x)
         flagged = " [" + ", ".join(band.flags) + "]" if band.flags else ""
         ax.scatter(x, band.y, color=color, s=18, zorder=3,
@@ -67,7 +50,7 @@ def plot_bands(result: IsoflopResult, path: str | os.PathLike) -> Path:
     ax.set_title(f"Iso-FLOP bands: {result.y_name} vs {result.x_name} (±3σ)")
     ax.legend(fontsize=7, title="band (compute, FLOPs)", title_fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
-    return _save(fig, Path(path))
+    return save_plot(fig, Path(path))
 
 
 def _compute_grid(c: np.ndarray) -> np.ndarray:
@@ -76,7 +59,7 @@ def _compute_grid(c: np.ndarray) -> np.ndarray:
 
 def plot_optimal_x(result: IsoflopResult, path: str | os.PathLike) -> Path:
     """Optimal x against compute: band vertices (±3 sigma bars), power law with ±3 sigma band."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     used = [b for b in result.bands if b.label in result.included]
     left = [b for b in result.bands if b.x_opt is not None and b.label not in result.included]
@@ -106,12 +89,12 @@ def plot_optimal_x(result: IsoflopResult, path: str | os.PathLike) -> Path:
     ax.set_title(f"Compute-optimal {result.x_name}")
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(True, which="both", alpha=0.3)
-    return _save(fig, Path(path))
+    return save_plot(fig, Path(path))
 
 
 def plot_optimal_loss(result: IsoflopResult, path: str | os.PathLike) -> Path:
     """Optimal loss against compute: power law (left) and power law plus constant (right)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     used = [b for b in result.bands if b.label in result.included]
     c = np.array([b.compute for b in used])
@@ -140,7 +123,7 @@ def plot_optimal_loss(result: IsoflopResult, path: str | os.PathLike) -> Path:
     axes[0].set_ylabel(f"optimal {result.y_name}")
     if result.comparison is not None:
         fig.suptitle(f"preferred by AIC: {result.comparison['preferred']}", fontsize=9)
-    return _save(fig, Path(path))
+    return save_plot(fig, Path(path))
 
 
 def plot_loss_curves(
@@ -149,10 +132,10 @@ def plot_loss_curves(
 ) -> Path:
     """Loss against compute for every run: one line per run id (a single point per run for a
     table of final losses)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     names = list(dict.fromkeys(np.asarray(runs).tolist()))
-    for name, color in zip(names, _colors(len(names))):
+    for name, color in zip(names, colors(len(names))):
         rows = np.asarray(runs) == name
         order = np.argsort(compute[rows])
         ax.plot(compute[rows][order], loss[rows][order], "-o" if rows.sum() == 1 else "-",
@@ -162,7 +145,7 @@ def plot_loss_curves(
     ax.set_ylabel(y_name)
     ax.set_title(f"{y_name} vs training compute, {len(names)} runs")
     ax.grid(True, which="both", alpha=0.3)
-    return _save(fig, Path(path))
+    return save_plot(fig, Path(path))
 
 
 def plot_isoflop(result: IsoflopResult, directory: str | os.PathLike, *, compute=None, loss=None,
@@ -183,7 +166,7 @@ def plot_isoflop(result: IsoflopResult, directory: str | os.PathLike, *, compute
 
 def plot_isoloss(result: IsolossResult, directory: str | os.PathLike, *, a_xy, b_xy) -> list[Path]:
     """Loss against x for both sources with fits (left) and x_B against x_A at equal loss (right)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.5))
     for (x, y), fit, name, color in ((a_xy, result.fit_a, "A", "tab:blue"),
                                      (b_xy, result.fit_b, "B", "tab:orange")):
@@ -218,14 +201,14 @@ def plot_isoloss(result: IsolossResult, directory: str | os.PathLike, *, a_xy, b
     right.set_title("iso-loss")
     right.legend(fontsize=8, loc="lower right")
     right.grid(True, which="both", alpha=0.3)
-    return [_save(fig, Path(directory) / "isoloss.png")]
+    return [save_plot(fig, Path(directory) / "isoloss.png")]
 
 
 def plot_crossovers(result: CrossoverResult, directory: str | os.PathLike, *, models, x, y) -> list[Path]:
     """The metric against inference compute per model with fits, and the crossings."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for (name, fit), color in zip(result.fits.items(), _colors(len(result.fits))):
+    for (name, fit), color in zip(result.fits.items(), colors(len(result.fits))):
         rows = np.asarray(models) == name
         grid = np.geomspace(*result.ranges[name], 200)
         mean, sigma = fit.predict(grid)
@@ -242,18 +225,18 @@ def plot_crossovers(result: CrossoverResult, directory: str | os.PathLike, *, mo
     ax.set_title(f"{result.metric} vs {result.x_name}: crossovers")
     ax.legend(fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
-    return [_save(fig, Path(directory) / f"crossovers_{result.metric}.png")]
+    return [save_plot(fig, Path(directory) / f"crossovers_{result.metric}.png")]
 
 
 def plot_optimal_x_by_metric(results: dict[str, IsoflopResult], path: str | os.PathLike) -> Path:
     """The optimal x per band of several iso-FLOP analyses of the same runs (say loss-, minADE-
     and wADE-optimal sizes) against compute, ±3 sigma bars, with each one's power law when fitted;
     flagged bands drawn hollow."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     names = list(results)
     spread = np.linspace(-0.04, 0.04, len(names)) if len(names) > 1 else np.zeros(1)
-    for (name, result), color, shift in zip(results.items(), _colors(len(names)), spread):
+    for (name, result), color, shift in zip(results.items(), colors(len(names)), spread):
         bands = [b for b in result.bands if b.x_opt is not None]
         for included in (True, False):
             group = [b for b in bands if (b.label in result.included) == included]
@@ -278,4 +261,4 @@ def plot_optimal_x_by_metric(results: dict[str, IsoflopResult], path: str | os.P
     ax.set_title(f"Optimal {first.x_name} by metric (±3σ)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
-    return _save(fig, Path(path))
+    return save_plot(fig, Path(path))

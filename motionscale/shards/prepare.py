@@ -10,6 +10,9 @@ Each shard is written atomically; a unit's record ``units/uUUUUU.json`` is writt
 shards, and the manifest is marked complete last. A re-run with the same settings skips every
 unit whose record and shards all exist, re-runs the others, and writes only the shards that are
 missing (an existing shard is never rewritten: it holds exactly what a rebuild would produce).
+
+:func:`prepare` is the stage (``motionscale data prepare``): :class:`PrepareSettings` in, a
+:class:`PrepareResult` out; :func:`prepare_shards` is the same work on an :class:`ExampleConfig`.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from __future__ import annotations
 import concurrent.futures
 import os
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -25,7 +28,7 @@ import numpy as np
 
 from motionscale import __version__
 from motionscale.errors import ConfigError, DataError, check_output_dir, naming_file
-from motionscale.examples import ExampleConfig, Skipped, build_examples
+from motionscale.examples import ExampleConfig, Skipped, build_examples, preset
 from motionscale.shards.store import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -43,6 +46,7 @@ from motionscale.shards.store import (
     write_shard,
 )
 from motionscale.io import atomic_write, exclusive_lock, read_json, write_json
+from motionscale.settings import setting
 
 MAX_SKIP_DETAILS = 20
 """Skip detail lines kept per unit and in the manifest (the counts are always complete)."""
@@ -50,6 +54,94 @@ CORRUPT_RECORD = "corrupt_record"
 """Skip reason for a source record that could not be read (only with ``skip_corrupt``)."""
 PLAN_KEYS = ("format", "format_version", "config_hash", "val_fraction", "examples_per_shard", "sources")
 """Manifest entries a resumed run must agree with."""
+
+
+SECTIONS = {
+    "examples": "the example preset and the sizes it is changed to",
+    "shards": "the validation split, the shard files, the worker processes and damaged records",
+}
+"""The sections of :class:`PrepareSettings` (``data prepare --help`` groups the flags by them)."""
+
+
+@dataclass(frozen=True)
+class PrepareSettings:
+    """What ``data prepare`` builds: the scenario sources, the example preset and what it changes,
+    the split, the shard size, the worker processes and whether damaged records are skipped."""
+
+    sources: tuple[str, ...] = setting(
+        MISSING, "scenario files: WOMD Scenario or tf.Example TFRecords (globs, folders, sharded names), "
+                 "Argoverse 2 scenario parquet files or folders")
+    preset: str = setting(MISSING, "example config preset: womd (1.1 s history, 8 s future) or paper (5 s, 11 s, "
+                                   "sliding windows)", "examples")
+    window_stride: float | None = setting(None, "seconds between the current steps of the examples slid over each "
+                                                "scene (default: the preset's; womd takes one example at each "
+                                                "scene's current step)", "examples")
+    max_agents: int | None = setting(None, "context agents S_a (default: the preset's, 64)", "examples")
+    max_roadgraph_segments: int | None = setting(None, "roadgraph segments S_r nearest the AV (default: the preset's, "
+                                                       "512)", "examples")
+    max_traffic_lights: int | None = setting(None, "signal-controlled lanes S_tls (default: the preset's, 16)",
+                                             "examples")
+    planner: bool = setting(False, "examples of the route-conditioned planner (train --init): the route input added, "
+                                   "the AV the only modeled agent (docs/examples.md#route)", "examples")
+    val_fraction: float = setting(0.1, "share of scenarios (by hash of scenario id) put in the validation split",
+                                  "shards")
+    examples_per_shard: int = setting(1000, "largest number of examples per shard file", "shards")
+    workers: int = setting(1, "worker processes, each taking whole source files (the output does not depend on "
+                              "it)", "shards")
+    skip_corrupt: bool = setting(False, "skip damaged or unparsable records and count them instead of stopping",
+                                 "shards")
+
+    def __post_init__(self) -> None:
+        if isinstance(self.sources, (str, os.PathLike)) or not self.sources:
+            raise ConfigError(f"prepare.sources must be a non-empty list of paths, got {self.sources!r}")
+        # Paths or strings, list or tuple: held as a tuple of strings (hashable, as the manifest lists them).
+        object.__setattr__(self, "sources", tuple(os.fspath(s) for s in self.sources))
+        _check_amounts(self.workers, self.examples_per_shard, self.val_fraction)
+        self.example_config()  # an unknown preset or a size out of range fails here, naming its field
+
+    def example_config(self) -> ExampleConfig:
+        """The :class:`ExampleConfig` the examples are built with: the preset, the sizes given, and
+        for ``planner`` its planner variant."""
+        changes = {"window_stride_s": self.window_stride, "max_agents": self.max_agents,
+                   "max_roadgraph_segments": self.max_roadgraph_segments, "max_traffic_lights": self.max_traffic_lights}
+        config = preset(self.preset, **{name: value for name, value in changes.items() if value is not None})
+        return config.planner() if self.planner else config
+
+
+@dataclass(frozen=True)
+class PrepareResult:
+    """What a prepared shard folder holds (its manifest's counts)."""
+
+    out: str
+    config_hash: str
+    examples: int
+    train: int
+    validation: int
+    scenes_read: int
+    shards: int
+    miles: dict[str, dict[str, float]]
+    """Per split: ``demonstrated`` (AV), ``observed`` and ``total`` miles of the modeled targets."""
+    skipped: dict[str, int]
+    """Examples not built, by reason (``corrupt_record``: source records skipped as damaged)."""
+
+    def describe(self) -> str:
+        """Two lines: the counts and where they went, then the training split's miles."""
+        skipped = ", ".join(f"{k} {v}" for k, v in self.skipped.items()) or "none"
+        miles = self.miles["train"]
+        return (f"wrote {self.examples} examples ({self.train} train, {self.validation} validation) from "
+                f"{self.scenes_read} scenes in {self.shards} shards to {self.out} (config {self.config_hash}); "
+                f"skipped: {skipped}\n"
+                f"miles of the modeled targets in train: {miles['demonstrated']:.4g} demonstrated (AV) + "
+                f"{miles['observed']:.4g} observed = {miles['total']:.4g}")
+
+
+def _check_amounts(workers: int, examples_per_shard: int, val_fraction: float) -> None:
+    """Refuse a worker count or shard size that is not a positive integer, or a validation share outside 0..1."""
+    for name, value in (("workers", workers), ("examples_per_shard", examples_per_shard)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"prepare.{name} must be a positive integer, got {value!r}")
+    if isinstance(val_fraction, bool) or not isinstance(val_fraction, (int, float)) or not 0.0 <= val_fraction <= 1.0:
+        raise ConfigError(f"prepare.val_fraction must be within 0..1, got {val_fraction!r}")
 
 
 @dataclass(frozen=True)
@@ -253,6 +345,18 @@ def _finalise(out: Path, plan: dict, config: ExampleConfig, records: Sequence[di
     return manifest
 
 
+def prepare(settings: PrepareSettings, out: str | os.PathLike, *, progress: bool = False) -> PrepareResult:
+    """Build the examples of ``settings`` into shards under ``out`` (resumed if interrupted, see
+    the module docstring); returns the counts of the finished folder."""
+    manifest = prepare_shards(settings.sources, settings.example_config(), out, workers=settings.workers,
+                              val_fraction=settings.val_fraction, examples_per_shard=settings.examples_per_shard,
+                              skip_corrupt=settings.skip_corrupt, progress=progress)
+    counts = manifest["counts"]
+    return PrepareResult(out=os.fspath(out), config_hash=manifest["config_hash"], examples=counts["examples"],
+                         train=counts["train"], validation=counts["validation"], scenes_read=counts["scenes_read"],
+                         shards=len(manifest["shards"]), miles=counts["miles"], skipped=manifest["skipped"])
+
+
 def prepare_shards(
     sources: Sequence[str | os.PathLike],
     config: ExampleConfig,
@@ -272,12 +376,7 @@ def prepare_shards(
     docstring); other settings on an existing ``out`` raise :class:`ConfigError`; an ``out`` that
     cannot be a writable folder raises :class:`~motionscale.errors.OutputError` before any work.
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"--workers must be a positive integer, got {workers!r}")
-    if isinstance(examples_per_shard, bool) or not isinstance(examples_per_shard, int) or examples_per_shard < 1:
-        raise ConfigError(f"--examples-per-shard must be a positive integer, got {examples_per_shard!r}")
-    if not 0.0 <= val_fraction <= 1.0:
-        raise ConfigError(f"--val-fraction must be within 0..1, got {val_fraction!r}")
+    _check_amounts(workers, examples_per_shard, val_fraction)
     out = check_output_dir(out, "--out")
     units = plan_units(sources, examples_per_shard)
     plan = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config_hash": config_hash(config),

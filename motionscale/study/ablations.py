@@ -4,7 +4,7 @@ compute.
 For chosen finished runs (by default the compute-optimal run of each budget, as ``study
 inference`` chooses them: the run nearest the band's iso-FLOP vertex of the validation loss), the
 validation loss is measured with the full scene and with each scene input hidden by its validity
-(``motionscale evaluate --loss --ablate``, :mod:`motionscale.train.loss_eval`): ``scene`` (all
+(``motionscale evaluate --loss --ablate``, :mod:`motionscale.evaluate.loss`): ``scene`` (all
 of it), ``other_agents`` (the context agents that are not modeled), and every other input by name
 (``roadgraph``, ``traffic_lights``, ...). A model that uses an input loses more when it is hidden.
 What it writes under ``DIR/ablations/``:
@@ -37,7 +37,7 @@ MANIFEST_JSON = "ablations.json"
 FULL = "none"
 """The ``ablation`` of the full-scene rows."""
 LOSS_KEYS = {"loss": "val_loss", **{f"loss_{g}": f"val_loss_{g}" for g in AGENT_GROUPS}}
-"""Table column -> key of :func:`~motionscale.train.loss_eval.evaluate_loss`'s losses."""
+"""Table column -> key of :func:`~motionscale.evaluate.loss.evaluate_loss`'s losses."""
 
 
 def run_ablations(study_dir: str | Path, *, runs: list[str] | None = None, sizes: list[str] | None = None,
@@ -49,7 +49,7 @@ def run_ablations(study_dir: str | Path, *, runs: list[str] | None = None, sizes
 
     from motionscale.study.inference import select_runs
     from motionscale.train.checkpoint import RunDirectory, model_config_from_saved
-    from motionscale.train.loss_eval import ablation_names, evaluate_loss
+    from motionscale.evaluate.loss import ablation_names, evaluate_loss
 
     study_dir = Path(study_dir)
     root = study_dir / ABLATIONS_DIR
@@ -76,7 +76,7 @@ def run_ablations(study_dir: str | Path, *, runs: list[str] | None = None, sizes
 
 def table_rows(run, result: dict) -> list[dict]:
     """The table rows of one run (a :class:`~motionscale.study.inference.ChosenRun`) from its
-    :func:`~motionscale.train.loss_eval.evaluate_loss` result: the full scene first."""
+    :func:`~motionscale.evaluate.loss.evaluate_loss` result: the full scene first."""
     def losses(values: dict) -> dict:
         return {column: values.get(key) for column, key in LOSS_KEYS.items()}
 
@@ -103,7 +103,7 @@ def write_table(path: Path, rows: list[dict]) -> None:
 
 def _figure(rows: list[dict], path: Path) -> Path:
     """Loss increase per ablation against N (left) and training compute C (right), log x."""
-    from motionscale.scaling.plots import _colors, _pyplot, _save
+    from motionscale.viz.figures import colors as _colors, pyplot as _pyplot, save_plot as _save
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
@@ -126,7 +126,7 @@ def _figure(rows: list[dict], path: Path) -> Path:
 def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
     """The scene-reliance section of the study report from ``DIR/ablations/`` (None when ``study
     ablations`` has not been run): the loss per ablation and run, and the figure."""
-    from motionscale.study.report import _table
+    from motionscale.study.page import table_html as _table
     from motionscale.study.sections import ReportSection, read_rows
 
     root = Path(study_dir) / ABLATIONS_DIR

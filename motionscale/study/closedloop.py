@@ -2,24 +2,27 @@
 report §5.2: eta against pretraining compute).
 
 For chosen finished runs of a study (by default the compute-optimal run of each budget, as ``study
-inference`` chooses them), every step through the project's own commands:
+inference`` chooses them), every step a call of the stage that does it:
 
-1. **planner data**, once: the study's scenarios prepared again as planner examples (``data
-   prepare --planner``: the route input added, the AV the one modeled agent), ``planner_shards/``;
-2. **fine-tune** each chosen run on them with the same FLOP budget for every size (``train
-   --init``), ``finetune/<run id>/``. The report fine-tunes on 1e15 FLOPs, three decades below its
-   smallest pretraining budget; the default here is one decade below the study's smallest budget
-   (three would leave a handful of optimiser steps on CPU budgets);
-3. **calibrate** alpha per model on the first ``calibration`` closed-loop scenes (``sim
-   calibrate``: the alpha whose more/less-progress failure ratio is nearest a common target),
-   ``calibrate/<run id>/``;
-4. **simulate** the next ``evaluation`` scenes with that alpha (``sim run``), ``eval/<run id>/``;
+1. **planner data**, once: the study's scenarios prepared again as planner examples
+   (:func:`~motionscale.shards.prepare.prepare_again`, as ``data prepare --planner``: the route
+   input added, the AV the one modeled agent), ``planner_shards/``;
+2. **fine-tune** each chosen run on them with the same FLOP budget for every size
+   (:func:`~motionscale.train.trainer.train` from the run's weights, as ``train --init``; the
+   default budget is :func:`~motionscale.train.finetune.finetune_budget`'s study rule),
+   ``finetune/<run id>/``;
+3. **calibrate** alpha per model on the first ``calibration`` closed-loop scenes
+   (:func:`~motionscale.closedloop.calibration.calibrate_alpha`, as ``sim calibrate``: the alpha
+   whose more/less-progress failure ratio is nearest a common target), ``calibrate/<run id>/``;
+4. **simulate** the next ``evaluation`` scenes with that alpha
+   (:func:`~motionscale.closedloop.evaluation.simulate`, as ``sim run``), ``eval/<run id>/``;
 5. **fit** eta against pretraining compute C with a power law plus a constant, ``eta = a C^b +
    eta_inf`` (:func:`fit_eta`), each eta weighted by its Wilson interval.
 
 The closed-loop scenes are ``--scenes`` (any source), or SUMO scenarios of the study's synth
-preset made for the loop (``scenes/``: 35 s segments, 30 s after the history, four per shard so
-``--agents sumo`` can replay them, a seed apart from the study's training scenarios). What it
+preset made for the loop (:func:`~motionscale.synth.engine.generate_dataset`, ``scenes/``: 35 s
+segments, 30 s after the history, four per shard so ``--agents sumo`` can replay them, a seed
+apart from the study's training scenarios). What it
 writes under ``DIR/closedloop/``: ``settings.json`` (the settings; other settings are refused in
 the same folder), ``table.csv`` (one row per model: N, pretraining C, fine-tune FLOPs, alpha,
 scenarios, failed, eta and its interval, failures per kind, mean outcome metrics) and
@@ -39,9 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
-from motionscale.closedloop.outcomes import COLLISION_RULES
-from motionscale.errors import ConfigError, MotionscaleError
+from motionscale.closedloop.settings import SimSettings
+from motionscale.errors import ConfigError
 from motionscale.io import keep_settings, read_json, write_json
+from motionscale.settings import setting
 
 CLOSEDLOOP_DIR = "closedloop"
 TABLE_CSV = "table.csv"
@@ -53,66 +57,52 @@ FAILURE_COLUMNS = ("collision", "more_progress", "less_progress")
 METRIC_COLUMNS = ("progress", "logged_progress", "offroad", "kinematic_infeasible_fraction", "comfortable", "seconds")
 
 
+SECTIONS = {"closedloop": "which scenes calibrate and evaluate, the alphas and the fine-tune budget"}
+"""The flag group of :class:`ClosedLoopSettings` in ``--help`` (its ``sim`` field has its own)."""
+
+
 @dataclass(frozen=True)
 class ClosedLoopSettings:
-    """How the chosen runs are fine-tuned and simulated (the ``sim`` / ``train`` options of the same
-    names). The CPU defaults plan at R = 64 every 5 steps (2 Hz); the report's setting is
-    ``rollouts=128, replan_every=1``."""
+    """How the chosen runs are fine-tuned, calibrated and simulated: the study's own options and,
+    in ``sim``, the settings every closed-loop simulation shares (their defaults are the report's
+    setting: R = 128 rollouts, a replan every 0.1 s, 30 s)."""
 
-    finetune_flops: float | None = None
-    """The fine-tune budget of every model; None: a tenth of the study's smallest budget."""
-    scenes: tuple[str, ...] = ()
-    """Closed-loop scene files / folders; empty: SUMO scenes made for the loop (module doc)."""
-    synth_scenarios: int = 32
-    calibration: int = 8
-    """The first scenes, for choosing alpha."""
-    evaluation: int = 24
-    """The scenes after them, for eta."""
-    alphas: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
-    target: float = 1.0
-    """The more/less-progress failure ratio every model's alpha is calibrated to."""
-    agents: str = "log"
-    collisions: str = "at-fault"
-    """Which collisions fail a scenario (``sim run --collisions``): at-fault or any."""
-    rollouts: int = 64
-    replan_every: int = 5
-    seconds: float = 30.0
-    seed: int = 0
-    threads: int = 1
+    finetune_flops: float | None = setting(None, "fine-tune budget of every model (default: a tenth of the "
+                                                 "study's smallest budget)", "closedloop")
+    scenes: tuple[str, ...] = setting((), "closed-loop scenes, any source (default: SUMO scenes of the study's "
+                                          "preset made for the loop in DIR/closedloop/scenes, 35 s each)",
+                                      "closedloop", flag=False)
+    synth_scenarios: int = setting(32, "scenes to make without --scenes", "closedloop")
+    calibration: int = setting(8, "the first scenes, for alpha", "closedloop")
+    evaluation: int = setting(24, "the scenes after them, for eta", "closedloop")
+    alphas: tuple[float, ...] = setting((0.0, 0.5, 1.0, 2.0), "alphas to calibrate over", "closedloop")
+    target: float = setting(1.0, "more/less-progress failure ratio every model's alpha is calibrated to",
+                            "closedloop")
+    sim: SimSettings = setting(SimSettings(), "the simulation settings", flag=False)
 
     def __post_init__(self) -> None:
         if self.finetune_flops is not None and not self.finetune_flops > 0:
             raise ConfigError(f"--finetune-flops must be > 0, got {self.finetune_flops}")
-        for name in ("synth_scenarios", "calibration", "evaluation", "rollouts", "replan_every"):
+        for name in ("synth_scenarios", "calibration", "evaluation"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if not self.alphas:
             raise ConfigError("--alphas: give at least one alpha")
-        if self.collisions not in COLLISION_RULES:
-            raise ConfigError(f"--collisions must be one of {', '.join(COLLISION_RULES)}, got {self.collisions!r}")
         if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
             raise ConfigError(f"--synth-scenarios {self.synth_scenarios} is fewer than --calibration "
                               f"{self.calibration} + --evaluation {self.evaluation}")
 
     def recorded(self, finetune_flops: float, scenes: list[str]) -> dict:
-        """The settings as saved in ``settings.json`` (the budget and scenes resolved)."""
-        values = dataclasses.asdict(self)
+        """The settings as saved in ``settings.json``, flat (the budget and scenes resolved; the
+        simulation's as :meth:`~motionscale.closedloop.settings.SimSettings.recorded`)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "sim"}
         values.update(finetune_flops=finetune_flops, scenes=scenes, alphas=list(self.alphas))
-        values.pop("threads")  # the results do not depend on it
-        return values
+        return {**values, **self.sim.recorded()}
 
 
 def closedloop_dir(study_dir: Path) -> Path:
     """The folder the analysis writes: ``DIR/closedloop``."""
     return Path(study_dir) / CLOSEDLOOP_DIR
-
-
-def _cli(argv: list[str], what: str) -> None:
-    from motionscale.cli import main
-
-    status = main(argv)
-    if status:
-        raise MotionscaleError(f"{what} failed (status {status}): motionscale {' '.join(argv)}")
 
 
 def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list[str]:
@@ -124,53 +114,56 @@ def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list
                           "(scenario files or folders of any source)")
     scenes = root / "scenes"
     if not (scenes / "manifest.json").exists():
-        _cli(["data", "synth", "--out", str(scenes), "--scenarios", str(settings.synth_scenarios),
-              "--seed", str(spec.data.synth_seed + SCENE_SEED_OFFSET), "--segment-seconds", "35",
-              "--shard-size", "4", "--preset", spec.data.synth_preset, *(["--quiet"] if quiet else [])],
-             "synthesising the closed-loop scenes")
+        from motionscale.synth.engine import SynthConfig, generate_dataset
+
+        # 35 s segments (30 s after the history), one run of 4 AV choices per shard: what --agents sumo replays.
+        config = SynthConfig(scenarios=settings.synth_scenarios, seed=spec.data.synth_seed + SCENE_SEED_OFFSET,
+                             preset=spec.data.synth_preset, segment_seconds=35.0, shard_size=4)
+        generate_dataset(config, scenes, show_progress=not quiet)
     return [str(scenes)]
 
 
 def _finetune(run, shards: Path, budget: float, directory: Path, seed: int, threads: int, quiet: bool) -> Path:
     """The run fine-tuned into a planner in ``directory`` (resumed if killed, kept if done)."""
-    quiet_flag = ["--quiet"] if quiet else []
+    from motionscale.train.checkpoint import load_run_config
+    from motionscale.train.config import from_dict
+    from motionscale.train.finetune import finetune_settings
+    from motionscale.train.trainer import train
+
     if (directory / "summary.json").exists():
         return directory
     if (directory / "checkpoint.pt").exists():
-        _cli(["train", "--resume", str(directory), *quiet_flag], f"resuming the fine-tune of {run.id}")
+        train(load_run_config(directory).replace(out=str(directory)), resume=True, progress=not quiet)
     else:
-        _cli(["train", "--init", run.run_dir, "--data", str(shards), "--budget-flops", repr(budget),
-              "--seed", str(seed), "--threads", str(threads), "--out", str(directory), *quiet_flag],
-             f"fine-tuning {run.id}")
+        values = finetune_settings(run.run_dir, {"data": str(shards), "budget_flops": budget, "seed": seed,
+                                                "threads": threads, "out": str(directory)})
+        train(from_dict(values, source=f"the fine-tune of {run.id}"), progress=not quiet)
     return directory
 
 
-def _sim_options(settings: ClosedLoopSettings, scenes: list[str], quiet: bool) -> list[str]:
-    return ["--agents", settings.agents, "--collisions", settings.collisions, "--data", *scenes,
-            "--rollouts", str(settings.rollouts),
-            "--replan-every", str(settings.replan_every), "--seconds", repr(settings.seconds),
-            "--seed", str(settings.seed), "--threads", str(settings.threads), *(["--no-progress"] if quiet else [])]
-
-
 def _calibrate(planner: Path, settings: ClosedLoopSettings, scenes: list[str], directory: Path, quiet: bool) -> dict:
-    """``sim calibrate`` of one planner on the calibration scenes: its calibration.json entry."""
-    path = directory / "calibration.json"
+    """The alpha calibration of one planner on the calibration scenes: its calibration.json entry."""
+    from motionscale.closedloop.calibration import CALIBRATION_NAME, calibrate_alpha
+    from motionscale.train.checkpoint import load_trained_model
+
+    path = directory / CALIBRATION_NAME
     if not path.exists():
-        _cli(["sim", "calibrate", "--planner", str(planner), *_sim_options(settings, scenes, quiet),
-              "--offset", "0", "--limit", str(settings.calibration),
-              "--alphas", ",".join(repr(a) for a in settings.alphas), "--target", repr(settings.target),
-              "--out", str(directory)], f"calibrating alpha of {planner}")
+        calibrate_alpha([str(planner)], scenes, directory, settings.sim, load_model=load_trained_model,
+                        alphas=settings.alphas, target=settings.target, limit=settings.calibration,
+                        progress=not quiet)
     return read_json(path, "the alpha calibration")["planners"][str(planner)]
 
 
 def _simulate(planner: Path, alpha: float, settings: ClosedLoopSettings, scenes: list[str], directory: Path,
               quiet: bool) -> dict:
-    """``sim run`` of one planner on the evaluation scenes at ``alpha``: its summary.json."""
-    path = directory / "summary.json"
+    """The closed loop of one planner on the evaluation scenes at ``alpha``: its summary.json."""
+    from motionscale.closedloop.evaluation import SUMMARY_NAME, simulate
+    from motionscale.train.checkpoint import load_trained_model
+
+    path = directory / SUMMARY_NAME
     if not path.exists():
-        _cli(["sim", "run", "--planner", str(planner), *_sim_options(settings, scenes, quiet),
-              "--offset", str(settings.calibration), "--limit", str(settings.evaluation), "--alpha", repr(alpha),
-              "--out", str(directory)], f"simulating {planner}")
+        simulate(str(planner), scenes, directory, settings.sim, load_model=load_trained_model, alpha=alpha,
+                 offset=settings.calibration, limit=settings.evaluation, progress=not quiet)
     return read_json(path, "the closed-loop summary")
 
 
@@ -237,13 +230,14 @@ def run_closedloop(study_dir: str | Path, settings: ClosedLoopSettings = ClosedL
     from motionscale.shards.prepare import prepare_again
     from motionscale.study.ablations import write_table
     from motionscale.study.inference import select_runs
-    from motionscale.study.runner import study_spec
+    from motionscale.study.folder import StudyFolder
+    from motionscale.train.finetune import finetune_budget
 
     study_dir = Path(study_dir)
-    spec = study_spec(study_dir)
+    spec = StudyFolder(study_dir).spec()
     chosen = select_runs(study_dir, runs, sizes)
     root = closedloop_dir(study_dir)
-    budget = settings.finetune_flops or min(float(r.budget) for r in select_runs(study_dir, ["all"])) / 10
+    budget = settings.finetune_flops or finetune_budget(float(r.budget) for r in select_runs(study_dir, ["all"]))
     scenes = _scenes(spec, settings, root, quiet)
     keep_settings(root / SETTINGS_JSON, settings.recorded(budget, scenes), "a closed-loop study",
                   f"give the same ones to resume, or remove {root} to start over")
@@ -257,7 +251,8 @@ def run_closedloop(study_dir: str | Path, settings: ClosedLoopSettings = ClosedL
     for index, run in enumerate(chosen):
         if not quiet:
             print(f"closed loop {index + 1}/{len(chosen)}: {run.label} ({run.id}; {run.reason})", file=sys.stderr)
-        planner = _finetune(run, shards, budget, root / "finetune" / run.id, settings.seed, settings.threads, quiet)
+        planner = _finetune(run, shards, budget, root / "finetune" / run.id, settings.sim.seed, settings.sim.threads,
+                            quiet)
         calibration = _calibrate(planner, settings, scenes, root / "calibrate" / run.id, quiet)
         summary = _simulate(planner, calibration["alpha"], settings, scenes, root / "eval" / run.id, quiet)
         rows.append(table_row(run, planner, calibration, summary))
@@ -279,7 +274,7 @@ def headline(fits: dict) -> str:
 
 def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
     """eta against pretraining compute with the Wilson intervals, labelled per model, and the fit."""
-    from motionscale.scaling.plots import _pyplot, _save
+    from motionscale.viz.figures import pyplot as _pyplot, save_plot as _save
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
@@ -310,8 +305,7 @@ def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
 def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
     """The closed-loop section of the study report from ``DIR/closedloop/`` (None when ``study
     closedloop`` has not been run): the table per model, the fit and the eta-vs-compute figure."""
-    from motionscale.study.inference import _cell
-    from motionscale.study.report import _table
+    from motionscale.study.page import cell as _cell, table_html as _table
     from motionscale.study.sections import ReportSection, read_rows
 
     root = closedloop_dir(study_dir)

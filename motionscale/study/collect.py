@@ -12,12 +12,10 @@ where evaluated; ``wall_time_s`` (training) and ``eval_wall_s``. Cells a run lac
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 from motionscale.data.scene import AGENT_GROUPS
+from motionscale.io import atomic_write
 from motionscale.scaling.table import write_runs_csv
-from motionscale.study.plan import RUNS_DIR
+from motionscale.study.folder import StudyFolder, read_record
 
 SUMMARY_COLUMNS = {
     "params": "params", "examples": "examples_seen", "unique_examples": "unique_train_examples", "epochs": "epochs",
@@ -29,8 +27,6 @@ SUMMARY_COLUMNS = {
 """Runs-table column -> ``summary.json`` field."""
 
 OPEN_LOOP = ("min_ade", "min_fde", "wade")
-RUNS_CSV = "runs.csv"
-RUNS_PARQUET = "runs.parquet"
 
 
 def _open_loop(evaluation: dict) -> dict:
@@ -44,40 +40,29 @@ def _open_loop(evaluation: dict) -> dict:
     return out
 
 
-def study_rows(study_dir: Path) -> list[dict]:
+def study_rows(folder: StudyFolder) -> list[dict]:
     """One dict per planned run of the study (the folder's ``plan.json``)."""
-    from motionscale.study.runner import PLAN_FILE, read_json, run_state
-
-    from motionscale.study.plan import PlannedRun
-
-    plan = read_json(study_dir / PLAN_FILE, None)
-    if plan is None:
-        from motionscale.errors import ConfigError
-
-        raise ConfigError(f"{study_dir}: no {PLAN_FILE} (not a study folder, or `study run` never started)")
     rows = []
-    for fields in plan["runs"]:
-        run = PlannedRun(**fields)
-        root = study_dir / RUNS_DIR / run.id
-        job = read_json(root / "job.json", {})
-        row = {"id": run.id, "status": run_state(run, study_dir), "error": "", "band": run.budget_flops,
+    for run in folder.plan():
+        paths = folder.run(run.id)
+        job = read_record(paths.job, {})
+        row = {"id": run.id, "status": folder.run_state(run), "error": "", "band": run.budget_flops,
                "budget_flops": run.budget_flops, "layers": run.layers, "width": run.width, "seed": run.seed,
                "batch": run.train["batch"], "widening": run.widening,
                "precision": job.get("train", {}).get("precision", ""), "params": run.params,
                "examples": run.examples, "forward_flops": run.forward_flops_per_example,
                "compute": run.examples * run.train_flops_per_example, "steps": run.steps,
-               "warmup_steps": run.warmup_steps, "run_dir": str(root)}
-        error = read_json(root / "error.json", None)
+               "warmup_steps": run.warmup_steps, "run_dir": str(paths.root)}
+        error = read_record(paths.error, None)
         if error:
             row["error"] = error["error"]
-        summary = read_json(root / "summary.json", None)
+        summary = read_record(paths.summary, None)
         if summary:
             row.update({col: summary.get(key) for col, key in SUMMARY_COLUMNS.items()})
-        evaluation = read_json(root / "evaluation.json", None)
+        evaluation = read_record(paths.evaluation, None)
         if evaluation:
             row.update(_open_loop(evaluation))
-            wall = root / "evaluation_wall_s.txt"
-            row["eval_wall_s"] = float(wall.read_text()) if wall.exists() else None
+            row["eval_wall_s"] = float(paths.evaluation_wall.read_text()) if paths.evaluation_wall.exists() else None
         rows.append(row)
     return rows
 
@@ -89,21 +74,19 @@ def _columns(rows: list[dict]) -> dict[str, list]:
     return {name: [row.get(name) for row in rows] for name in names}
 
 
-def collect_study(study_dir: Path) -> dict:
+def collect_study(folder: StudyFolder) -> dict:
     """Write ``runs.csv`` and ``runs.parquet`` in the study folder; returns their paths and counts."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from motionscale.io import atomic_write
-
-    rows = study_rows(study_dir)
+    rows = study_rows(folder)
     columns = _columns(rows)
     csv_columns = {k: ["" if v is None else v for v in values] for k, values in columns.items()}
-    write_runs_csv(study_dir / RUNS_CSV, csv_columns)
+    write_runs_csv(folder.runs_csv, csv_columns)
     table = pa.Table.from_pydict({k: _arrow(values) for k, values in columns.items()})
-    with atomic_write(study_dir / RUNS_PARQUET, "wb") as handle:
+    with atomic_write(folder.runs_parquet, "wb") as handle:
         pq.write_table(table, handle)
-    return {"csv": str(study_dir / RUNS_CSV), "parquet": str(study_dir / RUNS_PARQUET), "rows": len(rows)}
+    return {"csv": str(folder.runs_csv), "parquet": str(folder.runs_parquet), "rows": len(rows)}
 
 
 def _arrow(values: list):

@@ -20,17 +20,16 @@ def _spec(args: argparse.Namespace):
 
 def _plan(args: argparse.Namespace) -> int:
     from motionscale.study.data import data_ready, shards_path, split_sizes
+    from motionscale.study.folder import StudyFolder
     from motionscale.study.plan import (calibrate, choose_precision, estimate_seconds, estimated_unique_examples,
                                         measured_factor, plan_study)
-    from motionscale.study.runner import CALIBRATION_FILE, WIDENINGS_FILE, read_json
 
     spec = _spec(args)
-    study_dir = Path(args.out) if args.out else None
-    widenings = read_json(study_dir / WIDENINGS_FILE, {}) if study_dir else {}
-    runs = plan_study(spec, widenings=widenings)
+    folder = StudyFolder(args.out) if args.out else None
+    runs = folder.current_plan(spec) if folder else plan_study(spec)
     sizes, source = None, "none"
-    if study_dir and data_ready(spec, study_dir):
-        sizes, source = split_sizes(shards_path(spec, study_dir)), "measured"
+    if folder and data_ready(spec, folder.root):
+        sizes, source = split_sizes(shards_path(spec, folder.root)), "measured"
     elif spec.data.shards and data_ready(spec, Path(".")):
         sizes, source = split_sizes(Path(spec.data.shards)), "measured"
     else:
@@ -38,13 +37,14 @@ def _plan(args: argparse.Namespace) -> int:
         source = "estimated from the synth recipe" if sizes else "unknown until the data is prepared"
     threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
     timings = {} if args.no_calibration else calibrate(
-        spec, runs, threads=threads, cache=(study_dir / CALIBRATION_FILE) if study_dir and study_dir.is_dir() else None)
+        spec, runs, threads=threads, cache=folder.calibration_file if folder and folder.root.is_dir() else None)
     slots = max(1, (os.cpu_count() or 1) // threads)
-    factor = measured_factor(study_dir, runs, timings, sizes[1] if sizes else 0, spec.recipe.batch) if study_dir else None
+    validation = sizes[1] if sizes else 0
+    factor = measured_factor(folder.root, runs, timings, validation, spec.recipe.batch) if folder else None
     warnings, rows = [], []
     for r in runs:
         precision = choose_precision(spec, r, timings, "cpu")
-        est = estimate_seconds(r, timings, precision, sizes[1] if sizes else 0, spec.recipe.batch)
+        est = estimate_seconds(r, timings, precision, validation, spec.recipe.batch)
         if est is not None and factor:
             est *= factor[0]
         epochs = r.examples / sizes[0] if sizes and sizes[0] else None
@@ -89,14 +89,14 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from motionscale.errors import check_output_dir
-    from motionscale.study.runner import run_study, study_spec
+    from motionscale.study.folder import StudyFolder
+    from motionscale.study.runner import run_study
 
     out = check_output_dir(args.out, "--out")
-    if args.spec or args.preset:
-        spec = _spec(args)
-    else:
-        spec = study_spec(out)  # resuming a study folder without repeating its spec
-    result = run_study(spec, out, executor=args.executor, retry_failed=args.retry_failed, quiet=args.quiet,
+    folder = StudyFolder(out)
+    # Without a spec, the folder's own: resuming a study without repeating it.
+    spec = _spec(args) if args.spec or args.preset else folder.spec()
+    result = run_study(spec, folder, executor=args.executor, retry_failed=args.retry_failed, quiet=args.quiet,
                        cluster=args.cluster)
     print(f"study {spec.name}: {result['done']}/{result['runs']} runs done, {result['failed']} failed; "
           f"runs table {result['csv']}")
@@ -113,7 +113,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.report:
         from motionscale.study.report import write_report
 
-        _print_report(write_report(out))
+        _print_report(write_report(folder))
     return 1 if failed else 0
 
 
@@ -135,11 +135,11 @@ def _study_dir(args: argparse.Namespace) -> Path:
 
 
 def _transfer(args: argparse.Namespace) -> int:
-    from motionscale.study.runner import study_spec
+    from motionscale.study.folder import StudyFolder
     from motionscale.study.transfer import run_transfer
 
     study_dir = _study_dir(args)
-    result = run_transfer(study_spec(study_dir), study_dir, executor=args.executor, cluster=args.cluster,
+    result = run_transfer(StudyFolder(study_dir).spec(), study_dir, executor=args.executor, cluster=args.cluster,
                           retry_failed=args.retry_failed, quiet=args.quiet)
     _print_transfer(result)
     return 1 if result["failed"] else 0
@@ -165,18 +165,19 @@ def _print_report(paths: dict) -> None:
 
 def _collect(args: argparse.Namespace) -> int:
     from motionscale.study.collect import collect_study
+    from motionscale.study.folder import StudyFolder
 
-    study_dir = _study_dir(args)
-    result = collect_study(study_dir)
+    result = collect_study(StudyFolder(_study_dir(args)))
     print(f"{result['rows']} runs: {result['csv']}, {result['parquet']}")
     return 0
 
 
 def _report(args: argparse.Namespace) -> int:
+    from motionscale.study.folder import StudyFolder
     from motionscale.study.report import write_report
 
-    study_dir = _study_dir(args)
-    _print_report(write_report(study_dir, bootstrap=args.bootstrap, formats=tuple(args.formats.split(","))))
+    _print_report(write_report(StudyFolder(_study_dir(args)), bootstrap=args.bootstrap,
+                               formats=tuple(args.formats.split(","))))
     return 0
 
 
@@ -228,15 +229,13 @@ def _ablations(args: argparse.Namespace) -> int:
 
 
 def _closedloop(args: argparse.Namespace) -> int:
+    from motionscale.closedloop.settings import SimSettings
+    from motionscale.settings import overrides
     from motionscale.study.closedloop import ClosedLoopSettings, headline, run_closedloop
 
     study_dir = _study_dir(args)
-    alphas = _listed(args.alphas, "--alphas", float)
-    settings = ClosedLoopSettings(
-        finetune_flops=args.finetune_flops, scenes=tuple(args.scenes or ()), synth_scenarios=args.synth_scenarios,
-        calibration=args.calibration, evaluation=args.evaluation, alphas=alphas, target=args.target,
-        agents=args.agents, collisions=args.collisions, rollouts=args.rollouts, replan_every=args.replan_every,
-        seconds=args.seconds, seed=args.seed, threads=args.threads)
+    settings = ClosedLoopSettings(**{**overrides(ClosedLoopSettings, vars(args)), "scenes": tuple(args.scenes or ())},
+                                  sim=SimSettings(**overrides(SimSettings, vars(args))))
     result = run_closedloop(study_dir, settings, runs=args.runs.split(",") if args.runs else None,
                             sizes=args.sizes.split(",") if args.sizes else None, quiet=args.quiet)
     for row in result["rows"]:
@@ -247,10 +246,24 @@ def _closedloop(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_closedloop_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``study closedloop``: one per field of its settings and of the simulation's
+    (:class:`~motionscale.study.closedloop.ClosedLoopSettings`, :class:`~motionscale.closedloop.settings.SimSettings`)."""
+    import dataclasses
+
+    from motionscale.cliargs import add_settings_arguments
+    from motionscale.closedloop import settings as sim
+    from motionscale.settings import help_of
+    from motionscale.study.closedloop import SECTIONS, ClosedLoopSettings
+
+    scenes = next(f for f in dataclasses.fields(ClosedLoopSettings) if f.name == "scenes")
+    parser.add_argument("--scenes", nargs="+", metavar="PATH", help=help_of(scenes))
+    add_settings_arguments(parser, ClosedLoopSettings, sections=SECTIONS)
+    add_settings_arguments(parser, sim.SimSettings, sections=sim.SECTIONS)
+
+
 def register(subparsers) -> None:
     """Add the ``study`` command group."""
-    from motionscale.closedloop.outcomes import COLLISION_RULES
-
     study = subparsers.add_parser(
         "study", help="plan, run, collect and report an iso-FLOP scaling study",
         description="An iso-FLOP scaling study from one spec (TOML, or a preset: cpu-mini, paper): plan the runs, "
@@ -372,24 +385,6 @@ def register(subparsers) -> None:
                     "(table.csv, fits.json) for the report section; resumable. Runs: the compute-optimal one of each "
                     "budget unless --runs or --sizes. See docs/closedloop.md.")
     run_selection_arguments(closedloop)
-    closedloop.add_argument("--finetune-flops", type=float, default=None,
-                            help="fine-tune budget of every model (default: a tenth of the study's smallest budget)")
-    closedloop.add_argument("--scenes", nargs="+", metavar="PATH",
-                            help="closed-loop scenes, any source (default: SUMO scenes of the study's preset made "
-                                 "for the loop in DIR/closedloop/scenes, 35 s each)")
-    closedloop.add_argument("--synth-scenarios", type=int, default=32, help="scenes to make without --scenes (32)")
-    closedloop.add_argument("--calibration", type=int, default=8, help="the first scenes, for alpha (8)")
-    closedloop.add_argument("--evaluation", type=int, default=24, help="the scenes after them, for eta (24)")
-    closedloop.add_argument("--alphas", default="0,0.5,1,2", help="alphas to calibrate over (0,0.5,1,2)")
-    closedloop.add_argument("--target", type=float, default=1.0, help="more/less-progress failure ratio to meet (1)")
-    closedloop.add_argument("--agents", default="log", help="other agents: log, sumo or model:RUN (log)")
-    closedloop.add_argument("--collisions", choices=COLLISION_RULES, default="at-fault",
-                            help="which collisions fail a scenario: those the ego causes, or every contact (at-fault)")
-    closedloop.add_argument("--rollouts", type=int, default=64, help="ego rollouts per replan (64; the report: 128)")
-    closedloop.add_argument("--replan-every", type=int, default=5,
-                            help="0.1 s steps between replans (5, i.e. 2 Hz; the report: 1)")
-    closedloop.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per scene (30)")
-    closedloop.add_argument("--seed", type=int, default=0, help="fine-tune and sampling seed (0)")
-    closedloop.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")
+    add_closedloop_arguments(closedloop)
     closedloop.add_argument("--quiet", action="store_true", help="no progress")
     closedloop.set_defaults(func=_closedloop)

@@ -10,8 +10,10 @@ from pathlib import Path
 
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import atomic_write
+from motionscale.shards.prepare import PrepareSettings, prepare
 from motionscale.study.plan import DATA_SHARDS, data_digest
-from motionscale.study.spec import StudySpec
+from motionscale.study.spec import DataSpec, StudySpec
+from motionscale.synth.engine import SynthConfig, generate_dataset
 
 READY = "data/ready.json"
 
@@ -31,10 +33,24 @@ def data_ready(spec: StudySpec, study_dir: Path) -> bool:
         return False
 
 
-def prepare_data(spec: StudySpec, study_dir: Path, *, quiet: bool = False) -> Path:
-    """Make the study's shards if they are not there yet; returns their folder."""
-    from motionscale.cli import main
+def synth_config(data: DataSpec) -> SynthConfig:
+    """The :class:`~motionscale.synth.engine.SynthConfig` of the data spec's SUMO recipe."""
+    return SynthConfig(scenarios=data.synth_scenarios, seed=data.synth_seed, preset=data.synth_preset,
+                       segment_seconds=data.synth_segment_seconds)
 
+
+def prepare_settings(data: DataSpec, sources: tuple[str, ...], workers: int) -> PrepareSettings:
+    """The :class:`~motionscale.shards.prepare.PrepareSettings` that prepare ``sources`` as the data
+    spec says (a size of 0 and a window stride of 0: the example preset's)."""
+    return PrepareSettings(sources=sources, preset=data.example_preset, window_stride=data.window_stride_s or None,
+                           max_agents=data.max_agents or None, max_roadgraph_segments=data.max_roadgraph_segments or None,
+                           max_traffic_lights=data.max_traffic_lights or None, val_fraction=data.val_fraction,
+                           workers=workers)
+
+
+def prepare_data(spec: StudySpec, study_dir: Path, *, quiet: bool = False) -> Path:
+    """Make the study's shards if they are not there yet (printing what synth and prepare wrote);
+    returns their folder."""
     if spec.data.shards:
         if not data_ready(spec, study_dir):
             raise ConfigError(f"data.shards {spec.data.shards}: no prepared shards there (no manifest.json)")
@@ -47,27 +63,13 @@ def prepare_data(spec: StudySpec, study_dir: Path, *, quiet: bool = False) -> Pa
         raise MotionscaleError(f"{ready}: the study's data was made from another [data] section; use a new "
                                f"study folder (or delete {study_dir / 'data'})")
     d = spec.data
-    workers = str(d.workers or os.cpu_count() or 1)
-    quiet_flag = ["--quiet"] if quiet else []
-    sources = list(d.sources)
+    workers = d.workers or os.cpu_count() or 1
+    sources = d.sources
     if not sources:
         sumo = study_dir / "data" / "sumo"
-        status = main(["data", "synth", "--out", str(sumo), "--scenarios", str(d.synth_scenarios),
-                       "--seed", str(d.synth_seed), "--segment-seconds", str(d.synth_segment_seconds),
-                       "--preset", d.synth_preset, "--workers", workers, *quiet_flag])
-        if status:
-            raise MotionscaleError(f"{sumo}: data synth failed (status {status})")
-        sources = [str(sumo)]
-    argv = ["data", "prepare", *sources, "--preset", d.example_preset, "--out", str(shards),
-            "--val-fraction", str(d.val_fraction), "--workers", workers]
-    if d.window_stride_s:
-        argv += ["--window-stride", str(d.window_stride_s)]
-    for name in ("max_agents", "max_roadgraph_segments", "max_traffic_lights"):
-        if getattr(d, name):
-            argv += [f"--{name.replace('_', '-')}", str(getattr(d, name))]
-    status = main(argv + (["--no-progress"] if quiet else []))
-    if status:
-        raise MotionscaleError(f"{shards}: data prepare failed (status {status})")
+        print(generate_dataset(synth_config(d), sumo, workers=workers, show_progress=not quiet).describe())
+        sources = (str(sumo),)
+    print(prepare(prepare_settings(d, sources, workers), shards, progress=not quiet).describe())
     with atomic_write(ready, "w") as handle:
         json.dump({"digest": data_digest(spec), "shards": str(shards)}, handle)
     return shards

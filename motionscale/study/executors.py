@@ -27,6 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from motionscale.study.folder import StudyFolder
+from motionscale.train.run_paths import RunPaths
+
 
 @dataclass(frozen=True)
 class Job:
@@ -61,13 +64,13 @@ def outcome_of(run_dir: Path, fallback: str, wall_s: float = 0.0) -> Outcome:
     """A finished job's outcome from its directory: ``error.json`` wins, else ``summary.json``."""
     import json
 
-    error = run_dir / "error.json"
-    if error.exists():
+    paths = RunPaths(run_dir)
+    if paths.error.exists():
         try:
-            return Outcome(False, json.loads(error.read_text())["error"], wall_s)
+            return Outcome(False, json.loads(paths.error.read_text())["error"], wall_s)
         except (OSError, ValueError, KeyError):
-            return Outcome(False, f"{error}: unreadable error record", wall_s)
-    if (run_dir / "summary.json").exists() and not fallback:
+            return Outcome(False, f"{paths.error}: unreadable error record", wall_s)
+    if paths.summary.exists() and not fallback:
         return Outcome(True, "", wall_s)
     return Outcome(False, fallback or "the worker ended without a summary", wall_s)
 
@@ -112,7 +115,7 @@ class LocalExecutor:
                 while pending and len(running) < self.slots:
                     job = pending.pop(0)
                     gpu = free_gpus.pop(0) if free_gpus else None
-                    log = open(job.run_dir / "log.txt", "ab")
+                    log = open(RunPaths(job.run_dir).log, "ab")
                     proc = subprocess.Popen([sys.executable, "-m", "motionscale.study.worker", str(job.run_dir)],
                                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                             env=worker_env(job.threads, gpu), preexec_fn=_die_with_parent)
@@ -224,14 +227,15 @@ class SlurmExecutor:
         return outcomes
 
 
-def make_executor(name: str, spec, study_dir: Path, *, threads: int, cluster: str | None = None):
-    """The executor ``name`` configured from the spec's ``[execution]`` section."""
+def make_executor(name: str, spec, folder: StudyFolder, *, threads: int, cluster: str | None = None):
+    """The executor ``name`` configured from the spec's ``[execution]`` section (the slurm one
+    keeps submitit's files in the folder's ``slurm/``)."""
     x = spec.execution
     if name == "local":
         gpus = _gpus()
         slots = len(gpus) if gpus else max(1, (os.cpu_count() or 1) // max(1, threads))
         return LocalExecutor(slots, gpus)
-    return SlurmExecutor(study_dir / "slurm", cluster=cluster, partition=x.slurm_partition, account=x.slurm_account,
+    return SlurmExecutor(folder.slurm, cluster=cluster, partition=x.slurm_partition, account=x.slurm_account,
                          timeout_min=x.slurm_timeout_min, cpus_per_run=x.slurm_cpus_per_run,
                          gpus_per_run=x.slurm_gpus_per_run, array_parallelism=x.slurm_array_parallelism,
                          max_requeues=x.slurm_max_requeues)

@@ -30,7 +30,6 @@ shapes) given on the command line.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import html
 import json
@@ -109,8 +108,9 @@ class ChosenRun:
 
 def _finished(study_dir: Path) -> list[dict]:
     from motionscale.study.collect import study_rows
+    from motionscale.study.folder import StudyFolder
 
-    done = [row for row in study_rows(study_dir) if row["status"] == "done"]
+    done = [row for row in study_rows(StudyFolder(study_dir)) if row["status"] == "done"]
     if not done:
         raise ConfigError(f"{study_dir}: no finished run (run `motionscale study run` first)")
     return done
@@ -200,26 +200,21 @@ def select_runs(study_dir: Path, runs: list[str] | None = None, sizes: list[str]
 
 def _evaluate(run: ChosenRun, settings: InferenceSettings, rollouts: tuple[int, ...], max_examples: int,
               out: Path, *, plots: Path | None = None, progress: bool = True) -> Path:
-    """``motionscale evaluate`` of ``run`` into ``out`` (its terminal table beside it), unless
-    ``out`` exists."""
-    from motionscale.cli import main
+    """The evaluation of ``run`` into ``out`` (its terminal table beside it), unless ``out``
+    exists."""
+    from motionscale.evaluate.report import format_report
+    from motionscale.evaluate.run import evaluate
+    from motionscale.evaluate.settings import EvaluationSettings
 
     if out.exists():
         return out
-    argv = ["evaluate", "--checkpoint", run.run_dir, "--data", run.data, "--rollouts", ",".join(map(str, rollouts)),
-            "--modes", str(settings.modes), "--womd-modes", str(settings.modes), "--max-examples", str(max_examples),
-            "--seed", str(settings.seed), "--batch", str(settings.batch), "--memory-mb", str(settings.memory_mb),
-            "--threads", str(settings.threads), "--device", settings.device, "--out", str(out)]
-    if plots is not None:
-        argv += ["--plots", str(plots), "--plot-examples", "1"]
-    if not progress:
-        argv.append("--no-progress")
-    text = out.with_suffix(".txt")
-    text.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(text, "w") as handle, contextlib.redirect_stdout(handle):
-        status = main(argv)
-    if status:
-        raise MotionscaleError(f"{run.run_dir}: motionscale evaluate failed (status {status}; see the message above)")
+    report = evaluate(EvaluationSettings(
+        checkpoint=run.run_dir, data=(run.data,), rollouts=rollouts, modes=settings.modes, womd_modes=settings.modes,
+        max_examples=max_examples, seed=settings.seed, batch=settings.batch, memory_mb=settings.memory_mb,
+        threads=settings.threads, device=settings.device, out=str(out), plots=None if plots is None else str(plots),
+        plot_examples=1), progress=progress)
+    with atomic_write(out.with_suffix(".txt"), "w") as handle:
+        handle.write(format_report(report) + "\n")
     return out
 
 
@@ -301,7 +296,7 @@ def write_figures(results: dict, rows: list[dict], qualitative: dict | None, dir
 
 def _qualitative(qualitative: dict, path: Path) -> Path:
     """The two mode pictures (few and many rollouts, same scene, same model) side by side."""
-    from motionscale.scaling.plots import _pyplot, _save
+    from motionscale.viz.figures import pyplot as _pyplot, save_plot as _save
 
     plt = _pyplot()
     images = qualitative["images"]
@@ -376,7 +371,7 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
     ``study inference`` has not been run): the chosen runs, the table (the four headline
     metrics), the crossovers of consecutive sizes and the figures, copied into ``figures_dir``."""
     from motionscale.scaling.table import read_runs
-    from motionscale.study.report import _table
+    from motionscale.study.page import cell as _cell, table_html as _table
     from motionscale.study.sections import ReportSection
 
     root = Path(study_dir) / INFERENCE_DIR
@@ -432,9 +427,3 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
     return ReportSection(key="inference", title="Inference-compute scaling (§6)", body_html="".join(parts),
                          figures=tuple(figures), captions=captions, fits=fits)
 
-
-def _cell(value) -> str | float:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return html.escape(str(value or "–"))

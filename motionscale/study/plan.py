@@ -137,19 +137,16 @@ def data_digest(spec: StudySpec, variant: str = "") -> str:
 
 def _train_fields(spec: StudySpec, budget: float, seed: int, layers: int, width: int, reference: int,
                   steps: int) -> dict[str, Any]:
-    r = spec.recipe
     return {
-        "layers": layers, "width": width, "heads": spec.grid.heads, "budget_flops": float(budget),
-        "batch": r.batch, "seed": seed, "peak_lr": r.peak_lr, "min_lr": r.min_lr,
-        "warmup_steps": r.warmup_steps, "warmup_cap": r.warmup_cap, "warmup_reference_steps": reference,
-        "weight_decay": r.weight_decay, "grad_clip": r.grad_clip,
+        **spec.recipe.settings(),
+        "layers": layers, "width": width, "heads": spec.grid.heads, "budget_flops": float(budget), "seed": seed,
+        "warmup_reference_steps": reference,
         # The validation split is measured once, at the end: intermediate evaluations would cost
         # as much as a small run's training and the study only uses final losses.
-        "eval_every": steps, "eval_batches": r.eval_batches, "log_every": r.log_every,
+        "eval_every": steps,
         # Five checkpoints, not the trainer's ten: each is an fsync'd write, a visible cost next to
         # a small model's steps, and a killed run loses at most a fifth of its work.
         "checkpoint_every": max(1, steps // 5),
-        "precision": r.precision,
     }
 
 

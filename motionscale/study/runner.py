@@ -1,17 +1,4 @@
-"""``study run``: the study folder, its lock, and the loop that executes the plan.
-
-Study folder layout::
-
-    spec.toml            the resolved spec (a later run with another spec is refused)
-    plan.json            the current plan (the window runs plus any widening)
-    widenings.json       sizes added to bands whose vertex fell outside their sizes
-    calibration.json     measured seconds per training step per shape and precision
-    timing.json          wall time of every `study run` session (data, total) and the load average
-    data/                the shared data (``data/shards``), made once
-    runs/<id>/           one run directory per planned run (job.json, the trainer's files,
-                         evaluation.json, log.txt, error.json when it failed)
-    runs.csv, runs.parquet   the runs table (``study collect``)
-    .lock                held by the ``study run`` working on the folder
+"""``study run``: the loop that executes a study's plan in its folder (:mod:`motionscale.study.folder`).
 
 A finished run (``summary.json``, plus ``evaluation.json`` when it has open-loop metrics) is
 never redone; a run with a checkpoint resumes from it; a failed run is recorded in its
@@ -20,77 +7,16 @@ never redone; a run with a checkpoint resumes from it; a failed run is recorded 
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
 
-from motionscale.errors import ConfigError
-from motionscale.io import atomic_write, exclusive_lock, write_json
-from motionscale.io import read_json as io_read_json
+from motionscale.io import read_json, write_json
+from motionscale.study.collect import collect_study
 from motionscale.study.executors import Job, Outcome, make_executor
-from motionscale.study.plan import (RUNS_DIR, PlannedRun, calibrate, choose_precision, estimate_seconds,
-                                    plan_study, widened_shapes)
-from motionscale.study.spec import StudySpec, load_spec
-
-SPEC_FILE = "spec.toml"
-PLAN_FILE = "plan.json"
-WIDENINGS_FILE = "widenings.json"
-CALIBRATION_FILE = "calibration.json"
-LOCK_FILE = ".lock"
-TIMING_FILE = "timing.json"
-
-
-def study_lock(study_dir: Path):
-    """Hold the study folder's lock (:func:`motionscale.io.exclusive_lock`): a second ``study run``
-    on it gets a one-line :class:`~motionscale.errors.LockedError` naming the holder; a killed
-    holder leaves no stale lock."""
-    return exclusive_lock(study_dir, "study folder")
-
-
-def read_json(path: Path, default):
-    """A JSON file's value, or ``default`` when it is absent (a damaged one is a DataError)."""
-    if not path.exists():
-        return default
-    return io_read_json(path, f"the study's {path.name}")
-
-
-def bind_spec(spec: StudySpec, study_dir: Path) -> None:
-    """Record the spec in the folder, or refuse a spec other than the one recorded."""
-    path = study_dir / SPEC_FILE
-    if path.exists():
-        recorded = load_spec(path)
-        if recorded.digest() != spec.digest():
-            raise ConfigError(f"{path}: this folder holds a study of another spec; give that spec (or "
-                              f"`--spec {path}`) or a new --out")
-        return
-    with atomic_write(path, "w") as handle:
-        handle.write(spec.to_toml())
-
-
-def study_spec(study_dir: Path) -> StudySpec:
-    """The spec recorded in a study folder."""
-    path = study_dir / SPEC_FILE
-    if not path.exists():
-        raise ConfigError(f"{study_dir}: not a study folder (no {SPEC_FILE}; `motionscale study run` makes one)")
-    return load_spec(path)
-
-
-def run_state(run: PlannedRun, study_dir: Path) -> str:
-    """``done``, ``failed``, ``partial`` (a checkpoint to resume), ``pending``."""
-    root = study_dir / RUNS_DIR / run.id
-    if (root / "error.json").exists():
-        return "failed"
-    if (root / "summary.json").exists() and (not run.open_loop or (root / "evaluation.json").exists()):
-        return "done"
-    if (root / "checkpoint.pt").exists() or (root / "summary.json").exists():
-        return "partial"
-    return "pending"
-
-
-def current_plan(spec: StudySpec, study_dir: Path) -> list[PlannedRun]:
-    """The plan with the widenings recorded in the folder."""
-    return plan_study(spec, widenings=read_json(study_dir / WIDENINGS_FILE, {}))
+from motionscale.study.folder import StudyFolder, read_record
+from motionscale.study.plan import PlannedRun, calibrate, choose_precision, estimate_seconds, widened_shapes
+from motionscale.study.spec import StudySpec
 
 
 class ProgressLine:
@@ -155,17 +81,17 @@ class ProgressLine:
             self.show()
 
 
-def _job(spec: StudySpec, run: PlannedRun, study_dir: Path, shards: Path, threads: int, precision: str,
+def _job(spec: StudySpec, run: PlannedRun, folder: StudyFolder, shards: Path, threads: int, precision: str,
          estimate: float | None) -> Job:
-    root = study_dir / RUNS_DIR / run.id
-    root.mkdir(parents=True, exist_ok=True)
-    train = {**run.train, "data": str(shards.resolve()), "out": str(root.resolve()), "threads": threads,
+    paths = folder.run(run.id)
+    paths.root.mkdir(parents=True, exist_ok=True)
+    train = {**run.train, "data": str(shards.resolve()), "out": str(paths.root.resolve()), "threads": threads,
              "precision": precision}
     e = spec.evaluation
     evaluate = ({"rollouts": e.rollouts, "modes": e.modes, "max_examples": e.max_examples,
                  "plot_examples": e.plot_examples} if run.open_loop else None)
-    write_json(root / "job.json", {"id": run.id, "train": train, "evaluate": evaluate, "plan": run.to_dict()})
-    return Job(run.id, root, threads, estimate or 0.0)
+    write_json(paths.job, {"id": run.id, "train": train, "evaluate": evaluate, "plan": run.to_dict()})
+    return Job(run.id, paths.root, threads, estimate or 0.0)
 
 
 def pending_runs(runs: list[PlannedRun], states: dict[str, str], retry_failed: bool) -> list[PlannedRun]:
@@ -173,20 +99,21 @@ def pending_runs(runs: list[PlannedRun], states: dict[str, str], retry_failed: b
     return [r for r in runs if states[r.id] in ("pending", "partial") or (retry_failed and states[r.id] == "failed")]
 
 
-def execute_runs(spec: StudySpec, root: Path, runs: list[PlannedRun], states: dict[str, str], shards: Path, runner,
-                 *, threads: int, device: str, validation: int, calibration: Path, retry_failed: bool,
+def execute_runs(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], states: dict[str, str], shards: Path,
+                 runner, *, threads: int, device: str, validation: int, calibration: Path, retry_failed: bool,
                  quiet: bool) -> None:
-    """Calibrate and execute the :func:`pending_runs` of ``runs`` (``states``: :func:`run_state` of
-    each under ``root``) on ``shards``, in ``root/runs/<id>``, with a progress line over all of ``runs``."""
+    """Calibrate and execute the :func:`pending_runs` of ``runs`` (``states``: their
+    :meth:`~StudyFolder.run_states` in ``folder``) on ``shards``, in the folder's ``runs/<id>``,
+    with a progress line over all of ``runs``."""
     todo = pending_runs(runs, states, retry_failed)
     if not todo:
         return
     timings = calibrate(spec, todo, threads=threads, cache=calibration, device=device)
     jobs = []
     for r in todo:
-        (root / RUNS_DIR / r.id / "error.json").unlink(missing_ok=True)
+        folder.run(r.id).error.unlink(missing_ok=True)
         precision = choose_precision(spec, r, timings, device)
-        jobs.append(_job(spec, r, root, shards, threads, precision,
+        jobs.append(_job(spec, r, folder, shards, threads, precision,
                          estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
     failed_before = 0 if retry_failed else sum(s == "failed" for s in states.values())
     progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()), failed_before,
@@ -196,13 +123,13 @@ def execute_runs(spec: StudySpec, root: Path, runs: list[PlannedRun], states: di
     runner.execute(jobs, progress)
 
 
-def _widen(spec: StudySpec, study_dir: Path, runs: list[PlannedRun]) -> list[str]:
+def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun]) -> list[str]:
     """Add sizes to bands whose loss minimum is not inside their sizes; returns notes."""
     import numpy as np
 
     from motionscale.scaling.isoflop import VERTEX_OUTSIDE_RANGE, fit_band
 
-    widenings = read_json(study_dir / WIDENINGS_FILE, {})
+    widenings = folder.widenings()
     notes = []
     for budget in sorted(spec.budgets.flops):
         band = [r for r in runs if r.budget_flops == budget]
@@ -210,12 +137,12 @@ def _widen(spec: StudySpec, study_dir: Path, runs: list[PlannedRun]) -> list[str
         done_so_far = max([r.widening for r in band], default=0)
         if done_so_far >= spec.window.max_widenings or spec.window.widen_sizes == 0:
             continue
-        finished = [r for r in band if run_state(r, study_dir) == "done"]
+        finished = [r for r in band if folder.run_state(r) == "done"]
         if len(finished) < len(band) or len(finished) < 3:
             continue  # a band with failed runs is not widened: its missing sizes are the problem
         losses = {}
         for r in finished:
-            losses.setdefault(r.params, []).append(json.loads((study_dir / RUNS_DIR / r.id / "summary.json").read_text())["val_loss"])
+            losses.setdefault(r.params, []).append(read_json(folder.run(r.id).summary, "the run's summary")["val_loss"])
         params = np.array(sorted(losses), dtype=float)
         loss = np.array([np.mean(losses[p]) for p in sorted(losses)])
         fit = fit_band(key, budget, np.arange(len(params)), params, loss, band_errors="gaussian")
@@ -237,63 +164,61 @@ def _widen(spec: StudySpec, study_dir: Path, runs: list[PlannedRun]) -> list[str
         notes.append(f"budget {budget:.3g}: loss minimum at the {side} edge of the sizes; adding "
                      + ", ".join(f"L{l} d{w}" for l, w, _ in new))
     if notes:
-        write_json(study_dir / WIDENINGS_FILE, widenings)
+        write_json(folder.widenings_file, widenings)
     return notes
 
 
-def run_study(spec: StudySpec, study_dir: Path, *, executor: str | None = None, retry_failed: bool = False,
+def run_study(spec: StudySpec, folder: StudyFolder, *, executor: str | None = None, retry_failed: bool = False,
               quiet: bool = False, cluster: str | None = None) -> dict:
-    """Execute (or finish) the study in ``study_dir``; returns the counts and the table paths."""
-    from motionscale.study.collect import collect_study
+    """Execute (or finish) the study in ``folder``; returns the counts and the table paths."""
     from motionscale.study.data import prepare_data, split_sizes
 
     executor = executor or spec.execution.executor
-    with study_lock(study_dir):
+    with folder.lock():
         started = time.time()
-        bind_spec(spec, study_dir)
+        folder.bind(spec)
         if not quiet:
             print("== data ==", flush=True)
-        shards = prepare_data(spec, study_dir, quiet=quiet)
+        shards = prepare_data(spec, folder.root, quiet=quiet)
         data_s = time.time() - started
         unique, validation = split_sizes(shards)
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
         device = "cuda" if _has_cuda() and executor == "local" else "cpu"
-        runner = make_executor(executor, spec, study_dir, threads=threads, cluster=cluster)
+        runner = make_executor(executor, spec, folder, threads=threads, cluster=cluster)
         slots = getattr(runner, "slots", 1)
         notes: list[str] = []
         rounds = 0
         while True:
-            runs = current_plan(spec, study_dir)
-            write_json(study_dir / PLAN_FILE, {"runs": [r.to_dict() for r in runs], "unique_train_examples": unique,
-                                               "validation_examples": validation})
+            runs = folder.current_plan(spec)
+            folder.write_plan(runs, unique, validation)
             for r in runs:
                 if r.examples > spec.recipe.max_epochs * unique:
                     notes.append(f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) sees its "
                                  f"{unique} unique examples {r.examples / unique:.1f} times (> recipe.max_epochs "
                                  f"{spec.recipe.max_epochs:g})")
-            states = {r.id: run_state(r, study_dir) for r in runs}
+            states = folder.run_states(runs)
             todo = pending_runs(runs, states, retry_failed)
             if not quiet:
                 print(f"== runs (round {rounds + 1}): {len(runs)} planned, {sum(s == 'done' for s in states.values())} "
                       f"done, {len(todo)} to run ==", flush=True)
-            execute_runs(spec, study_dir, runs, states, shards, runner, threads=threads, device=device,
-                         validation=validation, calibration=study_dir / CALIBRATION_FILE, retry_failed=retry_failed,
+            execute_runs(spec, folder, runs, states, shards, runner, threads=threads, device=device,
+                         validation=validation, calibration=folder.calibration_file, retry_failed=retry_failed,
                          quiet=quiet)
             rounds += 1
-            widen_notes = _widen(spec, study_dir, runs)
+            widen_notes = _widen(spec, folder, runs)
             notes += widen_notes
             if not quiet:
                 for note in widen_notes:
                     print(f"widening: {note}", flush=True)
             if not widen_notes:
                 break
-        table = collect_study(study_dir)
-        sessions = read_json(study_dir / TIMING_FILE, [])
+        table = collect_study(folder)
+        sessions = read_record(folder.timing_file, [])
         sessions.append({"started": started, "total_s": time.time() - started, "data_s": data_s, "rounds": rounds,
                          "executor": executor, "parallel_runs": slots, "threads_per_run": threads,
                          "cpu_count": os.cpu_count(), "load_average_at_end": list(os.getloadavg())})
-        write_json(study_dir / TIMING_FILE, sessions)
-    final = {r.id: run_state(r, study_dir) for r in current_plan(spec, study_dir)}
+        write_json(folder.timing_file, sessions)
+    final = folder.run_states(folder.current_plan(spec))
     summary = {"runs": len(final), "done": sum(s == "done" for s in final.values()),
                "failed": sum(s == "failed" for s in final.values()), "notes": list(dict.fromkeys(notes)), **table}
     return summary

@@ -10,8 +10,6 @@ line here, and ``study report`` never recomputes an analysis.
 
 from __future__ import annotations
 
-import base64
-import html
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,21 +35,6 @@ class ReportSection:
     captions: dict[str, str] = field(default_factory=dict)
     """Figure file stem -> caption."""
     fits: dict = field(default_factory=dict)
-
-
-def figure_html(path: Path, caption: str) -> str:
-    """A PNG embedded as a data URI with its caption (the page stays one self-contained file)."""
-    data = base64.b64encode(path.read_bytes()).decode()
-    return (f'<figure><img class="figure" alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
-            f"<figcaption><b>{html.escape(path.stem)}</b>: {html.escape(caption)} "
-            f"(files: {html.escape(path.stem)}.png / .svg)</figcaption></figure>")
-
-
-def section_html(section: ReportSection) -> str:
-    """The section as HTML: heading, body, then its PNG figures."""
-    figures = "".join(figure_html(p, section.captions.get(p.stem, p.stem)) for p in section.figures
-                      if p.suffix == ".png")
-    return f"<h2>{html.escape(section.title)}</h2>{section.body_html}{figures}"
 
 
 def read_rows(path: Path) -> list[dict]:

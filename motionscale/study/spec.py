@@ -9,7 +9,8 @@ Sections (every field optional, defaults below; an unknown section or field is r
 - ``[window]``: the per-budget size window, centred on a guessed optimum
   ``N_guess(C) = guess_params (C / guess_compute)^guess_exponent`` and spanning ``±half_width_decades``
   decades, widened by ``widen_sizes`` sizes past an edge when a band's vertex falls outside it;
-- ``[recipe]``: batch, learning rate, warm-up rule, precision, epoch warning;
+- ``[recipe]``: TrainConfig settings every run shares (batch, learning rates, warm-up rule,
+  precision, ...; the ones the study sets per run refused by name) and the epoch warning;
 - ``[evaluation]``: validation loss (always, per agent group) and the open-loop metrics of chosen runs;
 - ``[seeds]``: every run is repeated once per seed;
 - ``[execution]``: executor, threads per run, slurm settings;
@@ -32,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from motionscale.errors import ConfigError
+from motionscale.train.config import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -91,24 +93,63 @@ class WindowSpec:
     """How many times one band may be widened."""
 
 
+RECIPE_ENTRIES = ("batch", "peak_lr", "min_lr", "warmup_steps", "warmup_cap", "weight_decay", "grad_clip",
+                  "precision", "max_epochs", "eval_batches", "log_every")
+"""The ``[recipe]`` entries a resolved spec always writes, in this order; any other TrainConfig
+setting is written only where it differs from TrainConfig's default, so a setting added to
+TrainConfig leaves every spec's text and digest as they were."""
+
+NOT_RECIPE = {
+    "data": "the study gives every run its data",
+    "out": "the study gives every run its folder",
+    "threads": "execution.threads_per_run sets it",
+    "budget_flops": "[budgets] sets it",
+    "seed": "[seeds] sets it",
+    "layers": "[grid] sets the model shapes",
+    "width": "[grid] sets the model shapes",
+    "heads": "grid.heads sets it",
+    "latent_queries": "[grid] sets the model shapes (and so every run's FLOPs)",
+    "max_steps": "a run's budget sets its steps",
+    "warmup_reference_steps": "the plan sets it per band (its shortest run)",
+    "eval_every": "the plan sets it per run (one validation pass, at the end)",
+    "checkpoint_every": "the plan sets it per run (five checkpoints)",
+    "init": "the study trains from scratch (fine-tunes are the closed-loop analysis's)",
+}
+"""TrainConfig settings ``[recipe]`` refuses, with who sets them instead."""
+
+
 @dataclass(frozen=True)
 class RecipeSpec:
-    """Optimiser and schedule shared by every run (the report's: batch 512, AdamW, cosine, 3000
-    warm-up steps capped at 10 % of the band's shortest run)."""
+    """The TrainConfig settings every run shares (TrainConfig's defaults, the report's: batch 512,
+    AdamW, cosine, 3000 warm-up steps capped at 10 % of the band's shortest run, unless given) and
+    the plan's epoch warning. Checked by TrainConfig itself."""
 
-    batch: int = 512
-    peak_lr: float = 2e-4
-    min_lr: float = 2e-5
-    warmup_steps: int = 3000
-    warmup_cap: float = 0.1
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-    precision: str = "auto"
-    """auto: per model size, bf16 autocast where a measured step is faster, else fp32."""
+    train: tuple[tuple[str, Any], ...] = ()
+    """``(name, value)`` of the TrainConfig settings that differ from TrainConfig's defaults, by name."""
     max_epochs: float = 4.0
     """Plan warns when a run would see its unique training data more often than this."""
-    eval_batches: int = 0
-    log_every: int = 10
+
+    def settings(self) -> dict[str, Any]:
+        """The TrainConfig settings of every run: the recorded ones (:data:`RECIPE_ENTRIES`) and
+        every one given."""
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in RECIPE_ENTRIES}
+        return {**defaults, **dict(self.train)}
+
+    @property
+    def batch(self) -> int:
+        """Every run's batch."""
+        return self.settings()["batch"]
+
+    @property
+    def precision(self) -> str:
+        """Every run's precision: auto (per model size, bf16 autocast where a measured step is
+        faster, else fp32), fp32 or bf16."""
+        return self.settings()["precision"]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``[recipe]`` table: :data:`RECIPE_ENTRIES`, then the other settings given."""
+        values = {**self.settings(), "max_epochs": self.max_epochs}
+        return {**{name: values[name] for name in RECIPE_ENTRIES}, **dict(self.train)}
 
 
 @dataclass(frozen=True)
@@ -186,7 +227,9 @@ class StudySpec:
 
     def to_dict(self) -> dict[str, Any]:
         """Every field, sections as tables (JSON-ready)."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        values = dataclasses.asdict(self)
+        values["recipe"] = self.recipe.to_dict()
+        return json.loads(json.dumps(values))
 
     def to_toml(self) -> str:
         """The resolved spec as TOML that :func:`load_spec` reads back to an equal spec."""
@@ -215,7 +258,35 @@ def _toml_value(value: Any) -> str:
     return json.dumps(str(value))
 
 
+def _recipe(values: dict[str, Any], source: str) -> RecipeSpec:
+    """The ``[recipe]`` table as a :class:`RecipeSpec`: each setting checked against its
+    TrainConfig type, then the whole by TrainConfig (its messages name ``recipe.FIELD``)."""
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    known = ["max_epochs", *(name for name in fields if name not in NOT_RECIPE)]
+    unknown = sorted(set(values) - set(fields) - {"max_epochs"})
+    if unknown:
+        raise ConfigError(f"{source}: unknown field(s) {', '.join(f'recipe.{u}' for u in unknown)}; "
+                          f"[recipe] has {', '.join(known)}")
+    refused = sorted(set(values) & set(NOT_RECIPE))
+    if refused:
+        raise ConfigError(f"{source}: recipe.{refused[0]} is not the recipe's to set: {NOT_RECIPE[refused[0]]}")
+    given = {name: _scalar(f"{source}: recipe.{name}", fields[name].type, value)
+             for name, value in values.items() if name != "max_epochs"}
+    try:
+        config = TrainConfig(**given)
+    except ConfigError as exc:
+        # TrainConfig names its fields train.NAME; here they were given as recipe.NAME.
+        raise ConfigError(f"{source}: {str(exc).replace('train.', 'recipe.')}") from None
+    max_epochs = _scalar(f"{source}: recipe.max_epochs", "float", values.get("max_epochs", RecipeSpec.max_epochs))
+    if not max_epochs > 0:
+        raise ConfigError(f"{source}: recipe.max_epochs must be > 0, got {max_epochs}")
+    train = tuple((name, getattr(config, name)) for name in sorted(given) if getattr(config, name) != fields[name].default)
+    return RecipeSpec(train=train, max_epochs=max_epochs)
+
+
 def _coerce(section: str, cls: type, values: dict[str, Any], source: str) -> Any:
+    if cls is RecipeSpec:
+        return _recipe(values, source)
     known = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - set(known))
     if unknown:
@@ -261,7 +332,7 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
     def bad(name: str, why: str) -> ConfigError:
         return ConfigError(f"{source}: {name} {why}")
 
-    d, g, b, w, r, e, x = spec.data, spec.grid, spec.budgets, spec.window, spec.recipe, spec.evaluation, spec.execution
+    d, g, b, w, e, x = spec.data, spec.grid, spec.budgets, spec.window, spec.evaluation, spec.execution
     if d.shards and d.sources:
         raise bad("data.shards", "and data.sources are exclusive: give prepared shards or sources to prepare")
     for name in ("synth_scenarios",):
@@ -297,16 +368,6 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
             raise bad(f"window.{name}", f"must be > 0, got {getattr(w, name)}")
     if w.widen_sizes < 0 or w.max_widenings < 0:
         raise bad("window.widen_sizes" if w.widen_sizes < 0 else "window.max_widenings", "must be >= 0")
-    if r.batch < 1 or r.warmup_steps < 0 or r.log_every < 1 or r.eval_batches < 0:
-        raise bad("recipe.batch/warmup_steps/log_every/eval_batches", "out of range (batch, log_every >= 1; others >= 0)")
-    if not 0 < r.min_lr <= r.peak_lr:
-        raise bad("recipe.min_lr", f"({r.min_lr}) must be in (0, recipe.peak_lr = {r.peak_lr}]")
-    if not 0 <= r.warmup_cap < 1:
-        raise bad("recipe.warmup_cap", f"must be in [0, 1), got {r.warmup_cap}")
-    if r.precision not in ("auto", "fp32", "bf16"):
-        raise bad("recipe.precision", f"must be auto, fp32 or bf16, got {r.precision!r}")
-    if not r.max_epochs > 0:
-        raise bad("recipe.max_epochs", f"must be > 0, got {r.max_epochs}")
     if e.open_loop not in OPEN_LOOP_CHOICES:
         raise bad("evaluation.open_loop", f"must be one of {', '.join(OPEN_LOOP_CHOICES)}, got {e.open_loop!r}")
     if e.rollouts < 1 or e.modes < 1 or e.max_examples < 1 or e.plot_examples < 0:

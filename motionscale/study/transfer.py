@@ -11,7 +11,7 @@ study whose runs are done:
    shapes, budgets, recipe and warm-up, ids of their own) through the study's executors, in
    ``DIR/transfer/runs/<id>``;
 3. evaluates every run of both variants zero-shot on the validation split of the study's own,
-   AV-included shards (:func:`motionscale.train.loss_eval.evaluate_loss`; the AV group loss);
+   AV-included shards (:func:`motionscale.evaluate.loss.evaluate_loss`; the AV group loss);
 4. takes per variant and budget the compute-optimal run (lowest AV loss) and fits its AV loss
    against the training miles it saw — demonstrated + observed miles with the AV, observed miles
    without it (its demonstrated miles are zero) — and compares the two curves at equal loss
@@ -74,9 +74,9 @@ def plan_transfer(spec: StudySpec, study_dir: Path) -> tuple[list[PlannedRun], l
     """``(runs with the AV, runs without it)``: the study's current plan, and the same shapes of
     every band (widenings included, the band's warm-up reference kept) planned on the without-AV
     data variant, without open-loop evaluation (only the AV loss is used)."""
-    from motionscale.study.runner import current_plan
+    from motionscale.study.folder import StudyFolder
 
-    with_av = current_plan(spec, study_dir)
+    with_av = StudyFolder(study_dir).current_plan(spec)
     examples = example_config(spec)
     without_av = []
     for budget in sorted({r.budget_flops for r in with_av}):
@@ -92,7 +92,7 @@ def zero_shot_loss(run_dir: Path, shards: Path, cache: Path, batch_size: int) ->
     (recomputed when the shards' example config is another than the cached one's). The AV flag
     follows ``evaluate_loss``'s ``auto`` rule: hidden from the runs trained without the AV."""
     from motionscale.shards import open_shards
-    from motionscale.train.loss_eval import evaluate_loss
+    from motionscale.evaluate.loss import evaluate_loss
 
     config_hash = open_shards(shards).config_hash
     if cache.exists():
@@ -112,11 +112,12 @@ def _finite(value) -> float | None:
 
 def transfer_row(run: PlannedRun, root: Path, shards: Path, cache_dir: Path, batch_size: int) -> dict:
     """One row of the transfer table for ``run`` (directory ``root/runs/<id>``)."""
-    from motionscale.study.runner import run_state
+    from motionscale.study.folder import StudyFolder
 
     run_dir = root / RUNS_DIR / run.id
     variant = WITHOUT_AV if run.variant == NO_AV else WITH_AV
-    row = {"variant": variant, "id": run.id, "status": run_state(run, root), "budget_flops": run.budget_flops,
+    row = {"variant": variant, "id": run.id, "status": StudyFolder(root).run_state(run),
+           "budget_flops": run.budget_flops,
            "layers": run.layers, "width": run.width, "seed": run.seed, "params": run.params,
            "compute": run.examples * run.train_flops_per_example, "examples": run.examples,
            "miles_demonstrated": None, "miles_observed": None, "miles": None, "loss_av": None, "loss": None,
@@ -221,19 +222,20 @@ def run_transfer(spec: StudySpec, study_dir: Path, *, executor: str | None = Non
     from motionscale.scaling.table import write_runs_csv
     from motionscale.study.data import data_ready, shards_path, split_sizes
     from motionscale.study.executors import make_executor
-    from motionscale.study.runner import CALIBRATION_FILE, execute_runs, run_state, study_lock
+    from motionscale.study.folder import StudyFolder
+    from motionscale.study.runner import execute_runs
 
     study_dir = Path(study_dir)
     root = transfer_dir(study_dir)
     executor = executor or spec.execution.executor
     say = (lambda text: None) if quiet else (lambda text: print(text, flush=True))
-    with study_lock(study_dir):
+    with StudyFolder(study_dir).lock():
         if not data_ready(spec, study_dir):
             raise ConfigError(f"{study_dir}: the study's data is not prepared; run `motionscale study run --out "
                               f"{study_dir}` first")
         shards = shards_path(spec, study_dir)
         with_av, without_av = plan_transfer(spec, study_dir)
-        unfinished = [r.id for r in with_av if run_state(r, study_dir) in ("pending", "partial")]
+        unfinished = [r.id for r in with_av if StudyFolder(study_dir).run_state(r) in ("pending", "partial")]
         if unfinished:
             raise ConfigError(f"{study_dir}: {len(unfinished)} of the study's {len(with_av)} runs are not done "
                               f"(e.g. {unfinished[0]}); finish them with `motionscale study run --out {study_dir}`")
@@ -245,12 +247,13 @@ def run_transfer(spec: StudySpec, study_dir: Path, *, executor: str | None = Non
                                       "validation_examples": validation})
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
         device = "cuda" if executor == "local" and torch.cuda.is_available() else "cpu"
-        states = {r.id: run_state(r, root) for r in without_av}
+        states = StudyFolder(root).run_states(without_av)
         say(f"== transfer runs: {len(without_av)} without the AV, {sum(s == 'done' for s in states.values())} done ==")
-        execute_runs(spec, root, without_av, states, no_av, make_executor(executor, spec, root, threads=threads,
-                                                                           cluster=cluster),
-                     threads=threads, device=device, validation=validation, calibration=study_dir / CALIBRATION_FILE,
-                     retry_failed=retry_failed, quiet=quiet)
+        runs_folder = StudyFolder(root)
+        execute_runs(spec, runs_folder, without_av, states, no_av,
+                     make_executor(executor, spec, runs_folder, threads=threads, cluster=cluster),
+                     threads=threads, device=device, validation=validation,
+                     calibration=StudyFolder(study_dir).calibration_file, retry_failed=retry_failed, quiet=quiet)
         say("== transfer: zero-shot evaluation on the AV-included validation split ==")
         if threads:
             torch.set_num_threads(threads)

@@ -1,8 +1,9 @@
 """One run of a study, as a process of its own: ``python -m motionscale.study.worker RUN_DIR``.
 
 ``RUN_DIR/job.json`` holds the resolved TrainConfig and, for runs with open-loop metrics, the
-``motionscale evaluate`` settings. The worker trains (resuming from the checkpoint when an
-earlier attempt was killed), then evaluates, each step skipped when its output exists; so the
+evaluation's settings. The worker trains (:func:`~motionscale.train.trainer.train`, resuming from
+the checkpoint when an earlier attempt was killed), then evaluates
+(:func:`~motionscale.evaluate.run.evaluate`), each step skipped when its output exists; so the
 same command finishes any partial run. A failure is written to ``RUN_DIR/error.json`` and the
 exit status is 1; the study records it and goes on.
 """
@@ -16,39 +17,41 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-JOB = "job.json"
-ERROR = "error.json"
-EVALUATION = "evaluation.json"
-PLOTS = "plots"
+from motionscale.train.run_paths import RunPaths
+
+if TYPE_CHECKING:
+    from motionscale.evaluate.settings import EvaluationSettings
 
 
-def evaluation_argv(run_dir: Path, job: dict) -> list[str]:
-    """``motionscale evaluate`` arguments of a run's open-loop evaluation."""
+def evaluation_settings(paths: RunPaths, job: dict) -> EvaluationSettings:
+    """The :class:`~motionscale.evaluate.settings.EvaluationSettings` of a run's open-loop
+    evaluation, from ``job.json``'s evaluate and train sections."""
+    from motionscale.evaluate.settings import EvaluationSettings
+
     e, train = job["evaluate"], job["train"]
-    argv = ["evaluate", "--checkpoint", str(run_dir), "--data", train["data"], "--rollouts", str(e["rollouts"]),
-            "--modes", str(e["modes"]), "--womd-modes", str(min(6, e["modes"])),
-            "--max-examples", str(e["max_examples"]), "--seed", str(train["seed"]),
-            "--threads", str(train["threads"]), "--out", str(run_dir / EVALUATION), "--no-progress"]
-    if e["plot_examples"]:
-        argv += ["--plots", str(run_dir / PLOTS), "--plot-examples", str(e["plot_examples"])]
-    return argv
+    return EvaluationSettings(checkpoint=str(paths.root), data=(train["data"],), rollouts=(e["rollouts"],),
+                              modes=e["modes"], womd_modes=min(6, e["modes"]), max_examples=e["max_examples"],
+                              seed=train["seed"], threads=train["threads"], out=str(paths.evaluation),
+                              plots=str(paths.plots) if e["plot_examples"] else None,
+                              plot_examples=e["plot_examples"])
 
 
 def run_job(run_dir: str | os.PathLike) -> dict:
     """Train and evaluate the run in ``run_dir`` to completion; returns its summary."""
-    from motionscale.cli import main
-    from motionscale.errors import MotionscaleError
+    from motionscale.evaluate.report import format_report
+    from motionscale.evaluate.run import evaluate
     from motionscale.train.config import from_dict
     from motionscale.train.checkpoint import RunDirectory
     from motionscale.train.runtime import is_main_process
     from motionscale.train.trainer import train
 
-    run_dir = Path(run_dir)
-    job = json.loads((run_dir / JOB).read_text())
-    config = from_dict(job["train"], source=str(run_dir / JOB))
-    run = RunDirectory(run_dir)
-    (run_dir / ERROR).unlink(missing_ok=True)
+    paths = RunPaths(run_dir)
+    job = json.loads(paths.job.read_text())
+    config = from_dict(job["train"], source=str(paths.job))
+    run = RunDirectory(paths.root)
+    paths.error.unlink(missing_ok=True)
     if not run.summary.exists():
         resume = run.checkpoint.exists()
         if not resume:
@@ -58,12 +61,10 @@ def run_job(run_dir: str | os.PathLike) -> dict:
             run.config.unlink(missing_ok=True)
         train(config, resume=resume, progress=False)
     summary = json.loads(run.summary.read_text())
-    if job.get("evaluate") and is_main_process() and not (run_dir / EVALUATION).exists():
+    if job.get("evaluate") and is_main_process() and not paths.evaluation.exists():
         started = time.perf_counter()
-        status = main(evaluation_argv(run_dir, job))
-        if status:
-            raise MotionscaleError(f"{run_dir}: motionscale evaluate failed (status {status})")
-        with open(run_dir / "evaluation_wall_s.txt", "w") as handle:
+        print(format_report(evaluate(evaluation_settings(paths, job))))  # the run's log keeps the table
+        with open(paths.evaluation_wall, "w") as handle:
             handle.write(f"{time.perf_counter() - started}\n")
     return summary
 
@@ -73,7 +74,7 @@ def record_error(run_dir: Path, exc: BaseException) -> None:
     from motionscale.io import atomic_write
 
     message = f"{type(exc).__name__}: {exc}".splitlines()[0]
-    with atomic_write(run_dir / ERROR, "w") as handle:
+    with atomic_write(RunPaths(run_dir).error, "w") as handle:
         json.dump({"error": message, "traceback": traceback.format_exc()[-4000:], "time": time.time()}, handle)
 
 

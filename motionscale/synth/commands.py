@@ -8,19 +8,13 @@ import json
 
 def cmd_synth(args: argparse.Namespace) -> int:
     """Generate (or complete) a sharded SUMO dataset of WOMD Scenario TFRecords."""
-    from motionscale.data.sources import SYNTH_MANIFEST_NAME
+    from motionscale.settings import overrides
     from motionscale.synth.engine import SynthConfig, generate_dataset
-
     from motionscale.synth.presets import parse_lever
 
     levers = tuple(sorted(parse_lever(text) for text in args.set or ()))
-    config = SynthConfig(scenarios=args.scenarios, seed=args.seed, preset=args.preset,
-                         segment_seconds=args.segment_seconds, shard_size=args.shard_size, levers=levers)
-    manifest = generate_dataset(config, args.out, workers=args.workers, show_progress=not args.quiet)
-    totals = manifest["totals"]
-    print(f"wrote {totals['scenarios']} scenarios ({totals['agents']} tracks) in {config.num_shards} shard(s) "
-          f"to {args.out}; {totals['failed_runs']} failed run(s) and {totals['rejected_scenes']} rejected "
-          f"scene(s) replaced; manifest: {args.out}/{SYNTH_MANIFEST_NAME}")
+    config = SynthConfig(**overrides(SynthConfig, vars(args)), levers=levers)
+    print(generate_dataset(config, args.out, workers=args.workers, show_progress=not args.quiet).describe())
     return 0
 
 
@@ -66,7 +60,14 @@ def cmd_stats(args: argparse.Namespace) -> int:
 
 def register_data_commands(data_subparsers) -> None:
     """Add ``synth`` and ``stats`` to the ``motionscale data`` group (its ``add_subparsers()`` object)."""
-    from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, lever_names
+    import dataclasses
+
+    from motionscale.cliargs import add_settings_arguments
+    from motionscale.settings import help_of
+    from motionscale.synth.engine import SynthConfig
+    from motionscale.synth.presets import lever_names
+
+    fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
 
     synth = data_subparsers.add_parser(
         "synth", help="generate driving scenarios with the SUMO traffic simulator",
@@ -75,19 +76,13 @@ def register_data_commands(data_subparsers) -> None:
                     "(OUT/synth.tfrecord-00000-of-000NN) plus OUT/manifest.json. The output depends only "
                     "on the settings and --seed; a re-run with the same settings completes missing shards.")
     synth.add_argument("--out", required=True, help="output folder")
-    synth.add_argument("--scenarios", type=int, required=True, metavar="N", help="number of scenarios")
-    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--scenarios", type=int, required=True, metavar="N", help=help_of(fields["scenarios"]))
     synth.add_argument("--workers", type=int, default=1, help="parallel simulation processes (default 1)")
-    synth.add_argument("--segment-seconds", type=float, default=30.0,
-                       help="scenario length in seconds at 10 Hz (default 30; 9.1 gives WOMD's 91 steps)")
-    synth.add_argument("--preset", choices=PRESETS, default=DEFAULT_PRESET,
-                       help=f"network and traffic mix (default {DEFAULT_PRESET}: closest to real driving logs; "
-                            "see docs/synth.md)")
     synth.add_argument("--set", action="append", metavar="LEVER=VALUE",
                        help="override one lever of the urban preset (repeatable; ranges as LOW,HIGH), e.g. "
                             "--set curvature=0.1 --set parking_occupancy=0.2,0.5. Levers: " + ", ".join(lever_names()))
-    synth.add_argument("--shard-size", type=int, default=32, help="scenarios per shard (default 32)")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_settings_arguments(synth, SynthConfig, skip=("scenarios", "levers"))
     synth.set_defaults(func=cmd_synth)
 
     stats = data_subparsers.add_parser(

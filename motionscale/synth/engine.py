@@ -17,9 +17,10 @@ import hashlib
 import json
 import math
 import multiprocessing
+import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -30,7 +31,7 @@ from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.data.sources import (SYNTH_MANIFEST_FORMAT, SYNTH_MANIFEST_NAME, SYNTH_SHARD_BASENAME,
                                       synth_shard_path)
 from motionscale.io import differing_keys, exclusive_lock, write_json
-from motionscale.synth.build import SimulationError, build_run_files
+from motionscale.settings import setting
 from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, sample_run_params, urban_levers
 from motionscale.synth.runtime import sumo_version
 from motionscale.synth.scenes import (CURRENT_INDEX, SceneConfig, build_tracks, choose_avs, cut_segment, make_scene,
@@ -38,22 +39,27 @@ from motionscale.synth.scenes import (CURRENT_INDEX, SceneConfig, build_tracks, 
 from motionscale.synth.simulate import STEP_SECONDS, simulate
 
 
-
 @dataclass(frozen=True)
 class SynthConfig:
-    """Settings of a generated dataset; every field is recorded in the manifest."""
+    """Settings of a generated dataset; every field is recorded in the manifest. The ``dataset``
+    section says what is simulated (``data synth`` has a flag for each); the ``engine`` section how
+    a shard is filled (no flags: engine internals)."""
 
-    scenarios: int
-    seed: int = 0
-    preset: str = DEFAULT_PRESET
-    segment_seconds: float = 30.0
-    shard_size: int = 32
-    segments_per_run: int = 8
-    avs_per_segment: int = 4
-    min_agents: int = 8
-    radius: float = 100.0
-    max_failed_runs: int = 20
-    levers: tuple[tuple[str, object], ...] = ()  # (name, value) overrides of the urban preset's levers
+    scenarios: int = setting(MISSING, "number of scenarios", "dataset")  # MISSING: a required field
+    seed: int = setting(0, "random seed", "dataset")
+    preset: str = setting(DEFAULT_PRESET, f"network and traffic mix ({DEFAULT_PRESET}: closest to real driving "
+                                          "logs; see docs/synth.md)", "dataset", choices=PRESETS)
+    segment_seconds: float = setting(30.0, "scenario length in seconds at 10 Hz (9.1 gives WOMD's 91 steps)",
+                                     "dataset")
+    shard_size: int = setting(32, "scenarios per shard", "dataset")
+    segments_per_run: int = setting(8, "consecutive segments recorded by one simulation run", "engine", flag=False)
+    avs_per_segment: int = setting(4, "scenes (AV choices) cut from each segment", "engine", flag=False)
+    min_agents: int = setting(8, "fewest tracks a scene may hold (fewer: the scene is replaced)", "engine",
+                              flag=False)
+    radius: float = setting(100.0, "metres around the AV within which agents are kept", "engine", flag=False)
+    max_failed_runs: int = setting(20, "simulation runs of a shard that may fail in a row", "engine", flag=False)
+    levers: tuple[tuple[str, object], ...] = setting(
+        (), "(name, value) overrides of the urban preset's levers (data synth --set NAME=VALUE)", "dataset")
 
     def __post_init__(self) -> None:
         if self.scenarios < 1:
@@ -111,6 +117,28 @@ class ShardReport:
     last_error: str = ""
 
 
+@dataclass(frozen=True)
+class SynthResult:
+    """What a generation left in its folder: the totals over its shards and where its manifest is."""
+
+    out: str
+    shards: int
+    complete: bool
+    scenarios: int
+    agents: int
+    runs: int
+    failed_runs: int
+    rejected_scenes: int
+    simulated_seconds: float
+    manifest: str
+
+    def describe(self) -> str:
+        """One line: what was written where, and what was replaced."""
+        return (f"wrote {self.scenarios} scenarios ({self.agents} tracks) in {self.shards} shard(s) to {self.out}; "
+                f"{self.failed_runs} failed run(s) and {self.rejected_scenes} rejected scene(s) replaced; "
+                f"manifest: {self.manifest}")
+
+
 def derive_seed(*parts: object) -> int:
     """A 31-bit seed from the parts (stable across Python versions and platforms)."""
     digest = hashlib.blake2b(":".join(map(str, parts)).encode(), digest_size=8).digest()
@@ -130,6 +158,8 @@ def simulate_scenes(config: SynthConfig, run_seed: int, num_segments: int, id_of
     Returns ``(scenes, rejected, simulated_seconds)``; ``rejected`` counts AV choices that found
     no suitable vehicle or too few agents. Raises :class:`SimulationError` if SUMO fails.
     """
+    from motionscale.synth.build import build_run_files
+
     params = config.run_params(run_seed)
     scene_config = config.scene_config()
     steps = num_segments * config.num_steps
@@ -162,6 +192,7 @@ def generate_shard(config: SynthConfig, shard: int, out_dir: Path,
     """Simulate, serialise and atomically write shard ``shard``; returns its counts."""
     from motionscale.data.tfrecord import write_records
     from motionscale.data.womd import scene_to_scenario_bytes
+    from motionscale.synth.build import SimulationError
 
     started = time.perf_counter()
     quota = config.shard_quota(shard)
@@ -255,8 +286,9 @@ def _count_records(path: Path) -> int:
 
 
 def generate_dataset(config: SynthConfig, out_dir: str | Path, *, workers: int = 1,
-                     show_progress: bool = True) -> dict:
-    """Generate (or complete) the dataset of ``config`` in ``out_dir``; returns the manifest.
+                     show_progress: bool = True) -> SynthResult:
+    """Generate (or complete) the dataset of ``config`` in ``out_dir``; returns its totals
+    (``out_dir/manifest.json`` holds them with the settings and every shard's counts).
 
     Shards already on disk are kept as they are. With ``workers > 1`` shards are simulated in
     that many (spawned) processes, so a calling script needs the usual
@@ -265,11 +297,14 @@ def generate_dataset(config: SynthConfig, out_dir: str | Path, *, workers: int =
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
     sumo_version()  # fail early, with the install hint, if SUMO is missing
+    out = os.fspath(out_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # One writer per folder: a second synth on it exits naming the first.
     with exclusive_lock(out_dir, "synth folder"):
-        return _generate_locked(config, out_dir, workers, show_progress)
+        manifest = _generate_locked(config, out_dir, workers, show_progress)
+    return SynthResult(out=out, shards=config.num_shards, complete=manifest["complete"], **manifest["totals"],
+                       manifest=f"{out}/{SYNTH_MANIFEST_NAME}")
 
 
 def _generate_locked(config: SynthConfig, out_dir: Path, workers: int, show_progress: bool) -> dict:

@@ -25,10 +25,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         values = {**(load_config_file(args.config) if args.config else {}), **overrides}
         if values.get("init"):
-            from motionscale.train.finetune import FINETUNE_BUDGETS, init_settings
+            from motionscale.train.finetune import finetune_settings
 
-            # A fine-tune takes its init run's model sizes and batch and, unless told, the CPU fine-tune budget.
-            values = {**init_settings(values["init"]), "budget_flops": FINETUNE_BUDGETS["cpu"], **values}
+            values = finetune_settings(values["init"], values)
         config = from_dict(values, source=args.config or "command line")
         if not config.data:
             raise ConfigError("train.data is required (--data SHARDS or data = ... in the config file)")

@@ -2,8 +2,9 @@
 
 The report (§5.2) turns each model of its scaling series into an AV policy: the model is
 fine-tuned to predict the AV alone (M = 1) with an extra input, the planning route, on the same
-compute budget for every size (1e15 FLOPs; :data:`FINETUNE_BUDGETS`). Here the fine-tune is an
-ordinary budgeted run whose model starts from the init run's weights:
+compute budget for every size (1e15 FLOPs; :data:`FINETUNE_BUDGETS`; the budget when none is
+given is :func:`finetune_budget`). Here the fine-tune is an ordinary budgeted run whose model
+starts from the init run's weights:
 
 - the data are shards prepared for the planner (``data prepare --planner``: the ``route``
   modality added, the AV the one modeled agent); everything else the weights depend on (token
@@ -23,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,11 +35,8 @@ from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import read_json
 
 FINETUNE_BUDGETS: dict[str, float] = {"report": 1e15, "cpu": 1e12}
-"""Fine-tune budgets, the same for every model size: the report's, and the CPU preset that
-``train --init`` uses when no budget is given. The report's fine-tune is three decades below its
-smallest pretraining; the CPU preset is one decade below the smallest CPU study budget (1e13),
-because three would leave a few optimiser steps (1e12 FLOPs are ~290 steps of batch 16 for the
-demo's L2 d64 planner)."""
+"""Fine-tune budgets, the same for every model size: the report's, and the CPU preset
+(:func:`finetune_budget`)."""
 
 MODEL_SIZES = ("layers", "width", "heads", "latent_queries", "input_scaling")
 """Train settings that shape the weights: a fine-tune must have its init run's."""
@@ -67,6 +66,32 @@ class InitReport:
                 f"new: {', '.join(self.new) or 'none'}",
                 *(f"partly loaded: {name} ({what})" for name, what in self.partial.items()),
                 f"dropped: {', '.join(self.dropped) or 'none'}"]
+
+
+def finetune_budget(pretraining_budgets: Iterable[float] | None = None) -> float:
+    """The fine-tune budget in FLOPs when none is given, the same for every model size.
+
+    - One fine-tune (``train --init RUN``, no ``pretraining_budgets``): ``FINETUNE_BUDGETS["cpu"]``,
+      1e12, one decade below the smallest CPU study budget (1e13; 1e12 FLOPs are ~290 steps of
+      batch 16 for the demo's L2 d64 planner).
+    - A study's fine-tunes (``pretraining_budgets``: the budgets of its runs): a tenth of the
+      smallest, one decade below it.
+
+    The report fine-tunes on 1e15 FLOPs, three decades below its smallest pretraining budget; three
+    decades below a CPU budget would leave a handful of optimiser steps.
+    """
+    if pretraining_budgets is None:
+        return FINETUNE_BUDGETS["cpu"]
+    budgets = [float(b) for b in pretraining_budgets]
+    if not budgets:
+        raise ConfigError("no pretraining budget to take the fine-tune budget from (no finished run)")
+    return min(budgets) / 10
+
+
+def finetune_settings(init_dir: str | os.PathLike, values: dict[str, Any]) -> dict[str, Any]:
+    """The train settings of a fine-tune from ``init_dir``: the init run's :data:`INHERITED`
+    settings and the default budget (:func:`finetune_budget`), overridden by ``values``."""
+    return {**init_settings(init_dir), "budget_flops": finetune_budget(), **values, "init": os.fspath(init_dir)}
 
 
 def init_settings(init_dir: str | os.PathLike) -> dict[str, Any]:
