@@ -12,7 +12,7 @@ from motionscale import cli
 from motionscale.errors import ConfigError
 from motionscale.evaluate.evaluator import GROUPS
 from motionscale.examples import stack_arrays
-from motionscale.evaluate.frames import future_truth
+from motionscale.evaluate.truth import future_truth
 from motionscale.predict.frames import decode_rollouts, frame_to_world
 from motionscale.predict.predictors import ModelPredictor, rollout_chunks
 from motionscale.evaluate.sources import open_eval_data

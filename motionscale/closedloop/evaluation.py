@@ -1,7 +1,7 @@
 """Closed-loop evaluation over many scenarios: the per-scenario CSV, eta, and ``sim run``.
 
 An output folder holds ``settings.json`` (what was simulated), ``scenarios.csv`` (one
-:class:`~motionscale.closedloop.outcomes.Outcome` per row, rewritten atomically after every
+:class:`~motionscale.closedloop.outcomes.ScenarioOutcome` per row, rewritten atomically after every
 scenario) and, when all are done, ``summary.json`` (:func:`~motionscale.closedloop.outcomes.eta_summary`
 plus the settings). A re-run with the same settings skips the scenarios already in the CSV; other
 settings in the same folder are refused.
@@ -20,7 +20,7 @@ import io
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
-from motionscale.closedloop.outcomes import Outcome, eta_summary
+from motionscale.closedloop.outcomes import ScenarioOutcome, eta_summary
 from motionscale.closedloop.settings import SimSettings
 from motionscale.closedloop.simulator import Agents, Planner, Timer, run_scenario
 from motionscale.data.scene import Scene
@@ -38,23 +38,23 @@ SETTINGS_NAME = "settings.json"
 SUMMARY_NAME = "summary.json"
 
 
-def _read_rows(path: Path) -> list[Outcome]:
-    fields = {f.name: f.type for f in dataclasses.fields(Outcome)}
+def _read_rows(path: Path) -> list[ScenarioOutcome]:
+    fields = {f.name: f.type for f in dataclasses.fields(ScenarioOutcome)}
     casts = {"int": int, "float": float, "bool": lambda v: v == "True", "str": str}
     rows = []
     with open(path, newline="") as handle:
         for record in csv.DictReader(handle):
             try:
-                rows.append(Outcome(**{k: casts[fields[k]](v) for k, v in record.items()}))
+                rows.append(ScenarioOutcome(**{k: casts[fields[k]](v) for k, v in record.items()}))
             except (KeyError, TypeError, ValueError) as exc:
                 raise DataError(f"a row of the per-scenario table does not parse ({exc}); remove the file to "
                                 "start over", path=path) from None
     return rows
 
 
-def _write_rows(path: Path, outcomes: Sequence[Outcome]) -> None:
+def _write_rows(path: Path, outcomes: Sequence[ScenarioOutcome]) -> None:
     text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=[f.name for f in dataclasses.fields(Outcome)])
+    writer = csv.DictWriter(text, fieldnames=[f.name for f in dataclasses.fields(ScenarioOutcome)])
     writer.writeheader()
     for outcome in outcomes:
         writer.writerow(outcome.row())
@@ -108,7 +108,7 @@ def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agen
     return summary
 
 
-def simulated_length_note(outcomes: Sequence[Outcome], seconds: float) -> str:
+def simulated_length_note(outcomes: Sequence[ScenarioOutcome], seconds: float) -> str:
     """A line saying how long the scenarios ran against the ``seconds`` asked for (a WOMD log
     gives 8 s after its history, not 30 s; a collision or the ego leaving SUMO ends a scenario
     early)."""

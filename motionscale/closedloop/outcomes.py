@@ -105,7 +105,7 @@ class FailureRule:
 
 
 @dataclass(frozen=True)
-class Outcome:
+class ScenarioOutcome:
     """One scenario's result (a row of the per-scenario CSV)."""
 
     scenario_id: str
@@ -327,8 +327,8 @@ def comfort_metrics(ego: np.ndarray, dt: float = STEP_SECONDS) -> dict[str, floa
 def scenario_outcome(*, scenario_id: str, planner: str, agents: str, alpha: float, ego: np.ndarray,
                      others: np.ndarray, others_valid: np.ndarray, others_ids: np.ndarray, logged_ego: np.ndarray,
                      excused: np.ndarray, route: np.ndarray, features: MapFeatures, rule: FailureRule,
-                     end: str) -> Outcome:
-    """The :class:`Outcome` of executed ego states ``ego [N, 9]`` (step 0 = the start), the other
+                     end: str) -> ScenarioOutcome:
+    """The :class:`ScenarioOutcome` of executed ego states ``ego [N, 9]`` (step 0 = the start), the other
     agents' ``others [A, N, 9]`` / ``others_valid [A, N]`` (track ids ``others_ids``), the
     logged AV's states over the same steps ``logged_ego [N, 9]`` and the logged overlaps
     ``excused [A, N]`` (:func:`first_collision`); contacts are judged by ``rule``
@@ -344,7 +344,7 @@ def scenario_outcome(*, scenario_id: str, planner: str, agents: str, alpha: floa
     off = offroad_steps(ego, features, rule.max_lane_distance)
     infeasible = kinematic_infeasible(ego)
     comfort = comfort_metrics(ego)
-    return Outcome(
+    return ScenarioOutcome(
         scenario_id=scenario_id, planner=planner, agents=agents, alpha=float(alpha), steps=steps,
         seconds=round(steps * STEP_SECONDS, 3), end=end, failed=bool(failure), failure=failure,
         collision=collided, collision_step=step, collision_track=int(others_ids[row]) if collided else -1,
@@ -370,7 +370,7 @@ def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tu
     return low, high
 
 
-def eta_summary(outcomes: list[Outcome], confidence: float = 0.95) -> dict:
+def eta_summary(outcomes: list[ScenarioOutcome], confidence: float = 0.95) -> dict:
     """``{scenarios, failed, eta, eta_ci, failures: {collision, more_progress, less_progress},
     metrics: {...}}``: eta is the share of failed scenarios, ``eta_ci`` its Wilson interval;
     metrics are means over scenarios (rates for the booleans)."""

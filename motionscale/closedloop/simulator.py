@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from motionscale.closedloop.outcomes import FailureRule, Outcome, overlaps, resolve_contacts, scenario_outcome
+from motionscale.closedloop.outcomes import FailureRule, ScenarioOutcome, overlaps, resolve_contacts, scenario_outcome
 from motionscale.closedloop.route import point_at, scene_route
 from motionscale.closedloop.selection import select_plan
 from motionscale.closedloop.settings import SimSettings
@@ -347,7 +347,7 @@ class LogAgents(Stateless):
 
 
 def run_scenario(log: Scene, planner: Planner, agents: Agents, settings: SimSettings, *, alpha: float = 0.0,
-                 pad: int = 1, record_plans: bool = False, timer: Timer | None = None) -> tuple[Outcome, World]:
+                 pad: int = 1, record_plans: bool = False, timer: Timer | None = None) -> tuple[ScenarioOutcome, World]:
     """Simulate one scenario; returns its outcome (recording ``alpha``, the planner's progress
     bonus) and the final world (for pictures). The caller closes ``planner`` and ``agents`` when
     its last scenario is done."""

@@ -3,7 +3,7 @@ aggregation and the metrics, tied together (``motionscale evaluate``, docs/evalu
 
 - :mod:`~motionscale.evaluate.sources`: (scene, example) pairs from a shard directory's
   validation split or from raw scenario files;
-- :mod:`~motionscale.evaluate.frames`: ground truth in the metrics' layout;
+- :mod:`~motionscale.evaluate.truth`: ground truth in the metrics' layout;
 - predictions come from :mod:`motionscale.predict` (a trained model's R rollouts -> K modes, or a
   kinematic baseline);
 - :mod:`~motionscale.evaluate.evaluator`: the loop and the accumulators (minADE / minFDE / wADE
@@ -17,7 +17,7 @@ aggregation and the metrics, tied together (``motionscale evaluate``, docs/evalu
 """
 
 from motionscale.evaluate.evaluator import GROUPS, DisplacementAccumulator, run_evaluation, summarize
-from motionscale.evaluate.frames import future_truth, womd_ground_truth
+from motionscale.evaluate.truth import future_truth, womd_ground_truth
 from motionscale.evaluate.results import EvaluationReport
 from motionscale.evaluate.run import evaluate
 from motionscale.evaluate.settings import EvaluationSettings

@@ -24,7 +24,7 @@ import numpy as np
 from motionscale.predict.aggregate import AgentModes
 from motionscale.data.scene import AGENT_GROUPS, agent_group
 from motionscale.errors import ConfigError
-from motionscale.evaluate.frames import future_truth, womd_ground_truth
+from motionscale.evaluate.truth import future_truth, womd_ground_truth
 from motionscale.evaluate.results import GroupDisplacement, Metrics, WomdMetrics
 from motionscale.examples import SceneExample, stack_arrays
 from motionscale.metrics import MotionMetricsAccumulator, average_displacement

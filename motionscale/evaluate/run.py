@@ -64,7 +64,7 @@ def _write_plots(folder: str, plotted, config) -> list[str]:
 
     import numpy as np
 
-    from motionscale.evaluate.frames import future_truth
+    from motionscale.evaluate.truth import future_truth
     from motionscale.viz.modes import save_modes_plot
 
     written = []

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from motionscale.data.scene import LaneState, LaneType, MapFeatureType, ObjectType, RoadEdgeType, RoadLineType, Scene, State
 
-if TYPE_CHECKING:
-    from motionscale.examples.config import ExampleConfig
+# ``ExampleConfig`` in the annotations is examples.config's; it is not imported, because
+# examples.config checks its modality names against this module's registry.
 
 
 @dataclass(frozen=True, eq=False)
