@@ -23,22 +23,24 @@ from pathlib import Path
 
 def measure(study: Path, wall_s: float | None = None) -> dict:
     """The three throughputs of a finished study folder (see the module docstring)."""
-    calibration = json.loads((study / "calibration.json").read_text())
-    plan = {r["id"]: r for r in json.loads((study / "plan.json").read_text())["runs"]}
-    timing = json.loads((study / "timing.json").read_text()) if (study / "timing.json").exists() else []
+    from motionscale.study.folder import StudyFolder, read_record
+
+    folder = StudyFolder(study)
+    calibration = json.loads(folder.calibration_file.read_text())
+    timing = read_record(folder.timing_file, [])
     flops = bare_s = run_s = 0.0
     runs = 0
-    for run_id, planned in plan.items():
-        root = study / "runs" / run_id
-        if not (root / "summary.json").exists():
+    for planned in folder.plan():
+        paths = folder.run(planned.id)
+        if not paths.summary.exists():
             continue
-        summary = json.loads((root / "summary.json").read_text())
-        job = json.loads((root / "job.json").read_text())
+        summary = json.loads(paths.summary.read_text())
+        job = json.loads(paths.job.read_text())
         threads, precision = job["train"]["threads"], job["train"]["precision"]
         step = None
         for key, table in calibration.items():
             if key.startswith(f"batch{summary['batch']}_threads{threads}_"):
-                step = table.get(f"{planned['layers']}x{planned['width']}", {}).get(precision)
+                step = table.get(f"{planned.layers}x{planned.width}", {}).get(precision)
         if step is None:
             continue
         runs += 1

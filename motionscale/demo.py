@@ -11,8 +11,9 @@ the same --out picks up where an interrupted one stopped.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from motionscale.io import dumps
 
 DEMO_INPUTS = {"max_agents": 32, "max_roadgraph_segments": 128, "max_traffic_lights": 8}
 """Smaller scene inputs than the womd preset (E = 169 scene tokens instead of 593), for CPU training."""
@@ -81,7 +82,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         config = load_run_config(run.root).replace(out=str(run.root)) if resume else TrainConfig(
             data=str(shards), out=str(run.root), layers=args.layers, width=args.width, batch=16,
             budget_flops=args.budget_flops, seed=args.seed)
-        print(json.dumps(train(config, resume=resume, progress=progress), indent=2))
+        print(dumps(train(config, resume=resume, progress=progress)))
 
     evaluations = out / "evaluation"
     reports = {}

@@ -1,10 +1,13 @@
 """Atomic file writes (readers never see a half-written file, an interrupted write leaves none),
-JSON read/write on top of them, and folder locks."""
+JSON read/write on top of them (strict JSON: a non-finite number is written as ``null``), the one
+rule by which a name that comes from data becomes a path component (:func:`safe_name`,
+:func:`plain_name`), and folder locks."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import IO, Iterator
@@ -37,13 +40,36 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         raise
 
 
-def write_json(path: str | os.PathLike, value) -> None:
-    """Write ``value`` as indented JSON (with a final newline), atomically."""
+def json_safe(value):
+    """A copy of ``value`` that strict JSON holds: NaN and infinities become None (``null``),
+    numpy scalars and arrays Python numbers and lists, tuples lists; anything else is kept (and
+    refused by the JSON encoder if it cannot be written)."""
+    import math
+
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # numpy scalar or array
+        return json_safe(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def dumps(value, *, indent: int | None = 2) -> str:
+    """``value`` as strict JSON text (:func:`json_safe`, then ``allow_nan=False``, so no output
+    ever holds the literal ``NaN`` that most JSON parsers refuse)."""
     import json
 
+    return json.dumps(json_safe(value), indent=indent, allow_nan=False)
+
+
+def write_json(path: str | os.PathLike, value) -> None:
+    """Write ``value`` as indented strict JSON (:func:`dumps`, with a final newline), atomically."""
+    text = dumps(value) + "\n"
     with atomic_write(path, "w") as handle:
-        json.dump(value, handle, indent=2)
-        handle.write("\n")
+        handle.write(text)
 
 
 def read_json(path: str | os.PathLike, what: str):
@@ -57,6 +83,40 @@ def read_json(path: str | os.PathLike, what: str):
         return json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DataError(f"cannot read {what}: {getattr(exc, 'strerror', None) or exc}", path=path) from None
+
+
+PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,99}")
+"""A name from data that is used as it is as one path component: letters, digits, ``.``, ``_``
+and ``-``, at most 100 of them, not starting with ``.`` (so no separator, no ``..``, no absolute
+path, no NUL, never empty, never a hidden or lock file)."""
+
+
+def safe_name(text: str) -> str:
+    """``text``, a name from data (a scenario id, a label), as one file name that stays in the
+    folder it is joined to: ``text`` itself when plain (:data:`PLAIN_NAME`), else its readable
+    characters (each run of others as ``_``, no leading ``.``, at most 64) followed by ``-`` and
+    8 hex digits of its SHA-256, so that distinct names stay distinct. For names a picture or a
+    report is filed under; an id that must be used as written goes through :func:`plain_name`."""
+    import hashlib
+
+    if PLAIN_NAME.fullmatch(text):
+        return text
+    readable = re.sub(r"[^A-Za-z0-9._-]+", "_", text).lstrip(".")[:64]
+    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    return f"{readable}-{digest}" if readable else digest
+
+
+def plain_name(text, what: str, *, path: str | os.PathLike | None = None) -> str:
+    """``text`` when it is a plain name (:data:`PLAIN_NAME`: safe as one path component as it
+    is), else a :class:`~motionscale.errors.DataError` naming it, ``what`` it is (e.g. "run id")
+    and the file it came from (``path``). For ids that name a folder's own entries (run ids in a
+    plan, files in a manifest), which a tampered file must not point elsewhere."""
+    from motionscale.errors import DataError
+
+    if isinstance(text, str) and PLAIN_NAME.fullmatch(text):
+        return text
+    raise DataError(f"{what} {text!r} is not a plain name (1-100 letters, digits, '.', '_' or '-', not starting "
+                    "with '.')", path=path)
 
 
 def differing_keys(saved: dict, wanted: dict) -> list[str]:
@@ -79,12 +139,35 @@ def keep_settings(path: str | os.PathLike, settings: dict, what: str, remedy: st
         raise ConfigError(f"{path.parent} holds {what} made with other settings ({', '.join(differing)}); {remedy}")
 
 
+_HELD_LOCKS: set[int] = set()
+"""File descriptors of the locks this process holds (:func:`exclusive_lock`)."""
+
+
+def _release_inherited_locks() -> None:
+    """In a child made by fork, drop the parent's lock descriptors: a flock belongs to the open
+    file, which fork shares, so a child (a DataLoader worker, a pool process) would otherwise keep
+    the lock after its parent is killed. Each descriptor is pointed at /dev/null, not closed, so
+    that the inherited file object closing it later cannot close a reused number."""
+    if not _HELD_LOCKS:
+        return
+    null = os.open(os.devnull, os.O_RDONLY)
+    for fd in _HELD_LOCKS:
+        os.dup2(null, fd, inheritable=False)
+    os.close(null)
+    _HELD_LOCKS.clear()
+
+
+os.register_at_fork(after_in_child=_release_inherited_locks)
+
+
 @contextlib.contextmanager
 def exclusive_lock(folder: str | os.PathLike, what: str) -> Iterator[None]:
     """Hold an exclusive lock on ``folder`` (a ``.lock`` file in it, flock'd) while the block
     runs, so that two processes cannot write one run, study or data folder at once. A second
     process gets a :class:`~motionscale.errors.LockedError` naming the holder's pid and command.
-    The lock goes with the process: a killed holder leaves no stale lock."""
+    The lock goes with the process: a killed holder leaves no stale lock, and processes it started
+    do not hold it (the descriptor is close-on-exec, and forked children drop it at once:
+    :func:`_release_inherited_locks`)."""
     import fcntl
     import sys
 
@@ -105,7 +188,10 @@ def exclusive_lock(folder: str | os.PathLike, what: str) -> Iterator[None]:
     handle.truncate()
     handle.write(f"pid {os.getpid()} ({' '.join(sys.argv)[:200]})\n")
     handle.flush()
+    fd = handle.fileno()
+    _HELD_LOCKS.add(fd)
     try:
         yield
     finally:
+        _HELD_LOCKS.discard(fd)
         handle.close()  # releases the flock

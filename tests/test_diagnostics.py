@@ -123,7 +123,7 @@ def test_config_saved_before_the_scales_existed_loads_unnormalised(batch):
 @pytest.fixture(scope="module")
 def ablation_study(shards, tmp_path_factory):
     """A study folder with one tiny finished run (input scaling on), chosen for the ablations."""
-    from motionscale.study.inference import ChosenRun
+    from motionscale.study.analyses.selection import ChosenRun
     from motionscale.train.config import TrainConfig
     from motionscale.train.trainer import train
 
@@ -139,16 +139,16 @@ def ablation_study(shards, tmp_path_factory):
 
 
 def test_ablation_table_is_idempotent_and_its_deltas_are_increases_over_the_full_scene(ablation_study, monkeypatch):
-    import motionscale.study.inference as inference
-    from motionscale.study.ablations import ABLATIONS_DIR, TABLE_CSV, run_ablations
+    from motionscale.study.analyses import ablations
+    from motionscale.study.folder import StudyFolder
 
     root, chosen, summary = ablation_study
-    monkeypatch.setattr(inference, "select_runs", lambda study_dir, runs=None, sizes=None: [chosen])
-    first = run_ablations(root, progress=False)
-    table = root / ABLATIONS_DIR / TABLE_CSV
+    monkeypatch.setattr(ablations, "select_runs", lambda folder, selection: [chosen])
+    first = ablations.run(StudyFolder(root), progress=False)
+    table = StudyFolder(root).ablations / ablations.TABLE_CSV
     text = table.read_text()
-    again = run_ablations(root, progress=False)
-    assert (first["evaluated"], again["evaluated"]) == (1, 0) and table.read_text() == text
+    again = ablations.run(StudyFolder(root), progress=False)
+    assert (first.evaluated, again.evaluated) == (1, 0) and table.read_text() == text
 
     rows = list(csv.DictReader(text.splitlines()))
     assert [r["ablation"] for r in rows] == ["none", "scene", "other_agents", "roadgraph", "traffic_lights"]
@@ -164,17 +164,16 @@ def test_ablation_table_is_idempotent_and_its_deltas_are_increases_over_the_full
 
 def test_ablation_report_section_has_the_table_and_figure_and_is_absent_without_results(ablation_study, tmp_path,
                                                                                        monkeypatch):
-    import motionscale.study.inference as inference
-    from motionscale.study import sections
+    from motionscale.study.analyses import ANALYSES, ablations
+    from motionscale.study.folder import StudyFolder
     from motionscale.study.page import section_html
-    from motionscale.study.ablations import report_section, run_ablations
 
     root, chosen, _ = ablation_study
-    monkeypatch.setattr(inference, "select_runs", lambda study_dir, runs=None, sizes=None: [chosen])
-    run_ablations(root, progress=False)
-    assert report_section(tmp_path, tmp_path / "figures", ("png",)) is None
-    assert "motionscale.study.ablations" in sections.SECTION_MODULES
-    section = report_section(root, tmp_path / "figures", ("png", "svg"))
+    monkeypatch.setattr(ablations, "select_runs", lambda folder, selection: [chosen])
+    ablations.run(StudyFolder(root), progress=False)
+    assert ablations.report_section(StudyFolder(tmp_path), tmp_path / "figures", ("png",)) is None
+    assert ablations in ANALYSES
+    section = ablations.report_section(StudyFolder(root), tmp_path / "figures", ("png", "svg"))
     assert section.key == "ablations" and "traffic_lights" in section.body_html
     assert [p.name for p in section.figures] == ["ablations.png", "ablations.svg"]
     assert all(p.stat().st_size > 0 for p in section.figures)

@@ -106,7 +106,9 @@ def test_parametric_flags_a_nearly_collinear_design():
 def test_parametric_cli_duplicated_rows_is_one_line(tmp_path, capsys):
     cols = random_runs(LAW, 3, rng=np.random.default_rng(0))
     path = tmp_path / "dup.csv"
-    write_runs_csv(path, {k: np.tile(v, 3) for k, v in cols.items()})
+    tiled = {k: np.tile(v, 3) for k, v in cols.items()}
+    tiled["loss"] = tiled["loss"] * np.repeat([1.0, 1.01, 0.99], 3)  # replicates: same points, other losses
+    write_runs_csv(path, tiled)
     code, _, err = run(capsys, "fit", "parametric", path)
     one_line_error(code, err, str(path), "3 distinct (params, examples) points in 9 runs")
 

@@ -314,7 +314,7 @@ def test_finetune_models_the_av_records_both_budgets_and_resumes(fork_data, pret
     assert summary["finetune_budget_flops"] == 1e15
     assert (summary["layers"], summary["width"], summary["batch"]) == (1, 32, 16)  # the init run's, not the defaults
     assert summary["decoder_tokens"] == 16  # M = 1 agent x 16 steps
-    assert math.isfinite(summary["val_loss_av"]) and math.isnan(summary["val_loss_vehicle"])  # the AV alone
+    assert math.isfinite(summary["val_loss_av"]) and summary["val_loss_vehicle"] is None  # the AV alone (JSON null)
     assert math.isfinite(summary["val_loss_av_at_start"])  # the init weights, before any step
     first = json.loads((reference / "metrics.jsonl").read_text().splitlines()[0])
     assert first["step"] == 0 and first["val_loss"] == summary["val_loss_at_start"]

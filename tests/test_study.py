@@ -173,13 +173,14 @@ def test_recipe_is_train_config_settings_checked_by_train_config(tmp_path):
 
 
 def test_data_step_prepares_the_sources_as_data_prepare_does(data_dir, tmp_path, capsys):
-    from motionscale.study.data import READY, data_ready, prepare_data
+    from motionscale.study.data import data_ready, prepare_data
     from motionscale.study.plan import data_digest
 
     spec = build_spec({"data": {"sources": [str(data_dir / "womd")], "workers": 1}})
-    shards = prepare_data(spec, tmp_path / "study", quiet=True)
-    assert shards == tmp_path / "study" / "data" / "shards" and data_ready(spec, tmp_path / "study")
-    assert json.loads((tmp_path / "study" / READY).read_text()) == {"digest": data_digest(spec), "shards": str(shards)}
+    folder = StudyFolder(tmp_path / "study")
+    shards = prepare_data(spec, folder, quiet=True)
+    assert shards == tmp_path / "study" / "data" / "shards" and data_ready(spec, folder)
+    assert json.loads(folder.data_ready.read_text()) == {"digest": data_digest(spec), "shards": str(shards)}
     assert capsys.readouterr().out.startswith("wrote 3 examples")
     d = spec.data
     assert main(["data", "prepare", str(data_dir / "womd"), "--preset", d.example_preset, "--out",
@@ -192,7 +193,7 @@ def test_data_step_prepares_the_sources_as_data_prepare_does(data_dir, tmp_path,
     for shard in ours["shards"]:
         assert (shards / "shards" / shard["file"]).read_bytes() == (tmp_path / "cli" / "shards" / shard["file"]).read_bytes()
     capsys.readouterr()
-    assert prepare_data(spec, tmp_path / "study", quiet=True) == shards and capsys.readouterr().out == ""
+    assert prepare_data(spec, folder, quiet=True) == shards and capsys.readouterr().out == ""
 
 
 def test_second_study_run_on_a_locked_folder_exits_2_naming_the_holder(tmp_path, capsys):

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from motionscale.cli import main
-from motionscale.study.closedloop import (CLOSEDLOOP_DIR, FITS_JSON, SETTINGS_JSON, TABLE_CSV, fit_eta, report_section,
-                                          wilson_sigma)
+from motionscale.study.analyses.closedloop import (FITS_JSON, SETTINGS_JSON, TABLE_CSV, fit_eta, report_section,
+                                                   wilson_sigma)
+from motionscale.study.folder import StudyFolder
 from test_study import TINY, _toml
 
 
@@ -55,7 +56,7 @@ def test_wilson_sigma_is_positive_at_zero_and_one_failures():
 def test_study_closedloop_simulates_with_the_settings_and_defaults_of_sim():
     from motionscale.cli import build_parser
     from motionscale.closedloop.settings import SimSettings
-    from motionscale.study.closedloop import ClosedLoopSettings
+    from motionscale.study.analyses.closedloop import ClosedLoopSettings
 
     # One default for both: the report's R = 128, a replan every 0.1 s, 30 s.
     assert ClosedLoopSettings().sim == SimSettings() == SimSettings(rollouts=128, replan_every=1, seconds=30.0)
@@ -101,7 +102,7 @@ def _rows(path: Path) -> list[dict]:
 
 @pytest.mark.slow  # a tiny study, three fine-tunes and twelve short closed-loop scenarios
 def test_every_model_is_fine_tuned_calibrated_and_simulated(chain):
-    root = chain / CLOSEDLOOP_DIR
+    root = StudyFolder(chain).closedloop
     runs = {row["id"]: row for row in _rows(chain / "runs.csv")}
     rows = _rows(root / TABLE_CSV)
     assert sorted(row["run"] for row in rows) == sorted(runs)
@@ -126,7 +127,7 @@ def test_every_model_is_fine_tuned_calibrated_and_simulated(chain):
 
 @pytest.mark.slow
 def test_a_rerun_redoes_nothing_and_other_settings_are_refused(chain, capsys):
-    root = chain / CLOSEDLOOP_DIR
+    root = StudyFolder(chain).closedloop
     stamps = {p: p.stat().st_mtime_ns for p in root.glob("*/*/summary.json")}
     assert len(stamps) == 6  # three fine-tunes, three evaluations
     assert main(["study", "closedloop", str(chain), "--runs", "all", *CHAIN]) == 0
@@ -141,7 +142,7 @@ def test_a_rerun_redoes_nothing_and_other_settings_are_refused(chain, capsys):
 
 @pytest.mark.slow
 def test_the_report_has_the_closed_loop_section(chain, tmp_path):
-    section = report_section(chain, tmp_path, ("png",))
+    section = report_section(StudyFolder(chain), tmp_path, ("png",))
     assert section.key == "closedloop" and "not fitted" in section.body_html
     assert (tmp_path / "closedloop_eta.png").stat().st_size > 0
     assert main(["study", "report", str(chain), "--bootstrap", "5", "--formats", "png"]) == 0

@@ -59,9 +59,8 @@ def test_folder_gives_the_recorded_spec_plan_states_and_run_files(tiny):
     assert tiny.run_states(plan) == dict.fromkeys(RUN_IDS, "done")
     paths = tiny.run(RUN_IDS[0])
     assert paths.root == tiny.root / "runs" / RUN_IDS[0] and paths.summary.exists() and paths.job.exists()
-    assert tiny.analysis("inference") == tiny.root / "inference"
-    with pytest.raises(ValueError, match="unknown analysis"):
-        tiny.analysis("nope")
+    assert (tiny.inference, tiny.transfer, tiny.ablations, tiny.closedloop) == tuple(
+        tiny.root / name for name in ("inference", "transfer", "ablations", "closedloop"))
 
 
 def test_run_states_from_the_run_folders(tiny):
@@ -160,35 +159,22 @@ def test_report_draws_the_sizes_from_the_runs_mode_pictures(tiny):
     assert "qualitative_sizes" in (tiny.report / "report.html").read_text()
 
 
-def _study_imports(path: Path) -> set[str]:
+def _study_module(path: Path, root: Path) -> str:
+    """``folder``, ``analyses.inference``, ``analyses`` (a package's ``__init__``) for a file of the study."""
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _study_imports(path: Path, modules: set[str]) -> set[str]:
+    """The study modules ``path`` imports (``from motionscale.study.analyses import inference``
+    names the module ``analyses.inference``)."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("motionscale.study."):
-            found.add(node.module.split(".")[2])
+            module = node.module.removeprefix("motionscale.study.")
+            named = {f"{module}.{a.name}" for a in node.names} & modules
+            found |= named or {module}
     return found
-
-
-def test_study_modules_import_each_other_without_a_circle():
-    """At any depth in a module (function-level imports count): runner and collect, report and
-    the analyses, the folder and its users form no cycle."""
-    import motionscale.study
-
-    root = Path(motionscale.study.__file__).parent
-    graph = {p.stem: _study_imports(p) - {p.stem} for p in root.glob("*.py")}
-    assert "runner" not in graph["collect"] and "collect" in graph["runner"]
-    assert graph["folder"] <= {"plan", "spec"}
-
-    def cycle_from(node, trail):
-        if node in trail:
-            return trail[trail.index(node):] + [node]
-        for nxt in sorted(graph.get(node, ())):
-            found = cycle_from(nxt, trail + [node])
-            if found:
-                return found
-        return None
-
-    cycles = [c for c in (cycle_from(name, []) for name in graph) if c]
-    assert not cycles, cycles[0]
 
 
 def test_folder_imports_without_torch():

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from motionscale.cli import main
-from motionscale.study.inference import (INFERENCE_DIR, MANIFEST_JSON, TABLE_CSV, find_crossovers, report_section,
-                                         select_runs)
+from motionscale.study.analyses.inference import MANIFEST_JSON, TABLE_CSV, find_crossovers, report_section
+from motionscale.study.analyses.selection import compute_optimal, select_runs
+from motionscale.study.folder import StudyFolder
 from test_study import TINY, _toml
 
 ROLLOUTS = (1, 2, 4, 6, 16)
@@ -50,7 +51,7 @@ def _inference(study: Path, *extra: str) -> int:
 @pytest.fixture(scope="module")
 def swept(study) -> Path:
     assert _inference(study, "--runs", "all") == 0
-    return study / INFERENCE_DIR
+    return StudyFolder(study).inference
 
 
 def _rows(path: Path) -> list[dict]:
@@ -108,7 +109,7 @@ def test_default_is_the_run_nearest_each_bands_vertex(study):
     from motionscale.scaling.isoflop import isoflop_from_table
     from motionscale.scaling.table import read_runs
 
-    chosen = select_runs(study)
+    chosen = select_runs(StudyFolder(study))
     [band] = isoflop_from_table(read_runs(study / "runs.csv")).bands
     assert len(chosen) == 1
     params = [float(p) for p in read_runs(study / "runs.csv").raw["params"]]
@@ -120,8 +121,6 @@ def test_default_is_the_run_nearest_each_bands_vertex(study):
 
 
 def test_a_band_without_a_bracketed_minimum_gives_its_lowest_loss_run():
-    from motionscale.study.inference import _optimal
-
     def band(budget, params, losses):
         return [{"params": n, "examples": budget / (6 * n), "compute": budget, "loss": loss, "band": budget}
                 for n, loss in zip(params, losses)]
@@ -129,7 +128,7 @@ def test_a_band_without_a_bracketed_minimum_gives_its_lowest_loss_run():
     # 1e12: loss rises with N and bends down (concave): its vertex is a maximum beyond the range.
     # 4e12: a convex band with its minimum at the middle size.
     rows = band(1e12, [1e4, 2e4, 5e4], [1.20, 1.24, 1.28]) + band(4e12, [1e4, 3e4, 9e4], [1.20, 1.10, 1.21])
-    (low, low_reason), (high, high_reason) = _optimal(rows)
+    (low, low_reason), (high, high_reason) = compute_optimal(rows)
     assert low["params"] == 1e4 and "lowest validation loss" in low_reason and "no minimum bracketed" in low_reason
     assert high["params"] == 3e4 and "iso-FLOP vertex" in high_reason
 
@@ -145,8 +144,8 @@ def test_unknown_runs_and_sizes_are_refused_in_one_line(study, capsys):
 
 @pytest.mark.slow  # the tiny study: about a minute of training and sampling
 def test_report_section_and_study_report(study, swept, tmp_path):
-    assert report_section(tmp_path, tmp_path / "figures", ("png",)) is None
-    section = report_section(study, tmp_path / "figures", ("png",))
+    assert report_section(StudyFolder(tmp_path), tmp_path / "figures", ("png",)) is None
+    section = report_section(StudyFolder(study), tmp_path / "figures", ("png",))
     assert section.key == "inference"
     assert section.body_html.count("<tr>") >= 1 + 3 + 1 + 3 * len(ROLLOUTS)  # runs table + sweep table
     names = {p.name for p in section.figures}

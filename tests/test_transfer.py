@@ -1,4 +1,4 @@
-"""Cross-agent transfer (study.transfer, report §8): examples without the AV in the targets keep it
+"""Cross-agent transfer (study.analyses.transfer, report §8): examples without the AV in the targets keep it
 in the context, the miles split adds up, the without-AV runs are the study's shapes on other data,
 the iso-loss ratio of synthetic curves with a known exchange rate is recovered, and (slow) a tiny
 study goes through the whole pipeline."""
@@ -18,10 +18,11 @@ from motionscale.errors import ConfigError
 from motionscale.examples import preset
 from motionscale.shards import open_shards, prepare_shards
 from motionscale.shards.store import METRES_PER_MILE
+from motionscale.study.analyses.transfer import (FITS_JSON, NO_AV, ROWS_JSON, WITH_AV, WITHOUT_AV,
+                                                 mark_compute_optimal, plan_transfer, prepare_without_av,
+                                                 report_section, transfer_fits)
+from motionscale.study.folder import StudyFolder
 from motionscale.study.spec import build_spec, preset_spec
-from motionscale.study.transfer import (FITS_JSON, NO_AV, ROWS_JSON, WITH_AV, WITHOUT_AV, mark_compute_optimal,
-                                        plan_transfer, prepare_without_av, report_section, transfer_dir,
-                                        transfer_fits)
 
 SMALL = dict(max_agents=16, max_roadgraph_segments=32, max_traffic_lights=4)
 
@@ -33,7 +34,7 @@ def womd_variants(data_dir, tmp_path_factory) -> tuple[Path, Path]:
     sources = [str(data_dir / "womd" / "motion_data_one_scenario.tfrecord"),
                str(data_dir / "womd" / "womd_scenario_input.tfrecord")]
     prepare_shards(sources, preset("womd", **SMALL), root / "with_av", progress=False)
-    return root / "with_av", prepare_without_av(root / "with_av", root / "without_av", workers=1, quiet=True)
+    return root / "with_av", prepare_without_av(root / "with_av", root / "without_av", workers=1, progress=False)
 
 
 def test_excluded_av_is_absent_from_the_targets_yet_present_in_the_context(womd_variants, data_dir):
@@ -96,7 +97,7 @@ def test_transfer_spec_section_and_preset():
 
 def test_without_av_runs_are_the_study_shapes_on_other_data(tmp_path):
     spec = preset_spec("cpu-mini-transfer")
-    with_av, without_av = plan_transfer(spec, tmp_path)
+    with_av, without_av = plan_transfer(spec, StudyFolder(tmp_path))
     assert len(with_av) == len(without_av) == 12
     assert not {r.id for r in with_av} & {r.id for r in without_av}
     assert {r.variant for r in with_av} == {""} and {r.variant for r in without_av} == {NO_AV}
@@ -153,14 +154,14 @@ def test_isoloss_without_a_common_loss_range_says_why():
 
 
 def test_report_section_reads_the_transfer_results(tmp_path):
-    assert report_section(tmp_path, tmp_path / "figures", ("png",)) is None
+    folder = StudyFolder(tmp_path)
+    assert report_section(folder, tmp_path / "figures", ("png",)) is None
     rows = mark_compute_optimal(_synthetic_rows(3.0))
     _, fits = transfer_fits(rows, levels=5)
-    root = transfer_dir(tmp_path)
-    root.mkdir()
-    (root / ROWS_JSON).write_text(json.dumps(rows))
-    (root / FITS_JSON).write_text(json.dumps(fits))
-    section = report_section(tmp_path, tmp_path / "figures", ("png", "svg"))
+    folder.transfer.mkdir()
+    (folder.transfer / ROWS_JSON).write_text(json.dumps(rows))
+    (folder.transfer / FITS_JSON).write_text(json.dumps(fits))
+    section = report_section(folder, tmp_path / "figures", ("png", "svg"))
     assert section.key == "transfer" and section.fits["headline"]["ratio"] == pytest.approx(3.0, rel=1e-4)
     stems = {p.stem for p in section.figures}
     assert stems == {"transfer_loss_vs_compute", "isoloss"} and all(p.stat().st_size > 1000 for p in section.figures)

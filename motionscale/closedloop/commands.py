@@ -54,10 +54,10 @@ def _print_summary(summary: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``sim run``: simulate every scene, write the folder, print the summary."""
-    import json
     from pathlib import Path
 
     from motionscale.closedloop.evaluation import simulate
+    from motionscale.io import dumps
     from motionscale.train.checkpoint import load_trained_model
 
     result = simulate(args.planner, args.data, args.out, _settings(args), load_model=load_trained_model,
@@ -65,8 +65,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                       progress=not args.no_progress)
     summary = result.summary
     if args.json:
-        print(json.dumps({k: summary[k] for k in ("scenarios", "failed", "eta", "eta_ci", "failures", "metrics",
-                                                   "note", "skipped")}, indent=2))
+        print(dumps({k: summary[k] for k in ("scenarios", "failed", "eta", "eta_ci", "failures", "metrics", "note",
+                                             "skipped")}))
     else:
         for gif in result.pictures:
             print(f"wrote {gif} and its key frames {gif.with_suffix('.png')}")
@@ -77,17 +77,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``sim calibrate``: per planner, the alpha whose more/less-progress ratio is nearest the target."""
-    import json
     from pathlib import Path
 
     from motionscale.closedloop.calibration import CALIBRATION_NAME, calibrate_alpha
+    from motionscale.io import dumps
     from motionscale.train.checkpoint import load_trained_model
 
     result = calibrate_alpha(args.planner, args.data, args.out, _settings(args), load_model=load_trained_model,
                              alphas=args.alphas, target=args.target, offset=args.offset, limit=args.limit,
                              exclude=args.exclude or (), progress=not args.no_progress)
     if args.json:
-        print(json.dumps(result.to_dict(), indent=2))
+        print(dumps(result.to_dict()))
         return 0
     for name, calibration in result.planners.items():
         for point, summary in zip(calibration.points, calibration.summaries):

@@ -25,7 +25,7 @@ from motionscale.closedloop.settings import SimSettings
 from motionscale.closedloop.simulator import Agents, Planner, Timer, run_scenario
 from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, DataError
-from motionscale.io import atomic_write, keep_settings, write_json
+from motionscale.io import atomic_write, keep_settings, safe_name, write_json
 
 ModelLoader = Callable[[str], tuple]
 """How a run directory becomes ``(model, example config)`` (``train.checkpoint.load_trained_model``)."""
@@ -196,7 +196,8 @@ def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSe
     """``sim run``: simulate the scenes of ``data`` (from the ``offset``-th, at most ``limit``)
     with ``planner`` (a :data:`BASELINES` name or a run directory) at progress bonus ``alpha``
     among ``settings.agents``, into the folder ``out`` (module doc; resumes); the first ``gif``
-    newly simulated scenarios are drawn in ``out/render/``."""
+    newly simulated scenarios are drawn in ``out/render/``, each named by its scenario id
+    (:func:`motionscale.io.safe_name`)."""
     import torch
 
     from motionscale.errors import check_output_dir
@@ -214,10 +215,10 @@ def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSe
 
         if len(pictures) >= gif:
             return
-        folder = out / "render"
+        folder, name = out / "render", safe_name(outcome.scenario_id)
         folder.mkdir(parents=True, exist_ok=True)
-        pictures.append(save_animation(world, folder / f"{outcome.scenario_id}.gif"))
-        save_strip(world, folder / f"{outcome.scenario_id}.png")
+        pictures.append(save_animation(world, folder / f"{name}.gif"))
+        save_strip(world, folder / f"{name}.png")
 
     try:
         summary = evaluate_closed_loop(read_slice(data, offset), ego, agents, settings, out,

@@ -35,6 +35,7 @@ from motionscale.data.scene import (
     Tracks,
 )
 from motionscale.errors import DataError, ParseError, SchemaError
+from motionscale.io import plain_name
 
 AV2_STEP_SECONDS = 0.1
 """AV2 motion-forecasting tracks are sampled at 10 Hz."""
@@ -132,6 +133,12 @@ _CATEGORY_FOCAL = 3
 _MAX_STEPS = 100_000
 """Upper bound on ``num_timestamps`` (2.8 h at 10 Hz): a corrupt count must fail, not exhaust memory."""
 
+MAX_TRACK_STEPS = 2_000_000
+"""Upper bound on tracks x steps of one scenario, checked before the ``[tracks, steps, 9]`` float64
+state is allocated (at most 144 MB). A real AV2 scenario holds 110 steps of a few hundred tracks
+(under 50 000 cells), so the bound leaves 40x room while a small file claiming, say, 2000 tracks x
+100 000 steps (14 GB) is refused."""
+
 
 @dataclass(frozen=True, eq=False)
 class AV2Scenario:
@@ -222,7 +229,11 @@ def read_av2(
     if map_json is False:
         return tracks_only
     scenario_id = tracks_only.scene.scenario_id
-    map_path = parquet_path.parent / f"log_map_archive_{scenario_id}.json" if map_json is None else Path(map_json)
+    if map_json is None:  # found by the parquet's own scenario id, which must not point elsewhere
+        name = plain_name(scenario_id, "scenario id", path=parquet_path)
+        map_path = parquet_path.parent / f"log_map_archive_{name}.json"
+    else:
+        map_path = Path(map_json)
     if not map_path.is_file():
         raise DataError("map file not found (pass map_json=False to read the scenario without a map)", path=map_path)
     scene = dataclasses.replace(tracks_only.scene, map_features=read_av2_map(map_path))
@@ -319,6 +330,11 @@ def _tracks_from_table(table: pa.Table, path: Path, extents: Mapping[str, tuple[
         num_steps = int(step.max()) + 1
     if not 1 <= num_steps <= _MAX_STEPS:
         raise SchemaError(f"{num_steps} steps is outside 1..{_MAX_STEPS}", path=path, field="num_timestamps")
+    if n_tracks * num_steps > MAX_TRACK_STEPS:
+        raise SchemaError(f"{n_tracks} tracks x {num_steps} steps = {n_tracks * num_steps} cells is more than the "
+                          f"{MAX_TRACK_STEPS} a scenario may hold (real AV2 scenarios: 110 steps, a few hundred "
+                          "tracks)",
+                          path=path, field="num_timestamps" if "num_timestamps" in table.column_names else "timestep")
     row = _bad_row((step < 0) | (step >= num_steps))
     if row is not None:
         raise SchemaError(

@@ -4,10 +4,10 @@ the stages they drive (``synth``, ``viz``, ``shards``); ``cli.py`` assembles the
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from motionscale.cliargs import add_read_options, report_skipped
+from motionscale.io import dumps
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -21,7 +21,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     total["skipped_records"] = stats.skipped
     if args.json:
         out = summaries if args.per_scenario else total
-        print(json.dumps(out, indent=2))
+        print(dumps(out))
     else:
         print(format_summary(total, summaries if args.per_scenario else None))
     report_skipped(stats)

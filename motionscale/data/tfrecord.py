@@ -4,7 +4,10 @@ A TFRecord file is a sequence of frames ``uint64 length | uint32 masked_crc32c(l
 uint32 masked_crc32c(data)`` (little endian), where ``masked(c) = ((c >> 15) | (c << 17)) +
 0xa282ead8`` (mod 2**32). Both checksums are verified on read; a bad checksum or a truncated
 frame raises :class:`~motionscale.errors.CorruptRecordError` naming the file, record index and
-byte offset (offsets count bytes of the uncompressed stream).
+byte offset (offsets count bytes of the uncompressed stream). A length field is checked against
+the bytes the file still holds before anything is allocated for it (a GZIP stream, whose size is
+unknown, is read in bounded pieces up to its end), so a damaged length is a truncated record, never
+an allocation of what it claims.
 
 Paths may be plain files, directories (every ``*.tfrecord*`` file inside), globs
 (``train/*.tfrecord-*``), a sharded base name whose shards ``NAME-00000-of-00004`` ... exist (all
@@ -74,6 +77,8 @@ def shard_path(base: str | os.PathLike, index: int, count: int) -> Path:
 
 
 def _complete_shards(base: str, count: int, origin: str) -> list[Path]:
+    if count < 1:  # NAME@0 would name no file and read nothing without a word
+        raise DataError("a sharded name needs at least one shard (NAME@N with N >= 1)", path=origin)
     shards = [shard_path(base, i, count) for i in range(count)]
     missing = [str(p) for p in shards if not p.is_file()]
     if missing:
@@ -130,15 +135,41 @@ def _open_stream(path: Path, compression: str | None) -> BinaryIO:
     raise ValueError(f"unknown compression {compression!r}; use None, 'gzip' or 'auto'")
 
 
+READ_CHUNK_BYTES = 1 << 24
+"""A record's payload is read in pieces of at most this many bytes, so a length field that claims
+more than the stream holds costs at most one piece before the truncation is found (a GZIP
+stream's size is unknown until it ends)."""
+
+
+def _remaining_bytes(stream: BinaryIO) -> int | None:
+    """Bytes left in a plain file from its current position; None for a compressed stream."""
+    if isinstance(stream, gzip.GzipFile):
+        return None
+    return os.fstat(stream.fileno()).st_size - stream.tell()
+
+
 def _read_exactly(stream: BinaryIO, size: int, path: Path, index: int, offset: int) -> bytes:
+    """``size`` bytes of ``stream``, never allocating more than the stream holds: a plain file's
+    remaining bytes are checked first, other streams are read in :data:`READ_CHUNK_BYTES` pieces
+    until EOF. A short stream is a :class:`CorruptRecordError` naming the claimed size."""
+    remaining = _remaining_bytes(stream)
+    if remaining is not None and size > remaining:
+        raise CorruptRecordError(f"truncated record: the frame claims {size} bytes, the file holds {remaining} more",
+                                 path=path, record=index, offset=offset)
+    pieces, got = [], 0
     try:
-        data = stream.read(size)
+        while got < size:
+            piece = stream.read(min(size - got, READ_CHUNK_BYTES))
+            if not piece:
+                break
+            pieces.append(piece)
+            got += len(piece)
     except (OSError, EOFError, gzip.BadGzipFile) as exc:
         raise CorruptRecordError(f"cannot decompress: {exc}", path=path, record=index, offset=offset) from None
-    if len(data) != size:
-        raise CorruptRecordError(f"truncated record: expected {size} bytes, file ends after {len(data)}",
+    if got != size:
+        raise CorruptRecordError(f"truncated record: the frame claims {size} bytes, the file ends after {got}",
                                  path=path, record=index, offset=offset)
-    return data
+    return pieces[0] if len(pieces) == 1 else b"".join(pieces)
 
 
 def _iter_file(path: Path, compression: str | None, skip_corrupt: bool, stats: ReadStats) -> Iterator[Record]:

@@ -9,12 +9,10 @@ import argparse
 
 def _loss_only(args: argparse.Namespace, settings) -> int:
     """``--loss``: the checkpoint's cross-entropy on the shards, per agent group and ablation."""
-    import json
-
     from motionscale.errors import ConfigError, check_output_file
     from motionscale.evaluate.loss import evaluate_loss
     from motionscale.evaluate.run import torch_threads
-    from motionscale.io import write_json
+    from motionscale.io import dumps, write_json
     from motionscale.train.runtime import pick_device
 
     if settings.checkpoint is None or len(settings.data) != 1:
@@ -30,7 +28,7 @@ def _loss_only(args: argparse.Namespace, settings) -> int:
     if settings.out:
         write_json(settings.out, report)
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(dumps(report))
         return 0
     rows = [("", result["loss"]), *result["ablations"].items()]
     keys = [k for k in result["loss"]]
@@ -44,18 +42,17 @@ def _loss_only(args: argparse.Namespace, settings) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Run the evaluation (or the loss evaluation) and print the table or the JSON."""
-    import json
-
     from motionscale.evaluate.report import format_report
     from motionscale.evaluate.run import evaluate
     from motionscale.evaluate.settings import EvaluationSettings
+    from motionscale.io import dumps
     from motionscale.settings import overrides
 
     settings = EvaluationSettings(**overrides(EvaluationSettings, vars(args)))
     if args.loss or args.ablate:
         return _loss_only(args, settings)
     report = evaluate(settings, progress=not args.no_progress)
-    print(json.dumps(report.to_dict(), indent=2) if args.json else format_report(report))
+    print(dumps(report.to_dict()) if args.json else format_report(report))
     return 0
 
 

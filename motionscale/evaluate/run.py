@@ -35,6 +35,17 @@ def torch_threads(threads: int):
         torch.set_num_threads(previous)
 
 
+def _check_model_memory(settings: EvaluationSettings, device: str) -> None:
+    """Refuse, from the run's config.json and before its checkpoint is read, a model that would
+    not fit ``device`` beside the sampling budget ``memory_mb``."""
+    from motionscale.model.accounting import check_memory
+    from motionscale.train.checkpoint import RunDirectory, model_config_from_saved
+
+    run = RunDirectory(settings.checkpoint)
+    check_memory(model_config_from_saved(run.saved_config(), run.config), training=False, device=device,
+                 extra_bytes=int(settings.memory_mb * 2**20), what=f"evaluate --checkpoint {settings.checkpoint}")
+
+
 def _open(settings: EvaluationSettings):
     """(predictor, the report's ``predictor`` entry, the evaluation data) of ``settings``."""
     from motionscale.evaluate.sources import open_eval_data
@@ -46,6 +57,7 @@ def _open(settings: EvaluationSettings):
         from motionscale.train.runtime import pick_device
 
         device = str(pick_device(settings.device))
+        _check_model_memory(settings, device)
         model, config = load_trained_model(settings.checkpoint, device)
         predictor = ModelPredictor(model, config, rollouts=settings.rollouts[-1], top_p=settings.top_p,
                                    temperature=settings.temperature, seed=settings.seed, device=device,
@@ -65,6 +77,7 @@ def _write_plots(folder: str, plotted, config) -> list[str]:
     import numpy as np
 
     from motionscale.evaluate.truth import future_truth
+    from motionscale.io import safe_name
     from motionscale.viz.modes import save_modes_plot
 
     written = []
@@ -73,7 +86,7 @@ def _write_plots(folder: str, plotted, config) -> list[str]:
         keep = modes.valid[b][evaluated]
         truth_xy, truth_valid = future_truth(item.scene, item.example.current_index, tracks, config.future_steps,
                                              config.action_stride)
-        path = Path(folder) / f"{n:03d}_{item.scene.scenario_id}_{item.example.current_index}.png"
+        path = Path(folder) / f"{n:03d}_{safe_name(item.scene.scenario_id)}_{item.example.current_index}.png"
         save_modes_plot(path, item.scene, item.example.current_index, tracks,
                         modes.trajectories[b][evaluated], np.where(keep, modes.probabilities[b][evaluated], np.nan),
                         truth_xy, truth_valid,
@@ -89,7 +102,6 @@ def evaluate(settings: EvaluationSettings, *, progress: bool = False) -> Evaluat
     loaded, so a finished evaluation is not lost to an unwritable path. ``progress`` shows a bar on
     stderr. A data set without a single example is a :class:`~motionscale.errors.DataError`
     naming the skip reasons."""
-    import json
     import sys
     import time
 
@@ -97,7 +109,7 @@ def evaluate(settings: EvaluationSettings, *, progress: bool = False) -> Evaluat
 
     from motionscale.errors import DataError, check_output_dir, check_output_file
     from motionscale.evaluate.evaluator import run_evaluation, summarize
-    from motionscale.io import atomic_write
+    from motionscale.io import write_json
 
     if settings.out:
         check_output_file(settings.out, "--out")
@@ -130,6 +142,5 @@ def evaluate(settings: EvaluationSettings, *, progress: bool = False) -> Evaluat
         plots=_write_plots(settings.plots, result.plotted, config) if settings.plots else [],
     )
     if settings.out:
-        with atomic_write(settings.out, "w") as handle:
-            handle.write(json.dumps(report.to_dict(), indent=2) + "\n")
+        write_json(settings.out, report.to_dict())
     return report

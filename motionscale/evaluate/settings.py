@@ -7,12 +7,14 @@ loaded.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 from motionscale.errors import ConfigError
 from motionscale.evaluate.evaluator import AGENT_SETS
 from motionscale.metrics import MotionMetricsConfig
-from motionscale.predict.aggregate import AGGREGATIONS, EVALUATION_SCORE_TEMPERATURE, MODE_SCORES, AggregationConfig
+from motionscale.predict.aggregate import (AGGREGATIONS, EVALUATION_SCORE_TEMPERATURE, MODE_SCORES, AggregationConfig,
+                                           check_aggregation_memory)
 from motionscale.predict.predictors import BASELINES
 from motionscale.settings import setting
 
@@ -54,7 +56,8 @@ class EvaluationSettings:
     temperature: float = setting(1.0, "sampling temperature", "sampling")
     seed: int = setting(0, "seed of the sampling generator (same seed, batch and memory budget: same numbers)",
                         "sampling")
-    memory_mb: float = setting(1024.0, "memory budget of one sampling call; rollouts are sampled in chunks that fit",
+    memory_mb: float = setting(1024.0, "memory budget of one sampling call and of the aggregation's distances; "
+                                       "rollouts are sampled, and their NMS distances computed, in chunks that fit",
                                "sampling")
 
     threshold: float = setting(_AGGREGATION.threshold, "NMS coverage radius of the endpoints (m)", "aggregation")
@@ -115,11 +118,13 @@ class EvaluationSettings:
         object.__setattr__(self, "rollouts", tuple(sorted(set(self.rollouts))))
         for name in ("top_p", "temperature", "memory_mb"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise ConfigError(f"evaluate.{name} must be a number > 0, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+                raise ConfigError(f"evaluate.{name} must be a finite number > 0, got {value!r}")
         if self.top_p > 1:
             raise ConfigError(f"evaluate.top_p must be in (0, 1], got {self.top_p}")
         self.aggregation_config()  # refuses a bad threshold, iterations or score temperature by name
+        # Before anything is sampled: the largest R must have a bounded way to be aggregated.
+        check_aggregation_memory(self.rollouts[-1], self.memory_mb * 2**20)
         limit = MotionMetricsConfig().max_predictions
         if self.womd_modes > limit:
             # The official config scores at most max_predictions trajectories per agent and drops
@@ -129,6 +134,7 @@ class EvaluationSettings:
                               f"K = {self.womd_modes} in minADE / minFDE / wADE")
 
     def aggregation_config(self) -> AggregationConfig:
-        """How the model's rollouts become modes."""
+        """How the model's rollouts become modes, within the evaluation's memory budget."""
         return AggregationConfig(threshold=self.threshold, iterations=self.iterations, kind=self.aggregation,
-                                 mode_scores=self.mode_scores, score_temperature=self.score_temperature)
+                                 mode_scores=self.mode_scores, score_temperature=self.score_temperature,
+                                 memory_mb=self.memory_mb)

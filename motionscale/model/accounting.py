@@ -9,11 +9,13 @@ examples seen`` (forward + backward at twice the forward), the convention used w
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from motionscale.errors import ConfigError
 from motionscale.model.config import STATE_FEATURES, ModelConfig
 from motionscale.model.motionlm import ModeledInputs, MotionLM
 
@@ -129,6 +131,26 @@ def count_parameters(model: MotionLM) -> dict[str, int]:
     return {"non_embedding": stack, "norms": norms, "other": total - stack - norms, "total": total}
 
 
+def parameter_counts(cfg: ModelConfig) -> dict[str, int]:
+    """The :func:`count_parameters` of ``MotionLM(cfg)`` from the configuration alone, nothing
+    built: the stack matrices ``(12 n + 16 m) d^2``; the LayerNorms (2 d each: 2 per encoder block,
+    3 per decoder block, the two final ones and the latent one); and the rest: input projections
+    (with bias), time, modality, global and latent vectors, the latent attention, the token, step,
+    type and AV embeddings, the agent and state bindings and the output head."""
+    d, layers = cfg.width, cfg.layers
+    per_step = cfg.scene_encoding == "per_step"
+    latent = cfg.latent_queries > 0
+    stack = params_formula(layers, layers, d)
+    norms = 2 * d * (2 * layers + 3 * layers + 2 + latent)
+    scene = sum((spec.feature_dim * (1 if per_step else spec.num_steps) + 1) * d
+                + (spec.num_steps * d if per_step else 0) for spec in cfg.modalities.values())
+    scene += (len(cfg.modalities) + cfg.global_tokens) * d + (cfg.latent_queries * d + 4 * d * d if latent else 0)
+    embeddings = (cfg.vocab_size + 1 + cfg.num_steps + cfg.num_agent_types + 2) * d
+    decoder_inputs = embeddings + d * d + (STATE_FEATURES + 1) * d
+    other = scene + decoder_inputs + d * cfg.vocab_size
+    return {"non_embedding": stack, "norms": norms, "other": other, "total": stack + norms + other}
+
+
 def dummy_batch(cfg: ModelConfig, batch: int = 1, device: str | torch.device = "cpu"):
     """All-valid random inputs of the configured shapes: ``(scene, agents, tokens)`` with
     agent 0 the AV."""
@@ -176,26 +198,30 @@ class MeasuredFlops:
 
 
 def measure_forward_flops(cfg: ModelConfig) -> MeasuredFlops:
-    """Run one forward pass of a batch of one under the FLOP counter."""
-    model = MotionLM(cfg).eval()
-    scene, agents, tokens = dummy_batch(cfg)
+    """Run one forward pass of a batch of one under the FLOP counter, on torch's ``meta`` device:
+    shapes only, so no weight or activation is allocated, whatever the size. The counted products
+    are those of the ``Linear`` layers (the attention products, which ``meta`` runs as plain
+    matrix products and CPU ``scaled_dot_product_attention`` hides, are counted analytically)."""
+    with torch.device("meta"):
+        model = MotionLM(cfg).eval()
+    scene, agents, tokens = dummy_batch(cfg, device="meta")
     counter = FlopCounterMode(display=False, depth=None)
     with counter:  # grad mode on: the module tracker needs autograd-tracked inputs
         model(scene, agents, tokens)
     per_module = counter.get_flop_counts()
-    total = sum(per_module.get("Global", {}).values())
     # Leaf Linear layers are attributed by their full path wherever they are called from.
-    stack = sum(sum(per_module.get(f"MotionLM.{name}", {}).values())
-                for name, module in model.named_modules()
-                if isinstance(module, torch.nn.Linear) and name.startswith(("encoder.", "decoder.")))
-    attention = attention_flops(cfg)
-    return MeasuredFlops(stack_matmul=int(stack), attention=int(attention), other_matmul=int(total - stack))
+    linear = {name: sum(per_module.get(f"MotionLM.{name}", {}).values())
+              for name, module in model.named_modules() if isinstance(module, torch.nn.Linear)}
+    stack = sum(flops for name, flops in linear.items() if name.startswith(("encoder.", "decoder.")))
+    return MeasuredFlops(stack_matmul=int(stack), attention=int(attention_flops(cfg)),
+                         other_matmul=int(sum(linear.values()) - stack))
 
 
 def model_info(cfg: ModelConfig, *, measure: bool = True) -> dict[str, int | float | str]:
-    """The numbers ``motionscale model info`` prints for one configuration."""
-    model = MotionLM(cfg)
-    counted = count_parameters(model)
+    """The numbers ``motionscale model info`` prints for one configuration, counted from the
+    configuration (:func:`parameter_counts`; the measured FLOPs on the ``meta`` device), so no
+    size is ever built in memory."""
+    counted = parameter_counts(cfg)
     n = m = cfg.layers
     forward = forward_flops_formula(n, m, cfg.width, cfg.scene_tokens, cfg.decoder_tokens)
     info: dict[str, int | float | str] = {
@@ -226,3 +252,95 @@ def model_info(cfg: ModelConfig, *, measure: bool = True) -> dict[str, int | flo
             "(the counter does not see CPU scaled_dot_product_attention); _total adds input projections and head")
         info["forward_flops_relative_difference"] = measured.comparable / forward - 1.0
     return info
+
+
+BYTES_PER_VALUE = 4
+"""Weights, gradients and optimiser moments are counted as fp32 (and activations, unless bf16)."""
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """Bytes a model needs (:func:`memory_estimate`), by part; ``total`` is what is checked."""
+
+    weights: int
+    gradients: int
+    optimizer: int
+    activations: int
+
+    @property
+    def total(self) -> int:
+        """All parts together."""
+        return self.weights + self.gradients + self.optimizer + self.activations
+
+
+def memory_estimate(cfg: ModelConfig, batch: int, *, training: bool, activation_bytes: int = BYTES_PER_VALUE,
+                    attention_weights: bool = True) -> MemoryEstimate:
+    """A simple estimate of the memory of ``cfg``, from its sizes alone (nothing built).
+
+    Training (``training=True``): the fp32 weights, their gradients, AdamW's two moments, and the
+    activations a backward pass keeps for ``batch`` examples, ``activation_bytes`` each: per
+    encoder layer ``16 E d`` values (plus ``H E^2`` attention weights with ``attention_weights``:
+    CPU attention keeps them, the fused GPU kernels do not), per decoder layer ``24 D d`` (plus
+    ``H (D^2 + D E)``), and the logits ``2 D V`` with their gradient. On CPU it matches the peak
+    memory of a training step within ~10% (fp32, d = 80 to 1024). Inference
+    (``training=False``): the weights twice, the model and the checkpoint's state dict being
+    loaded into it; sampling has its own budget.
+    """
+    weights = BYTES_PER_VALUE * parameter_counts(cfg)["total"]
+    if not training:
+        return MemoryEstimate(weights=2 * weights, gradients=0, optimizer=0, activations=0)
+    e, dd, d, heads = cfg.scene_tokens, cfg.decoder_tokens, cfg.width, cfg.num_heads * attention_weights
+    per_example = (cfg.layers * (16 * e * d + heads * e * e) + cfg.layers * (24 * dd * d + heads * (dd * dd + dd * e))
+                   + 2 * dd * cfg.vocab_size)
+    return MemoryEstimate(weights=weights, gradients=weights, optimizer=2 * weights,
+                          activations=activation_bytes * batch * per_example)
+
+
+def available_memory(device: str | torch.device = "cpu") -> int | None:
+    """Bytes free for a new allocation on ``device``: a CUDA device's free memory, else the
+    machine's ``MemAvailable`` (``/proc/meminfo``; ``os.sysconf`` where there is none); None when
+    neither can be read."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _size(count: int) -> str:
+    """Bytes in GiB, or MiB below one GiB."""
+    return f"{count / 2**30:.3g} GiB" if count >= 2**30 else f"{count / 2**20:.3g} MiB"
+
+
+def check_memory(cfg: ModelConfig, *, batch: int = 0, training: bool, device: str | torch.device = "cpu",
+                 bf16: bool = False, extra_bytes: int = 0, what: str = "the model") -> MemoryEstimate:
+    """Refuse (:class:`ConfigError`) a model whose :func:`memory_estimate` on ``device`` (bf16
+    activations with ``bf16``) plus ``extra_bytes`` (another budget of the same process) exceeds
+    :func:`available_memory` there, naming the estimate, its parts and what is available, before
+    anything is built. Returns the estimate."""
+    device = torch.device(device)
+    estimate = memory_estimate(cfg, batch, training=training, activation_bytes=2 if bf16 else BYTES_PER_VALUE,
+                               attention_weights=device.type != "cuda")
+    available = available_memory(device)
+    needed = estimate.total + int(extra_bytes)
+    if available is not None and needed > available:
+        parts = [f"weights {_size(estimate.weights)}" if training else
+                 f"weights and the checkpoint's copy {_size(estimate.weights)}"]
+        if training:
+            parts += [f"gradients {_size(estimate.gradients)}", f"AdamW state {_size(estimate.optimizer)}",
+                      f"activations at batch {batch} {_size(estimate.activations)}"]
+        if extra_bytes:
+            parts.append(f"memory budget {_size(int(extra_bytes))}")
+        raise ConfigError(f"{what}: a model of {cfg.layers} layers x width {cfg.width} needs an estimated "
+                          f"{_size(needed)} ({', '.join(parts)}), more than the {_size(available)} available on "
+                          f"{device}")
+    return estimate

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
+
+from motionscale.io import dumps
 
 
 def _config_from_args(args: argparse.Namespace):
@@ -13,9 +14,11 @@ def _config_from_args(args: argparse.Namespace):
     from motionscale.examples.config import preset
     from motionscale.model.inputs import modalities_for
 
+    if args.agents < 1:
+        raise ConfigError(f"--agents must be a positive integer, got {args.agents}")
     overrides = {"modalities": modalities_for(preset(args.preset))}
     if args.scene_tokens is not None:
-        if args.scene_tokens < max(args.agents, 1) + 1:
+        if args.scene_tokens < args.agents + 1:
             raise ConfigError(f"--scene-tokens must be at least --agents + 1 = {args.agents + 1} "
                               "(one token per modeled agent and the global token)")
         overrides["modalities"] = {"agents": ModalitySpec(feature_dim=16, num_elements=args.scene_tokens - 1)}
@@ -36,7 +39,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
     info = model_info(_config_from_args(args), measure=not args.no_measure)
     if args.json:
-        print(json.dumps(info, indent=2))
+        print(dumps(info))
         return 0
     rows = [
         ("layers per stack (n = m)", info["layers"]), ("width d", info["width"]), ("heads", info["heads"]),
@@ -65,15 +68,19 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     """Add the ``model`` command group."""
+    from motionscale.model.config import MAX_LAYERS, MAX_TOKENS, MAX_WIDTH
+
     model = subparsers.add_parser("model", help="model sizes, parameters and FLOPs",
                                   description="Inspect model configurations.")
     group = model.add_subparsers(dest="model_command", required=True, metavar="SUBCOMMAND")
     info = group.add_parser(
         "info", help="parameters and FLOPs of one size",
-        description="Non-embedding parameters by the report's formula (12n+16m)d^2 and as counted in the "
-                    "module, forward FLOPs per example by the Appendix A formula and measured with "
-                    "torch.utils.flop_counter (attention products analytic), training FLOPs per example "
-                    "(3 x forward) and sampling FLOPs per KV-cached rollout.")
+        description="Non-embedding parameters by the report's formula (12n+16m)d^2 and counted module by "
+                    "module from the configuration, forward FLOPs per example by the Appendix A formula and "
+                    "measured with torch.utils.flop_counter on torch's meta device (attention products "
+                    "analytic), training FLOPs per example (3 x forward) and sampling FLOPs per KV-cached "
+                    "rollout. Nothing is allocated for the weights, so any accepted size is counted (up to "
+                    f"{MAX_LAYERS} layers, width {MAX_WIDTH}, {MAX_TOKENS} scene or decoder tokens).")
     info.add_argument("--layers", type=int, required=True, metavar="L", help="layers per stack (n = m = L)")
     info.add_argument("--width", type=int, required=True, metavar="D", help="hidden width d")
     info.add_argument("--heads", type=int, default=0, help="attention heads (default: heads of size 64, see ModelConfig)")
@@ -87,6 +94,6 @@ def register(subparsers) -> None:
                       help="override E (agent tokens E - 1 plus the global token) instead of the preset's inputs")
     info.add_argument("--decoder-tokens", type=int, metavar="D", help="decoder tokens M x T (default 8 x the preset's steps)")
     info.add_argument("--latent-queries", type=int, default=0, metavar="Q", help="compress the scene to Q latent queries")
-    info.add_argument("--no-measure", action="store_true", help="skip the measured FLOP count (faster for big models)")
+    info.add_argument("--no-measure", action="store_true", help="skip the measured FLOP count (faster for deep models)")
     info.add_argument("--json", action="store_true", help="print JSON")
     info.set_defaults(func=cmd_info)

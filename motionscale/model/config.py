@@ -39,6 +39,13 @@ history folded into its features by the input projection (the report's 673 conte
 STATE_FEATURES = 6
 """Width of a modeled agent's state vector (:func:`motionscale.model.motionlm.modeled_state`)."""
 
+MAX_LAYERS = 1024
+MAX_WIDTH = 16384
+MAX_TOKENS = 2**20
+"""Largest depth per stack, width, and scene or decoder sequence a :class:`ModelConfig` accepts:
+far beyond any model this toolkit trains (the largest language models use ~100 layers of width
+~12 000), so a size above them is a typo, refused by field before anything is counted or built."""
+
 
 def default_modalities() -> dict[str, ModalitySpec]:
     """The three inputs of the report's scene context S, shaped as the ``womd`` example preset
@@ -90,6 +97,10 @@ class ModelConfig:
                 raise ConfigError(f"model.{name} must be a positive integer, got {value!r}")
         if self.heads < 0 or self.latent_queries < 0 or self.global_tokens < 0:
             raise ConfigError("model.heads, model.latent_queries and model.global_tokens must be >= 0")
+        for name, bound in (("layers", MAX_LAYERS), ("width", MAX_WIDTH), ("heads", MAX_WIDTH),
+                            ("latent_queries", MAX_TOKENS), ("num_agents", MAX_TOKENS), ("num_steps", MAX_TOKENS)):
+            if getattr(self, name) > bound:
+                raise ConfigError(f"model.{name} {getattr(self, name)} is above the largest accepted, {bound}")
         if self.scene_encoding not in SCENE_ENCODINGS:
             raise ConfigError(f"model.scene_encoding must be one of {SCENE_ENCODINGS}, got {self.scene_encoding!r}")
         if self.width % self.num_heads:
@@ -102,6 +113,10 @@ class ModelConfig:
         if agents is None:
             raise ConfigError(f"model.agent_modality {self.agent_modality!r} is not among the scene inputs "
                               f"{list(self.modalities)}: the modeled agents must be bound to their scene rows")
+        for fields, name, tokens in (("model.modalities", "scene tokens E", self.input_tokens),
+                                     ("model.num_agents x model.num_steps", "decoder tokens D", self.decoder_tokens)):
+            if tokens > MAX_TOKENS:
+                raise ConfigError(f"{fields}: {tokens} {name} is above the largest accepted, {MAX_TOKENS}")
         if agents.num_elements < self.num_agents:
             raise ConfigError(f"model.modalities[{self.agent_modality!r}] has {agents.num_elements} rows, fewer than "
                               f"the {self.num_agents} modeled agents bound to its first rows")

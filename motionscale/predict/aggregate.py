@@ -38,6 +38,7 @@ probability 0, flagged in :attr:`AggregatedModes.valid`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,13 +57,16 @@ class AggregationConfig:
     endpoints, the k-means rounds ``iterations`` after NMS (0: the NMS centres), modes per agent
     or per joint future (``kind``, one of :data:`AGGREGATIONS`; :func:`aggregate` reads it), and
     the mode probabilities: ``mode_scores`` (one of :data:`MODE_SCORES`) sharpened by
-    ``score_temperature`` (1: unchanged, see :func:`mode_probabilities`)."""
+    ``score_temperature`` (1: unchanged, see :func:`mode_probabilities`). ``memory_mb`` bounds the
+    NMS distances, computed a chunk of rows at a time beyond small R (the same picks at any
+    budget)."""
 
     threshold: float = 2.3
     iterations: int = 3
     kind: str = "marginal"
     mode_scores: str = "shares"
     score_temperature: float = 1.0
+    memory_mb: float = 1024.0
 
     def __post_init__(self) -> None:
         if not self.threshold > 0:
@@ -76,6 +80,8 @@ class AggregationConfig:
                               f"got {self.mode_scores!r}")
         if not self.score_temperature > 0:
             raise ConfigError(f"aggregation.score_temperature must be positive, got {self.score_temperature}")
+        if not 0 < self.memory_mb < math.inf:
+            raise ConfigError(f"aggregation.memory_mb must be a finite number > 0, got {self.memory_mb}")
 
 
 EVALUATION_SCORE_TEMPERATURE = 0.5
@@ -119,29 +125,54 @@ def per_agent(modes: AggregatedModes) -> AgentModes:
 
 BATCHED_NMS_ENTRIES = 2**21
 """Up to this many B x R x R distance entries NMS runs batched over the examples (small R: few
-large numpy calls); beyond, one example at a time with incremental coverage counts (large R:
-memory stays at a few R x R buffers and the work per mode drops from R^2 to what it covers)."""
+large numpy calls); beyond, one example at a time with incremental coverage counts, the distances
+computed a chunk of rows at a time (:data:`NMS_CHUNK_BYTES`), never R x R of them at once."""
+
+NMS_CHUNK_BYTES = 2**22
+"""Most bytes of distance buffers one chunk of rows of the incremental NMS takes (less when the
+memory budget is smaller). Small chunks stay in cache: at R = 8000, 4 MB chunks ran 4x faster than
+the whole R x R matrix on the 2-core development machine."""
 
 
-def _nms_picks(endpoints: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
+def _entry_bytes(dtype: np.dtype) -> int:
+    """Bytes per distance entry of the NMS buffers: the distances, two scratch arrays, the coverage."""
+    return 3 * np.dtype(dtype).itemsize + 1
+
+
+def check_aggregation_memory(rollouts: int, memory_bytes: float, dtype: np.dtype = np.float64) -> None:
+    """Refuse (:class:`ConfigError`) R rollouts whose aggregation has no bounded way to run in
+    ``memory_bytes``: its NMS needs at least one row of R distances at a time (of ``dtype``
+    rollouts; float64 is the largest)."""
+    row_bytes = rollouts * _entry_bytes(dtype)
+    if row_bytes > memory_bytes:
+        raise ConfigError(f"aggregation of R = {rollouts} rollouts: one row of R endpoint distances takes "
+                          f"{row_bytes / 2**20:.3g} MB, more than the memory budget of {memory_bytes / 2**20:.3g} MB "
+                          "(--memory-mb); lower --rollouts or raise --memory-mb")
+
+
+def _nms_picks(endpoints: np.ndarray, threshold: float, num_centres: int, memory_bytes: float = math.inf) -> np.ndarray:
     """Indices ``[B, num_centres]`` of the rollouts chosen by greedy coverage (see module doc),
     from ``endpoints [B, R, M, 2]`` (invalid agents zeroed in every rollout, so that they add no
     distance). A rollout's distance to another is the largest squared endpoint distance over the
-    agents. Both ways of computing it (:data:`BATCHED_NMS_ENTRIES`) pick the same rollouts."""
+    agents. The distance buffers stay within ``memory_bytes``; both ways of computing them
+    (:data:`BATCHED_NMS_ENTRIES`) pick the same rollouts."""
     num_b, num_r = endpoints.shape[:2]
-    if num_b * num_r * num_r <= BATCHED_NMS_ENTRIES:
+    entries = num_b * num_r * num_r
+    if entries <= BATCHED_NMS_ENTRIES and entries * _entry_bytes(endpoints.dtype) <= memory_bytes:
         return _nms_batched(endpoints, threshold, num_centres)
-    return _nms_incremental(endpoints, threshold, num_centres)
+    return _nms_incremental(endpoints, threshold, num_centres, memory_bytes)
 
 
-def _worst_distance(x: np.ndarray, y: np.ndarray, out: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> None:
-    """``out [R, R]`` = the largest squared distance over agents between rollouts, from one
-    example's endpoint coordinates ``x, y [M, R]``; ``dx``, ``dy`` are scratch buffers."""
+def _worst_distance(x_rows: np.ndarray, y_rows: np.ndarray, x: np.ndarray, y: np.ndarray, out: np.ndarray,
+                    dx: np.ndarray, dy: np.ndarray) -> None:
+    """``out [N, R]`` = the largest squared distance over agents between the rollouts of
+    ``x_rows, y_rows [M, N]`` and those of ``x, y [M, R]`` (one example's endpoint coordinates);
+    ``dx``, ``dy`` are scratch buffers of ``out``'s shape."""
     out.fill(0)
     for m in range(x.shape[0]):
-        np.subtract(x[m, :, None], x[m, None, :], out=dx)
+        np.subtract(x_rows[m, :, None], x[m, None, :], out=dx)
         np.multiply(dx, dx, out=dx)
-        np.subtract(y[m, :, None], y[m, None, :], out=dy)
+        np.subtract(y_rows[m, :, None], y[m, None, :], out=dy)
         np.multiply(dy, dy, out=dy)
         dx += dy
         np.maximum(out, dx, out=out)
@@ -154,7 +185,7 @@ def _nms_batched(endpoints: np.ndarray, threshold: float, num_centres: int) -> n
     worst = np.empty((num_b, num_r, num_r), endpoints.dtype)
     dx, dy = np.empty_like(worst[0]), np.empty_like(worst[0])
     for b in range(num_b):
-        _worst_distance(x[b], y[b], worst[b], dx, dy)
+        _worst_distance(x[b], y[b], x[b], y[b], worst[b], dx, dy)
     cover = (worst <= threshold * threshold).astype(np.float32)
     density = cover.sum(axis=2) / (num_r + 1)  # in [0, 1): breaks ties of the first pick
     covered = np.zeros((num_b, num_r), np.float32)
@@ -175,22 +206,45 @@ def _nms_batched(endpoints: np.ndarray, threshold: float, num_centres: int) -> n
     return centres
 
 
-def _nms_incremental(endpoints: np.ndarray, threshold: float, num_centres: int) -> np.ndarray:
+def _nms_incremental(endpoints: np.ndarray, threshold: float, num_centres: int,
+                     memory_bytes: float = math.inf) -> np.ndarray:
     num_b, num_r, num_m, _ = endpoints.shape
     x = np.ascontiguousarray(endpoints[..., 0].transpose(0, 2, 1))  # [B, M, R]
     y = np.ascontiguousarray(endpoints[..., 1].transpose(0, 2, 1))
-    worst = np.empty((num_r, num_r), endpoints.dtype)
+    check_aggregation_memory(num_r, memory_bytes, endpoints.dtype)
+    row_bytes = num_r * _entry_bytes(endpoints.dtype)
+    chunk = int(max(1, min(num_r, min(memory_bytes, NMS_CHUNK_BYTES) // row_bytes)))
+    worst = np.empty((chunk, num_r), endpoints.dtype)
     dx, dy = np.empty_like(worst), np.empty_like(worst)
-    cover = np.empty((num_r, num_r), bool)
+    cover = np.empty((chunk, num_r), bool)
     centres = np.zeros((num_b, num_centres), np.int64)
     limit = threshold * threshold
+
+    def coverage(b: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances and coverage ``[len(rows), R]`` of the rollouts ``rows`` (at most ``chunk``)
+        of example ``b`` to all its rollouts, in the shared buffers."""
+        n = len(rows)
+        _worst_distance(x[b][:, rows], y[b][:, rows], x[b], y[b], worst[:n], dx[:n], dy[:n])
+        np.less_equal(worst[:n], limit, out=cover[:n])
+        return worst[:n], cover[:n]
+
+    def row_counts(b: int) -> np.ndarray:
+        """How many rollouts each rollout of example ``b`` covers, chunk by chunk."""
+        return np.concatenate([coverage(b, np.arange(i, min(i + chunk, num_r)))[1].sum(axis=1, dtype=np.int64)
+                               for i in range(0, num_r, chunk)])
+
+    def column_counts(b: int, rows: np.ndarray) -> np.ndarray:
+        """How many of the rollouts ``rows`` of example ``b`` cover each rollout, chunk by chunk."""
+        total = np.zeros(num_r, np.int64)
+        for i in range(0, len(rows), chunk):
+            total += coverage(b, rows[i:i + chunk])[1].sum(axis=0, dtype=np.int64)
+        return total
+
     for b in range(num_b):
-        _worst_distance(x[b], y[b], worst, dx, dy)
-        np.less_equal(worst, limit, out=cover)
         # fresh[i]: rollouts i would newly cover. Coverage is symmetric, so when a pick covers the
         # set N, fresh drops by the column counts of N = the row counts of cover[N]: each rollout
         # is subtracted once in all, R^2 work for every mode instead of R^2 per mode.
-        fresh = cover.sum(axis=1, dtype=np.int64)
+        fresh = row_counts(b)
         density = fresh / (num_r + 1)  # in [0, 1): breaks ties of the first pick
         uncovered = np.ones(num_r, bool)
         nearest = np.full(num_r, np.inf, dtype=worst.dtype)
@@ -202,10 +256,11 @@ def _nms_incremental(endpoints: np.ndarray, threshold: float, num_centres: int) 
             pick = int(np.argmax(key))
             centres[b, k] = pick
             chosen[pick] = True
-            newly = cover[pick] & uncovered
-            fresh -= cover[newly].sum(axis=0, dtype=np.int64)
-            uncovered &= ~newly
-            np.minimum(nearest, worst[pick], out=nearest)
+            pick_worst, pick_cover = coverage(b, np.array([pick]))
+            np.minimum(nearest, pick_worst[0], out=nearest)
+            newly = np.flatnonzero(pick_cover[0] & uncovered)
+            fresh -= column_counts(b, newly)
+            uncovered[newly] = False
     return centres
 
 
@@ -274,7 +329,7 @@ def aggregate_rollouts(rollouts: np.ndarray, agent_valid: np.ndarray | None = No
     centred = np.subtract(samples, offset, dtype=np.float64)
     num_centres = min(num_modes, num_r)
     endpoints = centred[:, :, :, -1].astype(rollouts.dtype)
-    picks = _nms_picks(endpoints, threshold, num_centres)
+    picks = _nms_picks(endpoints, threshold, num_centres, aggregation.memory_mb * 2**20)
 
     flat = centred.reshape(num_b, num_r, -1)
     flat_centres = flat[np.arange(num_b)[:, None], picks]  # [B, C, F]

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
 from motionscale.cliargs import non_negative_int
+from motionscale.io import dumps
 
 
 def register(subparsers) -> None:
@@ -91,23 +91,6 @@ def register(subparsers) -> None:
     collect.set_defaults(func=_collect)
 
 
-def _clean(value):
-    """JSON-safe copy: NaN/inf become null, numpy scalars become Python numbers."""
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, (str, bytes)):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def _emit_json(payload: dict) -> None:
-    print(json.dumps(_clean(payload), indent=2, allow_nan=False))
-
-
 def _num(value, fmt: str = ".4g") -> str:
     return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) else format(value, fmt)
 
@@ -168,7 +151,7 @@ def _isoflop(args: argparse.Namespace) -> int:
         payload["plots"] = [str(p) for p in plot_isoflop(result, args.plots, compute=compute,
                                                           loss=loss, runs=runs)]
     if args.json:
-        _emit_json(payload)
+        print(dumps(payload))
         return 0
     print(f"compute: {payload['compute_convention']}")
     print(f"{'band':>10} {'compute':>10} {'runs':>4} {args.x + '_opt':>12} {'σ(ln)':>7} "
@@ -209,7 +192,7 @@ def _parametric(args: argparse.Namespace) -> int:
                                 seed=args.seed)
     payload = fit.to_dict()
     if args.json:
-        _emit_json(payload)
+        print(dumps(payload))
         return 0
     print(f"L(N, D) = E + A/N^alpha + B/D^beta   ({payload['n_runs']} runs, "
           f"Huber delta {payload['huber_delta']:g}; errors: {payload['errors']})")
@@ -241,7 +224,7 @@ def _isoloss(args: argparse.Namespace) -> int:
                              b_xy=(b.numeric(args.x), b.numeric(args.y)))
         payload["plots"] = [str(p) for p in paths]
     if args.json:
-        _emit_json(payload)
+        print(dumps(payload))
         return 0
     lo, hi = payload["common_loss_range"]
     print(f"common {args.y} range: [{lo:.5g}, {hi:.5g}];  ratio = x_B / x_A at equal {args.y}")
@@ -271,7 +254,7 @@ def _crossover(args: argparse.Namespace) -> int:
                                 x=table.numeric(args.x), y=table.numeric(args.metric, positive=False))
         payload["plots"] = [str(p) for p in paths]
     if args.json:
-        _emit_json(payload)
+        print(dumps(payload))
         return 0
     for name, model in payload["models"].items():
         fit = model["fit"]

@@ -272,8 +272,16 @@ def isoflop_fit(
     ``x_opt(C) = k C^a`` is fitted in log space weighted by ``sigma(ln x_opt)``; ``L_opt(C)`` by
     ``a C^b`` and ``a C^b + L_inf`` weighted by ``sigma(L_opt)``; both with the ``covariance``
     convention of :mod:`motionscale.scaling.powerlaw` (default absolute: the vertex errors are
-    already estimated from each band's residuals).
+    already estimated from each band's residuals). ``rtol`` must be finite and > 0,
+    ``curvature_sigmas`` finite and >= 0 (a :class:`~motionscale.errors.ConfigError` otherwise: a NaN
+    would flag or group every band silently).
     """
+    from motionscale.errors import ConfigError
+
+    if not (np.isfinite(rtol) and rtol > 0):
+        raise ConfigError(f"rtol must be a finite number > 0, got {rtol}")
+    if not (np.isfinite(curvature_sigmas) and curvature_sigmas >= 0):
+        raise ConfigError(f"curvature_sigmas must be a finite number >= 0, got {curvature_sigmas}")
     compute = np.asarray(compute, dtype=np.float64)
     bands = []
     for label, rows in group_bands(compute, labels, rtol=rtol):

@@ -79,7 +79,7 @@ def isoloss(
     """Iso-loss comparison of source A ``(x_a, y_a)`` and source B ``(x_b, y_b)``.
 
     ``levels`` default to ``n_levels`` evenly spaced over the common observed loss range; levels
-    outside it are refused.
+    outside it, or not finite, are refused.
     """
     fit_a = _fit_curve(np.asarray(x_a), np.asarray(y_a), sigma_a, "table A", paths[0])
     fit_b = _fit_curve(np.asarray(x_b), np.asarray(y_b), sigma_b, "table B", paths[1])
@@ -94,7 +94,7 @@ def isoloss(
     if levels is None:
         levels = np.linspace(lo, hi, n_levels)
     levels = np.asarray(levels, dtype=np.float64)
-    outside = levels[(levels < lo) | (levels > hi)]
+    outside = levels[~((levels >= lo) & (levels <= hi))]  # NaN levels too
     if len(outside):
         raise DataError(
             f"levels {outside.tolist()} lie outside the common {y_name} range [{lo:.6g}, {hi:.6g}]",

@@ -107,7 +107,8 @@ class RunsTable:
 
 
 def read_runs(path: str | os.PathLike) -> RunsTable:
-    """Read a runs table from a ``.csv`` (header row, comma separated) or ``.parquet`` file."""
+    """Read a runs table from a ``.csv`` (header row, comma separated) or ``.parquet`` file.
+    A row equal to an earlier one in every cell is refused (:func:`refuse_repeated_rows`)."""
     path = Path(path)
     if not path.is_file():
         raise SchemaError("no such file", path=path)
@@ -119,15 +120,35 @@ def read_runs(path: str | os.PathLike) -> RunsTable:
             table = pq.read_table(path)
         except Exception as exc:  # pyarrow raises several unrelated types for a bad file
             raise SchemaError(f"not a readable Parquet file: {exc}", path=path) from None
-        return RunsTable(str(path), table.to_pydict())
+        return refuse_repeated_rows(RunsTable(str(path), table.to_pydict()))
     if suffix == ".csv":
         try:
-            return _read_csv(path)
+            return refuse_repeated_rows(_read_csv(path))
         except UnicodeDecodeError:
             raise SchemaError(_decode_problem(path.read_bytes()), path=path) from None
         except csv.Error as exc:
             raise SchemaError(f"not a readable CSV file: {exc}", path=path) from None
     raise SchemaError(f"unsupported table format {suffix!r} (use .csv or .parquet)", path=path)
+
+
+RUN_ID_COLUMNS = ("run", "id")
+"""Columns that name a row's run (``fit collect`` writes ``run``, a study's runs.csv ``id``)."""
+
+
+def refuse_repeated_rows(table: RunsTable) -> RunsTable:
+    """``table``, unless a row repeats an earlier one in every cell: a run listed twice would be
+    fitted twice and shrink every error bar while keeping the estimate, so it is a
+    :class:`~motionscale.errors.SchemaError` naming both rows and the run."""
+    first: dict[tuple, int] = {}
+    for row, cells in enumerate(zip(*table.raw.values()), start=1):
+        earlier = first.setdefault(tuple(map(str, cells)), row)
+        if earlier != row:
+            ids = [table.raw[name][row - 1] for name in RUN_ID_COLUMNS if table.has(name)]
+            run = f" (run {ids[0]!r})" if ids else ""
+            lines = f" (lines {earlier + 1} and {row + 1})" if table.path.lower().endswith(".csv") else ""
+            raise SchemaError(f"rows {earlier} and {row}{lines} are the same run{run}: a run listed twice would be "
+                              "counted twice; list each run once", path=table.path)
+    return table
 
 
 def _decode_problem(data: bytes) -> str:
@@ -215,11 +236,17 @@ RUN_COLUMNS = {
 def collect_runs(run_dirs: list[str | os.PathLike]) -> dict[str, list]:
     """A runs table (columns of :data:`RUN_COLUMNS` plus ``run``) from finished run directories:
     compute is each run's Appendix A count, ``band`` its budget. A directory without a readable
-    ``summary.json``, or a summary without a column's field, is refused by name."""
+    ``summary.json``, a summary without a column's field, or a directory given twice (under any
+    spelling: a run counted twice shrinks every error bar) is refused by name."""
     import json
 
     columns: dict[str, list] = {"run": [], **{name: [] for name in RUN_COLUMNS}}
+    given: dict[Path, str] = {}
     for run in run_dirs:
+        resolved = Path(run).resolve()
+        if resolved in given:
+            raise SchemaError(f"run directory given twice ({given[resolved]} and {run}); list each run once", path=run)
+        given[resolved] = str(run)
         path = Path(run) / "summary.json"
         try:
             summary = json.loads(path.read_text())

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
+
+from motionscale.io import dumps
 
 
 def cmd_prepare(args: argparse.Namespace) -> int:
@@ -15,7 +16,7 @@ def cmd_prepare(args: argparse.Namespace) -> int:
 
     result = prepare(PrepareSettings(**overrides(PrepareSettings, vars(args))), args.out,
                      progress=not args.no_progress)
-    print(json.dumps(dataclasses.asdict(result), indent=2) if args.json else result.describe())
+    print(dumps(dataclasses.asdict(result)) if args.json else result.describe())
     if result.skipped.get("corrupt_record"):
         print(f"motionscale: skipped {result.skipped['corrupt_record']} corrupt record(s); "
               f"details in {args.out}/manifest.json", file=sys.stderr)

@@ -30,7 +30,7 @@ import numpy as np
 
 from motionscale.errors import ConfigError, DataError
 from motionscale.examples.config import ExampleConfig
-from motionscale.io import atomic_write, read_json
+from motionscale.io import atomic_write, plain_name, read_json
 from motionscale.tokens.tokenizer import TokenizerConfig
 
 FORMAT_NAME = "motionscale-shards"
@@ -148,7 +148,8 @@ class ShardSet:
         self.root = root
         self.manifest = manifest
         self.index = index
-        self.shard_files = [root / SHARDS_DIR / s["file"] for s in manifest["shards"]]
+        self.shard_files = [root / SHARDS_DIR / plain_name(s["file"], "shard file", path=root / MANIFEST)
+                            for s in manifest["shards"]]
         self._open: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def __getstate__(self) -> dict:

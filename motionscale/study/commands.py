@@ -1,4 +1,6 @@
-"""``motionscale study plan|run|collect|report|transfer``."""
+"""``motionscale study plan|run|collect|report`` and the follow-up analyses
+(``inference|ablations|transfer|closedloop``, :mod:`motionscale.study.analyses`): each parses its
+flags into settings, calls the function that does the work and prints what it did."""
 
 from __future__ import annotations
 
@@ -21,17 +23,14 @@ def _spec(args: argparse.Namespace):
 def _plan(args: argparse.Namespace) -> int:
     from motionscale.study.data import data_ready, shards_path, split_sizes
     from motionscale.study.folder import StudyFolder
-    from motionscale.study.plan import (calibrate, choose_precision, estimate_seconds, estimated_unique_examples,
-                                        measured_factor, plan_study)
+    from motionscale.study.plan import calibrate, choose_precision, estimate_seconds, estimated_unique_examples, plan_study
 
     spec = _spec(args)
     folder = StudyFolder(args.out) if args.out else None
     runs = folder.current_plan(spec) if folder else plan_study(spec)
     sizes, source = None, "none"
-    if folder and data_ready(spec, folder.root):
-        sizes, source = split_sizes(shards_path(spec, folder.root)), "measured"
-    elif spec.data.shards and data_ready(spec, Path(".")):
-        sizes, source = split_sizes(Path(spec.data.shards)), "measured"
+    if (folder or spec.data.shards) and data_ready(spec, folder):
+        sizes, source = split_sizes(shards_path(spec, folder)), "measured"
     else:
         sizes = estimated_unique_examples(spec)
         source = "estimated from the synth recipe" if sizes else "unknown until the data is prepared"
@@ -40,7 +39,7 @@ def _plan(args: argparse.Namespace) -> int:
         spec, runs, threads=threads, cache=folder.calibration_file if folder and folder.root.is_dir() else None)
     slots = max(1, (os.cpu_count() or 1) // threads)
     validation = sizes[1] if sizes else 0
-    factor = measured_factor(folder.root, runs, timings, validation, spec.recipe.batch) if folder else None
+    factor = folder.measured_factor(runs, timings, validation, spec.recipe.batch) if folder else None
     warnings, rows = [], []
     for r in runs:
         precision = choose_precision(spec, r, timings, "cpu")
@@ -96,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
     folder = StudyFolder(out)
     # Without a spec, the folder's own: resuming a study without repeating it.
     spec = _spec(args) if args.spec or args.preset else folder.spec()
-    result = run_study(spec, folder, executor=args.executor, retry_failed=args.retry_failed, quiet=args.quiet,
+    result = run_study(spec, folder, executor_name=args.executor, retry_failed=args.retry_failed, quiet=args.quiet,
                        cluster=args.cluster)
     print(f"study {spec.name}: {result['done']}/{result['runs']} runs done, {result['failed']} failed; "
           f"runs table {result['csv']}")
@@ -104,12 +103,13 @@ def _run(args: argparse.Namespace) -> int:
         print(f"note: {note}")
     failed = result["failed"]
     if spec.transfer.enabled and not failed:
-        from motionscale.study.transfer import run_transfer
+        from motionscale.study.analyses import transfer
 
-        transfer = run_transfer(spec, out, executor=args.executor, cluster=args.cluster,
-                                retry_failed=args.retry_failed, quiet=args.quiet)
-        _print_transfer(transfer)
-        failed += transfer["failed"]
+        transferred = transfer.run(folder, transfer.TransferSettings(executor=args.executor, cluster=args.cluster,
+                                                                     retry_failed=args.retry_failed),
+                                   progress=not args.quiet)
+        _print_transfer(transferred)
+        failed += transferred.failed
     if args.report:
         from motionscale.study.report import write_report
 
@@ -117,32 +117,48 @@ def _run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def _print_transfer(result: dict) -> None:
-    """The transfer analysis' counts, outputs and headline ratio."""
-    from motionscale.study.transfer import headline_text
+def _print_transfer(result) -> None:
+    """The transfer analysis' counts, outputs and headline ratio (a ``TransferResult``)."""
+    from motionscale.study.analyses.transfer import headline_text
 
-    print(f"transfer: {result['done']}/{result['runs']} runs done, {result['failed']} failed; table {result['table']}; "
-          f"fits {result['fits_path']}")
-    print(f"transfer: {headline_text(result['fits'])}")
+    print(f"transfer: {result.done}/{result.runs} runs done, {result.failed} failed; table {result.table}; "
+          f"fits {result.fits_json}")
+    print(f"transfer: {headline_text(result.fits)}")
 
 
-def _study_dir(args: argparse.Namespace) -> Path:
-    """The existing study folder ``DIR`` a follow-up subcommand works on."""
-    study_dir = Path(args.dir)
-    if not study_dir.is_dir():
-        raise ConfigError(f"{study_dir}: no such study folder")
-    return study_dir
+def _study_folder(args: argparse.Namespace):
+    """The existing study folder ``DIR`` that collect, report or a follow-up analysis works on."""
+    from motionscale.study.folder import StudyFolder
+
+    if not Path(args.dir).is_dir():
+        raise ConfigError(f"{args.dir}: no such study folder")
+    return StudyFolder(args.dir)
+
+
+def _selects_runs(cls: type) -> bool:
+    """Whether the analysis settings ``cls`` choose the runs they work on (a ``selection`` field)."""
+    import dataclasses
+
+    return any(f.name == "selection" for f in dataclasses.fields(cls))
+
+
+def _settings(cls: type, args: argparse.Namespace, **nested):
+    """The settings ``cls`` of an analysis from its flags, its run selection (when it has one) from
+    ``--runs`` / ``--sizes``, and its other nested settings given in ``nested``."""
+    from motionscale.settings import overrides
+    from motionscale.study.analyses.selection import RunSelection
+
+    if _selects_runs(cls):
+        nested["selection"] = RunSelection(**overrides(RunSelection, vars(args)))
+    return cls(**{**overrides(cls, vars(args)), **nested})
 
 
 def _transfer(args: argparse.Namespace) -> int:
-    from motionscale.study.folder import StudyFolder
-    from motionscale.study.transfer import run_transfer
+    from motionscale.study.analyses import transfer
 
-    study_dir = _study_dir(args)
-    result = run_transfer(StudyFolder(study_dir).spec(), study_dir, executor=args.executor, cluster=args.cluster,
-                          retry_failed=args.retry_failed, quiet=args.quiet)
+    result = transfer.run(_study_folder(args), _settings(transfer.TransferSettings, args), progress=not args.quiet)
     _print_transfer(result)
-    return 1 if result["failed"] else 0
+    return 1 if result.failed else 0
 
 
 def _print_report(paths: dict) -> None:
@@ -165,45 +181,27 @@ def _print_report(paths: dict) -> None:
 
 def _collect(args: argparse.Namespace) -> int:
     from motionscale.study.collect import collect_study
-    from motionscale.study.folder import StudyFolder
 
-    result = collect_study(StudyFolder(_study_dir(args)))
+    result = collect_study(_study_folder(args))
     print(f"{result['rows']} runs: {result['csv']}, {result['parquet']}")
     return 0
 
 
 def _report(args: argparse.Namespace) -> int:
-    from motionscale.study.folder import StudyFolder
     from motionscale.study.report import write_report
 
-    _print_report(write_report(StudyFolder(_study_dir(args)), bootstrap=args.bootstrap,
+    _print_report(write_report(_study_folder(args), bootstrap=args.bootstrap,
                                formats=tuple(args.formats.split(","))))
     return 0
 
 
-def _listed(text: str, option: str, cast) -> tuple:
-    """The comma-separated values of ``option`` as ``cast`` (int or float)."""
-    try:
-        return tuple(cast(part) for part in text.split(","))
-    except ValueError:
-        kind = "counts" if cast is int else "numbers"
-        raise ConfigError(f"{option}: expected comma-separated {kind}, got {text!r}") from None
-
-
 def _inference(args: argparse.Namespace) -> int:
-    from motionscale.study.inference import InferenceSettings, run_inference
+    from motionscale.study.analyses import inference
 
-    study_dir = _study_dir(args)
-    rollouts = _listed(args.rollouts, "--rollouts", int)
-    settings = InferenceSettings(rollouts=rollouts, modes=args.modes, max_examples=args.max_examples,
-                                 seed=args.seed, batch=args.batch, memory_mb=args.memory_mb, threads=args.threads,
-                                 device=args.device)
-    result = run_inference(study_dir, settings, runs=args.runs.split(",") if args.runs else None,
-                           sizes=args.sizes.split(",") if args.sizes else None,
-                           formats=tuple(args.formats.split(",")), progress=not args.quiet)
-    print(f"{len(result['evaluated'])} run(s) evaluated, {len(result['skipped'])} already done; {result['rows']} rows: "
-          f"{result['table']} ({result['wall_s']:.1f} s)")
-    for metric, found in result["summary"].items():
+    result = inference.run(_study_folder(args), _settings(inference.InferenceSettings, args), progress=not args.quiet)
+    print(f"{len(result.evaluated)} run(s) evaluated, {len(result.skipped)} already done; {result.rows} rows: "
+          f"{result.table} ({result.wall_s:.1f} s)")
+    for metric, found in result.crossovers.items():
         if "error" in found:
             print(f"{metric}: not fitted ({found['error']})")
         elif not found["consecutive"]:
@@ -211,59 +209,70 @@ def _inference(args: argparse.Namespace) -> int:
         for c in found.get("consecutive", []):
             print(f"{metric}: {c['models'][0]} x {c['models'][1]} cross at {c['x']:.3e} inference FLOPs, "
                   f"{c['better_after']} better beyond")
-    print(f"crossovers: {result['crossovers']}\nfigures: {len(result['figures'])}")
+    print(f"crossovers: {result.crossovers_json}\nfigures: {len(result.figures)}")
     return 0
 
 
 def _ablations(args: argparse.Namespace) -> int:
-    from motionscale.study.ablations import run_ablations
-    from motionscale.train.runtime import pick_device
+    from motionscale.study.analyses import ablations
 
-    study_dir = _study_dir(args)
-    result = run_ablations(study_dir, runs=args.runs.split(",") if args.runs else None,
-                           sizes=args.sizes.split(",") if args.sizes else None, batch=args.batch,
-                           device=str(pick_device(args.device)), progress=not args.quiet)
-    print(f"{result['evaluated']} run(s) evaluated, {result['runs'] - result['evaluated']} already done; "
-          f"table {result['table']}")
+    result = ablations.run(_study_folder(args), _settings(ablations.AblationSettings, args), progress=not args.quiet)
+    print(f"{result.evaluated} run(s) evaluated, {result.runs - result.evaluated} already done; "
+          f"table {result.table}")
     return 0
 
 
 def _closedloop(args: argparse.Namespace) -> int:
     from motionscale.closedloop.settings import SimSettings
     from motionscale.settings import overrides
-    from motionscale.study.closedloop import ClosedLoopSettings, headline, run_closedloop
+    from motionscale.study.analyses import closedloop
 
-    study_dir = _study_dir(args)
-    settings = ClosedLoopSettings(**{**overrides(ClosedLoopSettings, vars(args)), "scenes": tuple(args.scenes or ())},
-                                  sim=SimSettings(**overrides(SimSettings, vars(args))))
-    result = run_closedloop(study_dir, settings, runs=args.runs.split(",") if args.runs else None,
-                            sizes=args.sizes.split(",") if args.sizes else None, quiet=args.quiet)
-    for row in result["rows"]:
+    settings = _settings(closedloop.ClosedLoopSettings, args, scenes=tuple(args.scenes or ()),
+                         sim=SimSettings(**overrides(SimSettings, vars(args))))
+    result = closedloop.run(_study_folder(args), settings, progress=not args.quiet)
+    for row in result.rows:
         print(f"{row['label']} (C = {float(row['compute']):.3g}): alpha {row['alpha']:g}, {row['failed']} of "
               f"{row['scenarios']} failed, eta {row['eta']:.3f} [{row['eta_low']:.3f}, {row['eta_high']:.3f}]")
-    print(headline(result["fits"]))
-    print(f"table {result['table']}; fits {result['fits_path']}")
+    print(closedloop.headline(result.fits))
+    print(f"table {result.table}; fits {result.fits_json}")
     return 0
 
 
+def add_analysis_arguments(parser: argparse.ArgumentParser, cls: type, sections: dict[str, str] | None = None) -> None:
+    """The flags of ``study <analysis>``: ``DIR``, one flag per field of its settings ``cls`` and,
+    when it has a run selection, ``--runs`` / ``--sizes``
+    (:class:`~motionscale.study.analyses.selection.RunSelection`); ``--quiet``."""
+    from motionscale.cliargs import add_settings_arguments
+    from motionscale.study.analyses.selection import RunSelection
+
+    parser.add_argument("dir", metavar="DIR", help="study folder")
+    if _selects_runs(cls):
+        add_settings_arguments(parser, RunSelection)
+    add_settings_arguments(parser, cls, sections=sections)
+    parser.add_argument("--quiet", action="store_true", help="no progress")
+
+
 def add_closedloop_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of ``study closedloop``: one per field of its settings and of the simulation's
-    (:class:`~motionscale.study.closedloop.ClosedLoopSettings`, :class:`~motionscale.closedloop.settings.SimSettings`)."""
+    """The flags of ``study closedloop``: those of its settings and of the simulation's
+    (:class:`~motionscale.study.analyses.closedloop.ClosedLoopSettings`,
+    :class:`~motionscale.closedloop.settings.SimSettings`), and ``--scenes PATH...``."""
     import dataclasses
 
     from motionscale.cliargs import add_settings_arguments
     from motionscale.closedloop import settings as sim
     from motionscale.settings import help_of
-    from motionscale.study.closedloop import SECTIONS, ClosedLoopSettings
+    from motionscale.study.analyses.closedloop import SECTIONS, ClosedLoopSettings
 
+    add_analysis_arguments(parser, ClosedLoopSettings, SECTIONS)
     scenes = next(f for f in dataclasses.fields(ClosedLoopSettings) if f.name == "scenes")
     parser.add_argument("--scenes", nargs="+", metavar="PATH", help=help_of(scenes))
-    add_settings_arguments(parser, ClosedLoopSettings, sections=SECTIONS)
     add_settings_arguments(parser, sim.SimSettings, sections=sim.SECTIONS)
 
 
 def register(subparsers) -> None:
     """Add the ``study`` command group."""
+    from motionscale.study import analyses
+
     study = subparsers.add_parser(
         "study", help="plan, run, collect and report an iso-FLOP scaling study",
         description="An iso-FLOP scaling study from one spec (TOML, or a preset: cpu-mini, paper): plan the runs, "
@@ -317,74 +326,44 @@ def register(subparsers) -> None:
     report.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
     report.set_defaults(func=_report)
 
-    transfer = sub.add_parser(
-        "transfer", help="cross-agent transfer: observed miles per demonstrated mile (report §8)",
-        description="On a study whose runs are done: prepare its scenarios again with the AV excluded from the "
-                    "targets (it stays in the context), train every run of every band again on them, evaluate all "
-                    "runs zero-shot on the AV-included validation split, fit the AV loss of each variant's "
-                    "compute-optimal runs against training miles and compare them at equal loss. Writes "
-                    "DIR/transfer/ (transfer.csv, fits.json); resumable. `study run` does it too when the spec has "
-                    "[transfer] enabled = true. See docs/study.md.")
-    transfer.add_argument("dir", metavar="DIR", help="study folder (its runs done)")
-    transfer.add_argument("--executor", choices=("local", "slurm"), help="override execution.executor")
-    transfer.add_argument("--cluster", choices=("slurm", "local", "debug"), default=None,
-                          help="submitit cluster for --executor slurm")
-    transfer.add_argument("--retry-failed", action="store_true", help="run failed transfer runs again")
-    transfer.add_argument("--quiet", action="store_true", help="no progress lines")
-    transfer.set_defaults(func=_transfer)
-
-    def run_selection_arguments(parser) -> None:
-        parser.add_argument("dir", metavar="DIR", help="study folder")
-        parser.add_argument("--runs", metavar="ID[,ID...]|all", help="run ids (or unique prefixes), or all finished runs")
-        parser.add_argument("--sizes", metavar="LxW[,LxW...]", help="every finished run of these shapes (layers x width)")
-
-    inference = sub.add_parser(
-        "inference", help="metrics against inference compute (rollouts R) of chosen runs, and crossovers",
-        description="Evaluate chosen finished runs of a study at every rollout count R on the same validation "
-                    "examples (motionscale evaluate --rollouts R1,R2,...: one sample of the largest R, nested "
-                    "prefixes) and write DIR/inference/: table.csv (one row per run and R: N, training compute, "
-                    "inference FLOPs per example, minADE/minFDE/wADE and the WOMD metrics at 8 s), crossovers.json "
-                    "(crossings of consecutive sizes' curves, as motionscale fit crossover), figures and the "
-                    "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
-                    "unless --runs or --sizes. Resumable: a run already evaluated with the same settings is not "
-                    "redone. See docs/study.md.")
-    run_selection_arguments(inference)
-    inference.add_argument("--rollouts", default="8,16,32,64,128,256,512,1024",
-                           help="rollout counts R, increasing, comma separated (8,16,...,1024)")
-    inference.add_argument("--modes", type=int, default=6, help="modes K for every metric (6, as the report)")
-    inference.add_argument("--max-examples", type=int, default=32, help="validation examples (32)")
-    inference.add_argument("--seed", type=int, default=0, help="sampling seed, the same for every run (0)")
-    inference.add_argument("--batch", type=int, default=8, help="examples per batch (8)")
-    inference.add_argument("--memory-mb", type=float, default=1024.0, help="memory budget of one sampling call (1024)")
-    inference.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    inference.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    inference.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
-    inference.add_argument("--quiet", action="store_true", help="no progress")
-    inference.set_defaults(func=_inference)
-
-    ablations = sub.add_parser(
-        "ablations", help="validation loss of chosen runs with parts of the scene hidden (scene reliance)",
-        description="Evaluate chosen finished runs of a study with the full scene and with each scene input hidden "
-                    "by its validity (motionscale evaluate --loss --ablate: scene, other_agents, roadgraph, "
-                    "traffic_lights, ...) and write DIR/ablations/table.csv (one row per run and ablation: N, "
-                    "training compute, loss overall and per agent group, increase over the full scene) for the "
-                    "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
-                    "unless --runs or --sizes; a run already evaluated is not redone. See docs/diagnostics.md.")
-    run_selection_arguments(ablations)
-    ablations.add_argument("--batch", type=int, default=32, help="examples per batch (32)")
-    ablations.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    ablations.add_argument("--quiet", action="store_true", help="no progress bar")
-    ablations.set_defaults(func=_ablations)
-
-    closedloop = sub.add_parser(
-        "closedloop", help="closed-loop planning of chosen runs: fine-tune, calibrate alpha, eta vs pretraining compute",
-        description="Fine-tune chosen finished runs of a study into route-conditioned planners on one FLOP budget "
-                    "(train --init on the study's scenarios prepared with --planner), calibrate each one's alpha on "
-                    "the first closed-loop scenes (sim calibrate), simulate the next ones (sim run) and fit eta "
-                    "against pretraining compute with a power law plus a constant. Writes DIR/closedloop/ "
-                    "(table.csv, fits.json) for the report section; resumable. Runs: the compute-optimal one of each "
-                    "budget unless --runs or --sizes. See docs/closedloop.md.")
-    run_selection_arguments(closedloop)
-    add_closedloop_arguments(closedloop)
-    closedloop.add_argument("--quiet", action="store_true", help="no progress")
-    closedloop.set_defaults(func=_closedloop)
+    # The follow-up analyses: name, help, description, flags, command function.
+    commands = (
+        ("transfer", "cross-agent transfer: observed miles per demonstrated mile (report §8)",
+         "On a study whose runs are done: prepare its scenarios again with the AV excluded from the "
+         "targets (it stays in the context), train every run of every band again on them, evaluate all "
+         "runs zero-shot on the AV-included validation split, fit the AV loss of each variant's "
+         "compute-optimal runs against training miles and compare them at equal loss. Writes "
+         "DIR/transfer/ (transfer.csv, fits.json); resumable. `study run` does it too when the spec has "
+         "[transfer] enabled = true. See docs/study.md.",
+         lambda parser: add_analysis_arguments(parser, analyses.transfer.TransferSettings), _transfer),
+        ("inference", "metrics against inference compute (rollouts R) of chosen runs, and crossovers",
+         "Evaluate chosen finished runs of a study at every rollout count R on the same validation "
+         "examples (motionscale evaluate --rollouts R1,R2,...: one sample of the largest R, nested "
+         "prefixes) and write DIR/inference/: table.csv (one row per run and R: N, training compute, "
+         "inference FLOPs per example, minADE/minFDE/wADE and the WOMD metrics at 8 s), crossovers.json "
+         "(crossings of consecutive sizes' curves, as motionscale fit crossover), figures and the "
+         "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
+         "unless --runs or --sizes. Resumable: a run already evaluated with the same settings is not "
+         "redone. See docs/study.md.",
+         lambda parser: add_analysis_arguments(parser, analyses.inference.InferenceSettings), _inference),
+        ("ablations", "validation loss of chosen runs with parts of the scene hidden (scene reliance)",
+         "Evaluate chosen finished runs of a study with the full scene and with each scene input hidden "
+         "by its validity (motionscale evaluate --loss --ablate: scene, other_agents, roadgraph, "
+         "traffic_lights, ...) and write DIR/ablations/table.csv (one row per run and ablation: N, "
+         "training compute, loss overall and per agent group, increase over the full scene) for the "
+         "report section. Runs: the compute-optimal one of each budget (nearest its iso-FLOP vertex) "
+         "unless --runs or --sizes; a run already evaluated is not redone. See docs/diagnostics.md.",
+         lambda parser: add_analysis_arguments(parser, analyses.ablations.AblationSettings), _ablations),
+        ("closedloop", "closed-loop planning of chosen runs: fine-tune, calibrate alpha, eta vs pretraining compute",
+         "Fine-tune chosen finished runs of a study into route-conditioned planners on one FLOP budget "
+         "(train --init on the study's scenarios prepared with --planner), calibrate each one's alpha on "
+         "the first closed-loop scenes (sim calibrate), simulate the next ones (sim run) and fit eta "
+         "against pretraining compute with a power law plus a constant. Writes DIR/closedloop/ "
+         "(table.csv, fits.json) for the report section; resumable. Runs: the compute-optimal one of each "
+         "budget unless --runs or --sizes. See docs/closedloop.md.",
+         add_closedloop_arguments, _closedloop),
+    )
+    for name, help_text, description, add_arguments, func in commands:
+        parser = sub.add_parser(name, help=help_text, description=description)
+        add_arguments(parser)
+        parser.set_defaults(func=func)

@@ -1,6 +1,6 @@
 """The study's shared data, made once per study folder: SUMO scenarios (or the given sources)
-prepared into ``DIR/data/shards``, recorded as done in ``DIR/data/ready.json`` with the data spec's
-digest. A study killed while making it resumes (synth and prepare both resume their output)."""
+prepared into the folder's ``data/shards``, recorded as done in ``data/ready.json`` with the data
+spec's digest. A study killed while making it resumes (synth and prepare both resume their output)."""
 
 from __future__ import annotations
 
@@ -11,24 +11,26 @@ from pathlib import Path
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import atomic_write
 from motionscale.shards.prepare import PrepareSettings, prepare
-from motionscale.study.plan import DATA_SHARDS, data_digest
+from motionscale.shards.store import MANIFEST
+from motionscale.study.folder import StudyFolder
+from motionscale.study.plan import data_digest
 from motionscale.study.spec import DataSpec, StudySpec
 from motionscale.synth.engine import SynthConfig, generate_dataset
 
-READY = "data/ready.json"
+
+def shards_path(spec: StudySpec, folder: StudyFolder | None) -> Path:
+    """Where the runs read their examples: the spec's prepared shards, or the folder's own
+    (``folder`` may be None when the spec names its shards)."""
+    return Path(spec.data.shards) if spec.data.shards else folder.shards
 
 
-def shards_path(spec: StudySpec, study_dir: Path) -> Path:
-    """Where the runs read their examples: the spec's prepared shards, or the study's own."""
-    return Path(spec.data.shards) if spec.data.shards else study_dir / DATA_SHARDS
-
-
-def data_ready(spec: StudySpec, study_dir: Path) -> bool:
-    """Whether the study's data exists and was made from this data spec."""
+def data_ready(spec: StudySpec, folder: StudyFolder | None) -> bool:
+    """Whether the study's data exists and was made from this data spec (``folder`` may be None
+    when the spec names its shards)."""
     if spec.data.shards:
-        return (Path(spec.data.shards) / "manifest.json").exists()
+        return (Path(spec.data.shards) / MANIFEST).exists()
     try:
-        return json.loads((study_dir / READY).read_text()).get("digest") == data_digest(spec)
+        return json.loads(folder.data_ready.read_text()).get("digest") == data_digest(spec)
     except (OSError, json.JSONDecodeError):
         return False
 
@@ -48,31 +50,28 @@ def prepare_settings(data: DataSpec, sources: tuple[str, ...], workers: int) -> 
                            workers=workers)
 
 
-def prepare_data(spec: StudySpec, study_dir: Path, *, quiet: bool = False) -> Path:
+def prepare_data(spec: StudySpec, folder: StudyFolder, *, quiet: bool = False) -> Path:
     """Make the study's shards if they are not there yet (printing what synth and prepare wrote);
     returns their folder."""
     if spec.data.shards:
-        if not data_ready(spec, study_dir):
-            raise ConfigError(f"data.shards {spec.data.shards}: no prepared shards there (no manifest.json)")
+        if not data_ready(spec, folder):
+            raise ConfigError(f"data.shards {spec.data.shards}: no prepared shards there (no {MANIFEST})")
         return Path(spec.data.shards)
-    shards = study_dir / DATA_SHARDS
-    if data_ready(spec, study_dir):
-        return shards
-    ready = study_dir / READY
-    if ready.exists():
-        raise MotionscaleError(f"{ready}: the study's data was made from another [data] section; use a new "
-                               f"study folder (or delete {study_dir / 'data'})")
+    if data_ready(spec, folder):
+        return folder.shards
+    if folder.data_ready.exists():
+        raise MotionscaleError(f"{folder.data_ready}: the study's data was made from another [data] section; use a "
+                               f"new study folder (or delete {folder.data})")
     d = spec.data
     workers = d.workers or os.cpu_count() or 1
     sources = d.sources
     if not sources:
-        sumo = study_dir / "data" / "sumo"
-        print(generate_dataset(synth_config(d), sumo, workers=workers, show_progress=not quiet).describe())
-        sources = (str(sumo),)
-    print(prepare(prepare_settings(d, sources, workers), shards, progress=not quiet).describe())
-    with atomic_write(ready, "w") as handle:
-        json.dump({"digest": data_digest(spec), "shards": str(shards)}, handle)
-    return shards
+        print(generate_dataset(synth_config(d), folder.sumo, workers=workers, show_progress=not quiet).describe())
+        sources = (str(folder.sumo),)
+    print(prepare(prepare_settings(d, sources, workers), folder.shards, progress=not quiet).describe())
+    with atomic_write(folder.data_ready, "w") as handle:
+        json.dump({"digest": data_digest(spec), "shards": str(folder.shards)}, handle)
+    return folder.shards
 
 
 def split_sizes(shards: Path) -> tuple[int, int]:

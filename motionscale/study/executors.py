@@ -119,7 +119,7 @@ class LocalExecutor:
                     proc = subprocess.Popen([sys.executable, "-m", "motionscale.study.worker", str(job.run_dir)],
                                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                             env=worker_env(job.threads, gpu), preexec_fn=_die_with_parent)
-                    with open(job.run_dir / "worker.pid", "w") as handle:
+                    with open(RunPaths(job.run_dir).worker_pid, "w") as handle:
                         handle.write(f"{proc.pid}\n")
                     running[proc.pid] = (proc, job, time.perf_counter(), gpu, log)
                     progress.started(job)

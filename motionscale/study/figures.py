@@ -32,7 +32,7 @@ def loss_curves(table: RunsTable) -> tuple[np.ndarray, np.ndarray, np.ndarray] |
             continue
         for line in path.read_text().splitlines():
             record = json.loads(line)
-            if "train_loss" in record and math.isfinite(record["train_loss"]):
+            if record.get("train_loss") is not None and math.isfinite(record["train_loss"]):
                 c.append(record["flops"])
                 y.append(record["train_loss"])
                 ids.append(str(run_id))

@@ -23,6 +23,7 @@ import math
 import numpy as np
 
 from motionscale.data.scene import AGENT_GROUPS
+from motionscale.io import json_safe
 from motionscale.scaling.table import RunsTable
 
 OPEN_LOOP_METRICS = ("min_ade", "wade")
@@ -173,18 +174,6 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
         fits["parametric"] = {"error": str(exc)}
         notes.append(f"parametric fit not made: {exc}")
     fits["warnings"] = notes
-    return _clean(fits), results
+    return json_safe(fits), results
 
 
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value

@@ -7,12 +7,13 @@ Layout::
     widenings.json       sizes added to bands whose vertex fell outside their sizes
     calibration.json     measured seconds per training step per shape and precision
     timing.json          wall time of every `study run` session (data, total) and the load average
-    data/                the shared data, made once: data/shards, data/ready.json (the data spec's digest)
+    data/                the shared data, made once: data/sumo (the synthesised scenarios), data/shards,
+                         data/ready.json (the data spec's digest)
     runs/<id>/           one run folder per planned run (its files: train.run_paths.RunPaths)
     runs.csv, runs.parquet   the runs table (``study collect``)
     report/              ``study report``: report.html, fits.json, figures/
     slurm/               submitit's files, when the slurm executor runs the study
-    inference/, transfer/, ablations/, closedloop/   the follow-up analyses' results
+    inference/, transfer/, ablations/, closedloop/   the follow-up analyses' results (study.analyses)
     .lock                held by the command writing the folder
 
 A folder of runs inside a study (``transfer/``: its own plan.json and runs/) is a
@@ -21,19 +22,16 @@ A folder of runs inside a study (``transfer/``: its own plan.json and runs/) is 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 from motionscale.errors import ConfigError
-from motionscale.io import atomic_write, differing_keys, exclusive_lock, read_json, write_json
+from motionscale.io import atomic_write, differing_keys, exclusive_lock, plain_name, read_json, write_json
 from motionscale.scaling.table import RunsTable, read_runs
-from motionscale.study.plan import PlannedRun, plan_study
+from motionscale.study.plan import PlannedRun, estimate_seconds, plan_study
 from motionscale.study.spec import StudySpec, load_spec
 from motionscale.train.run_paths import RunPaths
-
-ANALYSES = ("inference", "transfer", "ablations", "closedloop")
-"""The follow-up analyses, each with a folder of that name in the study folder."""
-
 
 def read_record(path: Path, default):
     """A JSON record's value, or ``default`` when the file is absent (a damaged one is a
@@ -54,27 +52,30 @@ class StudyFolder:
         self.calibration_file = self.root / "calibration.json"
         self.timing_file = self.root / "timing.json"
         self.data = self.root / "data"
+        self.sumo = self.data / "sumo"
         self.shards = self.data / "shards"
         self.data_ready = self.data / "ready.json"
         self.runs_dir = self.root / "runs"
         self.runs_csv = self.root / "runs.csv"
         self.runs_parquet = self.root / "runs.parquet"
         self.report = self.root / "report"
+        self.report_html = self.report / "report.html"
+        self.report_fits = self.report / "fits.json"
+        self.report_figures = self.report / "figures"
         self.slurm = self.root / "slurm"
         self.lock_file = self.root / ".lock"
+        self.inference = self.root / "inference"
+        self.transfer = self.root / "transfer"
+        self.ablations = self.root / "ablations"
+        self.closedloop = self.root / "closedloop"
 
     def __repr__(self) -> str:
         return f"StudyFolder({str(self.root)!r})"
 
-    def analysis(self, name: str) -> Path:
-        """The folder of the follow-up analysis ``name`` (one of :data:`ANALYSES`)."""
-        if name not in ANALYSES:
-            raise ValueError(f"unknown analysis {name!r} (known: {', '.join(ANALYSES)})")
-        return self.root / name
-
     def run(self, run_id: str) -> RunPaths:
-        """The files of run ``run_id``'s folder, ``runs/<id>/``."""
-        return RunPaths(self.runs_dir / run_id)
+        """The files of run ``run_id``'s folder, ``runs/<id>/``; an id that is not a plain name
+        (a tampered plan or runs table: ``..``, a separator, an absolute path) is refused."""
+        return RunPaths(self.runs_dir / plain_name(run_id, "run id", path=self.plan_file))
 
     def spec(self) -> StudySpec:
         """The spec recorded in the folder."""
@@ -134,6 +135,27 @@ class StudyFolder:
     def run_states(self, runs: list[PlannedRun]) -> dict[str, str]:
         """:meth:`run_state` of each run, by id."""
         return {r.id: self.run_state(r) for r in runs}
+
+    def measured_factor(self, runs: list[PlannedRun], timings: dict[str, dict[str, float]],
+                        validation_examples: int | None, batch: int) -> tuple[float, int] | None:
+        """``(measured / estimated training time, runs)`` over the finished ``runs`` of the folder:
+        the bare calibrated step leaves out the loader, the loss bookkeeping and logging, which
+        this ratio brings back into later estimates. None before any run has finished."""
+        measured = estimated = 0.0
+        count = 0
+        for run in runs:
+            paths = self.run(run.id)
+            try:
+                summary = json.loads(paths.summary.read_text())
+                precision = json.loads(paths.job.read_text())["train"]["precision"]
+            except (OSError, ValueError, KeyError):
+                continue
+            estimate = estimate_seconds(run, timings, precision, validation_examples, batch)
+            if estimate:
+                measured += summary["wall_time_s"]
+                estimated += estimate
+                count += 1
+        return (measured / estimated, count) if estimated else None
 
     def lock(self):
         """Hold the folder's lock (:func:`motionscale.io.exclusive_lock`): a second command

@@ -1,16 +1,44 @@
-"""The study report's HTML page, and the building blocks every report section uses: numbers and
-table cells formatted one way, tables, figures embedded as data URIs (the page stays one
-self-contained file)."""
+"""The study report's HTML page, and the building blocks every report section uses: what a
+section is (:class:`ReportSection`), numbers and table cells formatted one way, tables, figures
+embedded as data URIs (the page stays one self-contained file)."""
 
 from __future__ import annotations
 
 import base64
 import html
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from motionscale.errors import ConfigError
 from motionscale.scaling.table import COMPUTE_FROM_COLUMN, RunsTable
-from motionscale.study.sections import ReportSection
+
+
+@dataclass(frozen=True)
+class ReportSection:
+    """One follow-up analysis' part of the report (:mod:`motionscale.study.analyses`): a heading,
+    its HTML body (tables, text), the figures to embed after the body, and the numbers that go
+    into ``fits.json`` under ``sections.<key>``."""
+
+    key: str
+    title: str
+    body_html: str
+    figures: tuple[Path, ...] = ()
+    captions: dict[str, str] = field(default_factory=dict)
+    """Figure file stem -> caption."""
+    fits: dict = field(default_factory=dict)
+
+
+FIGURE_FORMATS = ("png", "svg", "pdf")
+"""The formats the report's figures may be written in."""
+
+
+def check_formats(formats: tuple[str, ...]) -> None:
+    """Refuse figure ``formats`` without png (the page embeds the PNGs) or with a format other
+    than :data:`FIGURE_FORMATS`."""
+    if "png" not in formats or any(f not in FIGURE_FORMATS for f in formats):
+        raise ConfigError(f"--formats must include png (embedded in the page) and only png, svg, pdf; "
+                          f"got {','.join(formats)}")
 
 
 def number(value, fmt: str = ".4g") -> str:
@@ -62,7 +90,7 @@ def render_html(fits: dict, figures: list[Path], captions: dict[str, str], table
                 title: str, sections: list[ReportSection] = ()) -> str:
     """The self-contained page: headline exponents, warnings, band tables, figures (PNG embedded
     as data URIs, ``captions`` by file stem), group and open-loop fits, optimal sizes, parametric
-    fit, the follow-up analyses' sections (``study.sections``), runs table, spec."""
+    fit, the follow-up analyses' sections (``study.analyses``), runs table, spec."""
     parts = [f"<h1>{html.escape(title)}</h1>",
              f"<p>{fits['runs_finished']} of {fits['runs_total']} runs finished. Compute C: "
              f"{html.escape(_convention(fits['compute_convention']))}. Errors are 1σ; figure bands are ±3σ "

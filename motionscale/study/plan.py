@@ -18,10 +18,6 @@ from typing import Any
 
 from motionscale.study.spec import StudySpec
 
-RUNS_DIR = "runs"
-DATA_SHARDS = "data/shards"
-
-
 @dataclass(frozen=True)
 class PlannedRun:
     """One training run of the study."""
@@ -44,14 +40,14 @@ class PlannedRun:
     train: dict[str, Any] = field(repr=False)
     """TrainConfig fields except ``data``, ``out`` and ``threads`` (filled at run time)."""
     variant: str = ""
-    """The data variant it trains on: "" the study's data; e.g. ``no-av`` (study.transfer)."""
+    """The data variant it trains on: "" the study's data; e.g. ``no-av`` (study.analyses.transfer)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
         return asdict(self)
 
 
-def example_config(spec: StudySpec):
+def study_example_config(spec: StudySpec):
     """The ExampleConfig of the study's examples: that of ``data.shards`` when given (their scene
     inputs set E and so every run's steps), else the one the study prepares its data with."""
     from motionscale.examples.config import preset
@@ -67,14 +63,14 @@ def example_config(spec: StudySpec):
     return preset(d.example_preset, **changes)
 
 
-def model_config(examples, layers: int, width: int, heads: int = 0):
-    """The ModelConfig of a ``layers`` x ``width`` model for examples built by ``examples``."""
+def model_config(example_config, layers: int, width: int, heads: int = 0):
+    """The ModelConfig of a ``layers`` x ``width`` model for examples built by ``example_config``."""
     from motionscale.model.config import ModelConfig
     from motionscale.model.inputs import modalities_for
 
-    return ModelConfig(layers=layers, width=width, heads=heads, vocab_size=examples.tokens.vocab_size,
-                       num_agents=examples.num_modeled_agents, num_steps=examples.future_steps,
-                       modalities=modalities_for(examples))
+    return ModelConfig(layers=layers, width=width, heads=heads, vocab_size=example_config.tokens.vocab_size,
+                       num_agents=example_config.num_modeled_agents, num_steps=example_config.future_steps,
+                       modalities=modalities_for(example_config))
 
 
 def params_of(layers: int, width: int) -> int:
@@ -150,17 +146,17 @@ def _train_fields(spec: StudySpec, budget: float, seed: int, layers: int, width:
     }
 
 
-def _steps(spec: StudySpec, examples, budget: float, layers: int, width: int) -> tuple[int, int]:
+def _steps(spec: StudySpec, example_config, budget: float, layers: int, width: int) -> tuple[int, int]:
     """``(train FLOPs per example, planned steps)`` as the trainer plans them."""
     from motionscale.train.config import TrainConfig
     from motionscale.train.trainer import plan_run
 
     plan = plan_run(TrainConfig(layers=layers, width=width, batch=spec.recipe.batch, budget_flops=float(budget)),
-                    model_config(examples, layers, width, spec.grid.heads))
+                    model_config(example_config, layers, width, spec.grid.heads))
     return plan.train_flops_per_example, plan.steps
 
 
-def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]], examples=None,
+def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]], example_config=None,
               reference: int | None = None, variant: str = "") -> list[PlannedRun]:
     """The runs of one budget for ``(layers, width, widening)`` shapes, every seed, on the study's
     data or on its data ``variant``.
@@ -171,8 +167,8 @@ def plan_band(spec: StudySpec, budget: float, shapes: list[tuple[int, int, int]]
     from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER
     from motionscale.train.config import TrainConfig, warmup_for
 
-    examples = examples or example_config(spec)
-    steps_of = {(l, w): _steps(spec, examples, budget, l, w) for l, w, _ in shapes}
+    example_config = example_config or study_example_config(spec)
+    steps_of = {(l, w): _steps(spec, example_config, budget, l, w) for l, w, _ in shapes}
     if reference is None:
         reference = min(steps_of[(l, w)][1] for l, w, k in shapes if k == 0)
     digest = data_digest(spec, variant)
@@ -222,16 +218,16 @@ def widened_shapes(spec: StudySpec, budget: float, existing: list[tuple[int, int
     return out
 
 
-def plan_study(spec: StudySpec, examples=None, widenings: dict[str, list[list[int]]] | None = None) -> list[PlannedRun]:
+def plan_study(spec: StudySpec, example_config=None, widenings: dict[str, list[list[int]]] | None = None) -> list[PlannedRun]:
     """Every run of the study: each budget's window, plus the widenings recorded so far
     (``{str(budget): [[layers, width, widening], ...]}``, written by ``study run``)."""
-    examples = examples or example_config(spec)
+    example_config = example_config or study_example_config(spec)
     runs = []
     for budget in sorted(spec.budgets.flops):
         shapes = window_shapes(spec, budget)
-        reference = min(_steps(spec, examples, budget, l, w)[1] for l, w, _ in shapes)
+        reference = min(_steps(spec, example_config, budget, l, w)[1] for l, w, _ in shapes)
         extra = [tuple(s) for s in (widenings or {}).get(repr(float(budget)), [])]
-        runs += plan_band(spec, budget, shapes + extra, examples, reference)
+        runs += plan_band(spec, budget, shapes + extra, example_config, reference)
     return runs
 
 
@@ -239,7 +235,7 @@ def plan_study(spec: StudySpec, examples=None, widenings: dict[str, list[list[in
 # Calibration: a few measured training steps per shape and precision.
 
 
-def _step_seconds(examples, layers: int, width: int, heads: int, batch: int, threads: int, bf16: bool,
+def _step_seconds(example_config, layers: int, width: int, heads: int, batch: int, threads: int, bf16: bool,
                   min_seconds: float) -> float:
     import torch
 
@@ -250,7 +246,7 @@ def _step_seconds(examples, layers: int, width: int, heads: int, batch: int, thr
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(0)
-    cfg = model_config(examples, layers, width, heads)
+    cfg = model_config(example_config, layers, width, heads)
     model = MotionLM(cfg)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     scene, agents, tokens = dummy_batch(cfg, batch)
@@ -288,7 +284,7 @@ def calibrate(spec: StudySpec, runs: list[PlannedRun], *, threads: int, cache: P
         except json.JSONDecodeError:
             table = {}
     found = table.setdefault(key, {})
-    examples = example_config(spec)
+    example_config = study_example_config(spec)
     wanted = ("fp32", "bf16") if spec.recipe.precision == "auto" else (spec.recipe.precision,)
     changed = False
     for layers, width in sorted({(r.layers, r.width) for r in runs}):
@@ -296,7 +292,7 @@ def calibrate(spec: StudySpec, runs: list[PlannedRun], *, threads: int, cache: P
         for precision in wanted:
             if precision in found.get(shape, {}) or device != "cpu":
                 continue
-            seconds = _step_seconds(examples, layers, width, spec.grid.heads, spec.recipe.batch, threads,
+            seconds = _step_seconds(example_config, layers, width, spec.grid.heads, spec.recipe.batch, threads,
                                     precision == "bf16", min_seconds)
             found.setdefault(shape, {})[precision] = seconds
             changed = True
@@ -341,7 +337,7 @@ def estimated_unique_examples(spec: StudySpec) -> tuple[int, int] | None:
     d = spec.data
     if d.shards or d.sources:
         return None
-    ex = example_config(spec)
+    ex = study_example_config(spec)
     steps = round(d.synth_segment_seconds * ex.scene_steps_per_second)
     span = steps - 1 - (ex.history_steps - 1) - ex.future_span
     if span < 0:
@@ -350,25 +346,3 @@ def estimated_unique_examples(spec: StudySpec) -> tuple[int, int] | None:
     total = windows * d.synth_scenarios
     val = round(total * d.val_fraction)
     return total - val, val
-
-
-def measured_factor(study_dir: Path, runs: list[PlannedRun], timings: dict[str, dict[str, float]],
-                    validation_examples: int | None, batch: int) -> tuple[float, int] | None:
-    """``(measured / estimated training time, runs)`` over the finished runs of a study folder: the
-    bare calibrated step leaves out the loader, the loss bookkeeping and logging, which this ratio
-    brings back into later estimates. None before any run has finished."""
-    measured = estimated = 0.0
-    count = 0
-    for run in runs:
-        root = study_dir / RUNS_DIR / run.id
-        try:
-            summary = json.loads((root / "summary.json").read_text())
-            precision = json.loads((root / "job.json").read_text())["train"]["precision"]
-        except (OSError, ValueError, KeyError):
-            continue
-        estimate = estimate_seconds(run, timings, precision, validation_examples, batch)
-        if estimate:
-            measured += summary["wall_time_s"]
-            estimated += estimate
-            count += 1
-    return (measured / estimated, count) if estimated else None

@@ -1,7 +1,7 @@
 """``study report``: a study's runs table fitted (:mod:`~motionscale.study.fits`), drawn
 (:mod:`~motionscale.study.figures`) and written as one self-contained page
 (:mod:`~motionscale.study.page`) with the follow-up analyses' sections
-(:mod:`~motionscale.study.sections`), in the study folder's ``report/``: ``report.html``,
+(:mod:`~motionscale.study.analyses`), in the study folder's ``report/``: ``report.html``,
 ``fits.json`` and ``figures/`` (PNG and SVG).
 """
 
@@ -11,12 +11,12 @@ import json
 
 from motionscale.errors import ConfigError
 from motionscale.io import atomic_write
+from motionscale.study.analyses import collect_sections
 from motionscale.study.collect import collect_study
 from motionscale.study.figures import FIGURE_CAPTIONS, write_figures
 from motionscale.study.fits import analyse
 from motionscale.study.folder import StudyFolder
-from motionscale.study.page import render_html
-from motionscale.study.sections import collect_sections
+from motionscale.study.page import check_formats, render_html
 
 
 def write_report(folder: StudyFolder, *, bootstrap: int = 200, formats=("png", "svg")) -> dict:
@@ -26,22 +26,18 @@ def write_report(folder: StudyFolder, *, bootstrap: int = 200, formats=("png", "
         if not folder.plan_file.exists():
             raise ConfigError(f"{folder.root}: no runs.csv and no plan.json (run `motionscale study run` first)")
         collect_study(folder)
-    if any(f not in ("png", "svg", "pdf") for f in formats) or "png" not in formats:
-        raise ConfigError(f"--formats must include png (embedded in the page) and only png, svg, pdf; "
-                          f"got {','.join(formats)}")
+    check_formats(tuple(formats))
     table = folder.runs_table()
     fits, results = analyse(table, bootstrap=bootstrap)
-    figures_dir = folder.report / "figures"
-    figures = write_figures(results, table, figures_dir, formats)
-    sections = collect_sections(folder.root, figures_dir, tuple(formats))
+    figures = write_figures(results, table, folder.report_figures, formats)
+    sections = collect_sections(folder, folder.report_figures, tuple(formats))
     fits["sections"] = {section.key: section.fits for section in sections}
     spec_text = folder.spec_file.read_text() if folder.spec_file.exists() else "(no spec.toml in the study folder)"
     title = f"Scaling study report: {folder.root.resolve().name}"
-    html_path, fits_path = folder.report / "report.html", folder.report / "fits.json"
-    with atomic_write(fits_path, "w") as handle:
+    with atomic_write(folder.report_fits, "w") as handle:
         json.dump(fits, handle, indent=1)
-    with atomic_write(html_path, "w") as handle:
+    with atomic_write(folder.report_html, "w") as handle:
         handle.write(render_html(fits, figures, FIGURE_CAPTIONS, table, spec_text, title, sections))
     figures = figures + [p for section in sections for p in section.figures]
-    return {"html": str(html_path), "fits": str(fits_path), "figures": [str(p) for p in figures],
-            "figures_dir": str(figures_dir), "warnings": fits["warnings"]}
+    return {"html": str(folder.report_html), "fits": str(folder.report_fits), "figures": [str(p) for p in figures],
+            "figures_dir": str(folder.report_figures), "warnings": fits["warnings"]}

@@ -100,11 +100,12 @@ def pending_runs(runs: list[PlannedRun], states: dict[str, str], retry_failed: b
 
 
 def execute_runs(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], states: dict[str, str], shards: Path,
-                 runner, *, threads: int, device: str, validation: int, calibration: Path, retry_failed: bool,
+                 executor, *, threads: int, device: str, validation: int, calibration: Path, retry_failed: bool,
                  quiet: bool) -> None:
     """Calibrate and execute the :func:`pending_runs` of ``runs`` (``states``: their
     :meth:`~StudyFolder.run_states` in ``folder``) on ``shards``, in the folder's ``runs/<id>``,
-    with a progress line over all of ``runs``."""
+    by ``executor`` (:func:`~motionscale.study.executors.make_executor`), with a progress line
+    over all of ``runs``."""
     todo = pending_runs(runs, states, retry_failed)
     if not todo:
         return
@@ -117,10 +118,10 @@ def execute_runs(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], s
                          estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
     failed_before = 0 if retry_failed else sum(s == "failed" for s in states.values())
     progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()), failed_before,
-                            getattr(runner, "slots", 1), quiet)
+                            getattr(executor, "slots", 1), quiet)
     progress.queue(jobs)
     progress.show("calibrated; starting")
-    runner.execute(jobs, progress)
+    executor.execute(jobs, progress)
 
 
 def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun]) -> list[str]:
@@ -168,24 +169,25 @@ def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun]) -> list
     return notes
 
 
-def run_study(spec: StudySpec, folder: StudyFolder, *, executor: str | None = None, retry_failed: bool = False,
+def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None = None, retry_failed: bool = False,
               quiet: bool = False, cluster: str | None = None) -> dict:
-    """Execute (or finish) the study in ``folder``; returns the counts and the table paths."""
+    """Execute (or finish) the study in ``folder`` with the executor ``executor_name`` (``local``
+    or ``slurm``; default the spec's); returns the counts and the table paths."""
     from motionscale.study.data import prepare_data, split_sizes
 
-    executor = executor or spec.execution.executor
+    executor_name = executor_name or spec.execution.executor
     with folder.lock():
         started = time.time()
         folder.bind(spec)
         if not quiet:
             print("== data ==", flush=True)
-        shards = prepare_data(spec, folder.root, quiet=quiet)
+        shards = prepare_data(spec, folder, quiet=quiet)
         data_s = time.time() - started
         unique, validation = split_sizes(shards)
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
-        device = "cuda" if _has_cuda() and executor == "local" else "cpu"
-        runner = make_executor(executor, spec, folder, threads=threads, cluster=cluster)
-        slots = getattr(runner, "slots", 1)
+        device = "cuda" if _has_cuda() and executor_name == "local" else "cpu"
+        executor = make_executor(executor_name, spec, folder, threads=threads, cluster=cluster)
+        slots = getattr(executor, "slots", 1)
         notes: list[str] = []
         rounds = 0
         while True:
@@ -201,7 +203,7 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor: str | None = No
             if not quiet:
                 print(f"== runs (round {rounds + 1}): {len(runs)} planned, {sum(s == 'done' for s in states.values())} "
                       f"done, {len(todo)} to run ==", flush=True)
-            execute_runs(spec, folder, runs, states, shards, runner, threads=threads, device=device,
+            execute_runs(spec, folder, runs, states, shards, executor, threads=threads, device=device,
                          validation=validation, calibration=folder.calibration_file, retry_failed=retry_failed,
                          quiet=quiet)
             rounds += 1
@@ -215,7 +217,7 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor: str | None = No
         table = collect_study(folder)
         sessions = read_record(folder.timing_file, [])
         sessions.append({"started": started, "total_s": time.time() - started, "data_s": data_s, "rounds": rounds,
-                         "executor": executor, "parallel_runs": slots, "threads_per_run": threads,
+                         "executor": executor_name, "parallel_runs": slots, "threads_per_run": threads,
                          "cpu_count": os.cpu_count(), "load_average_at_end": list(os.getloadavg())})
         write_json(folder.timing_file, sessions)
     final = folder.run_states(folder.current_plan(spec))

@@ -11,12 +11,10 @@ exit status is 1; the study records it and goes on.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 import time
 import traceback
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from motionscale.train.run_paths import RunPaths
@@ -38,29 +36,26 @@ def evaluation_settings(paths: RunPaths, job: dict) -> EvaluationSettings:
                               plot_examples=e["plot_examples"])
 
 
-def run_job(run_dir: str | os.PathLike) -> dict:
-    """Train and evaluate the run in ``run_dir`` to completion; returns its summary."""
+def run_job(paths: RunPaths) -> dict:
+    """Train and evaluate the run of the folder ``paths`` to completion; returns its summary."""
     from motionscale.evaluate.report import format_report
     from motionscale.evaluate.run import evaluate
     from motionscale.train.config import from_dict
-    from motionscale.train.checkpoint import RunDirectory
     from motionscale.train.runtime import is_main_process
     from motionscale.train.trainer import train
 
-    paths = RunPaths(run_dir)
     job = json.loads(paths.job.read_text())
     config = from_dict(job["train"], source=str(paths.job))
-    run = RunDirectory(paths.root)
     paths.error.unlink(missing_ok=True)
-    if not run.summary.exists():
-        resume = run.checkpoint.exists()
+    if not paths.summary.exists():
+        resume = paths.checkpoint.exists()
         if not resume:
             # Killed before its first checkpoint: what it logged is not part of any resumable state.
-            run.metrics.unlink(missing_ok=True)
-            shutil.rmtree(run.tensorboard, ignore_errors=True)
-            run.config.unlink(missing_ok=True)
+            paths.metrics.unlink(missing_ok=True)
+            shutil.rmtree(paths.tensorboard, ignore_errors=True)
+            paths.config.unlink(missing_ok=True)
         train(config, resume=resume, progress=False)
-    summary = json.loads(run.summary.read_text())
+    summary = json.loads(paths.summary.read_text())
     if job.get("evaluate") and is_main_process() and not paths.evaluation.exists():
         started = time.perf_counter()
         print(format_report(evaluate(evaluation_settings(paths, job))))  # the run's log keeps the table
@@ -69,12 +64,12 @@ def run_job(run_dir: str | os.PathLike) -> dict:
     return summary
 
 
-def record_error(run_dir: Path, exc: BaseException) -> None:
-    """Write ``error.json`` (one-line message and the traceback's tail)."""
+def record_error(paths: RunPaths, exc: BaseException) -> None:
+    """Write the run's ``error.json`` (one-line message and the traceback's tail)."""
     from motionscale.io import atomic_write
 
     message = f"{type(exc).__name__}: {exc}".splitlines()[0]
-    with atomic_write(RunPaths(run_dir).error, "w") as handle:
+    with atomic_write(paths.error, "w") as handle:
         json.dump({"error": message, "traceback": traceback.format_exc()[-4000:], "time": time.time()}, handle)
 
 
@@ -84,13 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) != 1:
         print("usage: python -m motionscale.study.worker RUN_DIR", file=sys.stderr)
         return 2
-    run_dir = Path(argv[0])
+    paths = RunPaths(argv[0])
     try:
-        run_job(run_dir)
+        run_job(paths)
     except Exception as exc:  # every failure of a run is recorded; the study decides what follows
-        if run_dir.is_dir():
-            record_error(run_dir, exc)
-        print(f"motionscale study worker: {run_dir}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        if paths.root.is_dir():
+            record_error(paths, exc)
+        print(f"motionscale study worker: {paths.root}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     return 0
 

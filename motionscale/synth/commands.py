@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from motionscale.io import dumps
+
 
 def cmd_synth(args: argparse.Namespace) -> int:
     """Generate (or complete) a sharded SUMO dataset of WOMD Scenario TFRecords."""
@@ -48,13 +50,13 @@ def cmd_stats(args: argparse.Namespace) -> int:
             raise ConfigError(f"--compare takes exactly two datasets A B, got {len(args.paths)} path(s)")
         a, b = (_load_stats(path, args) for path in args.paths)
         if args.json:
-            print(json.dumps({"a": a, "b": b, "distances": compare_stats(a, b)}, indent=2))
+            print(dumps({"a": a, "b": b, "distances": compare_stats(a, b)}))
         else:
             print(format_comparison(a, b, (args.paths[0], args.paths[1])))
         return 0
     future = None if args.future_steps <= 0 else args.future_steps
     stats = dataset_stats(read_scenes(args.paths, skip_corrupt=args.skip_corrupt), future_steps=future)
-    print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
+    print(dumps(stats) if args.json else format_stats(stats))
     return 0
 
 

@@ -39,6 +39,10 @@ from motionscale.synth.scenes import (CURRENT_INDEX, SceneConfig, build_tracks, 
 from motionscale.synth.simulate import STEP_SECONDS, simulate
 
 
+MAX_SEGMENT_SECONDS = 3600.0
+"""Longest scenario ``data synth`` records: an hour at 10 Hz (36 000 steps), 400 times WOMD's 9.1 s."""
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """Settings of a generated dataset; every field is recorded in the manifest. The ``dataset``
@@ -69,7 +73,16 @@ class SynthConfig:
         if self.levers and self.preset != "urban":
             raise ConfigError(f"levers ({', '.join(n for n, _ in self.levers)}) apply to the urban preset only, "
                               f"not {self.preset!r}")
-        urban_levers(self.levers)  # unknown names fail here, before any simulation
+        urban_levers(self.levers)  # unknown names and bad values fail here, before any simulation
+        for name in ("segment_seconds", "radius"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"{name} must be a finite number, got {value!r}")
+        if self.segment_seconds > MAX_SEGMENT_SECONDS:
+            raise ConfigError(f"segment_seconds must be at most {MAX_SEGMENT_SECONDS:g} (one simulation run records "
+                              f"segments_per_run of them), got {self.segment_seconds}")
+        if not self.radius > 0:
+            raise ConfigError(f"radius must be > 0, got {self.radius}")
         if self.num_steps < CURRENT_INDEX + 2:
             raise ConfigError(f"segment_seconds must be >= {(CURRENT_INDEX + 2) * STEP_SECONDS:.1f} "
                               f"(history of {CURRENT_INDEX + 1} steps plus a future), got {self.segment_seconds}")

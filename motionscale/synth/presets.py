@@ -20,6 +20,7 @@ A :class:`RunParams` is everything one simulation run needs, drawn from a preset
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -155,8 +156,6 @@ def parse_lever(text: str) -> tuple[str, object]:
             value: object = raw.lower() in ("true", "1")
         elif isinstance(default, tuple):
             low, high = (float(v) for v in raw.split(","))
-            if low > high:
-                raise ValueError(raw)
             value = (low, high)
         elif isinstance(default, int):
             value = int(raw)
@@ -165,14 +164,30 @@ def parse_lever(text: str) -> tuple[str, object]:
     except ValueError:
         kind = "LOW,HIGH" if isinstance(default, tuple) else type(default).__name__
         raise ConfigError(f"--set {name}: {raw!r} is not a {kind} value") from None
+    _check_lever(name, value)
     return name, value
 
 
 def _check_lever(name: str, value: object) -> None:
-    """Range check of one lever value: nothing negative; shares and occupancies at most 1."""
-    values = value if isinstance(value, tuple) else (value,)
-    if any(not isinstance(v, bool) and v < 0 for v in values):
+    """Check of one lever value: of the lever's kind (a bool, an int, a number, a ``(low, high)``
+    range with ``low <= high``), finite and not negative; shares and occupancies at most 1."""
+    default = getattr(UrbanLevers(), name)
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"lever {name}: {value!r} is not a bool value")
+        return
+    ranged = isinstance(default, tuple)
+    values = value if ranged and isinstance(value, tuple) else (value,)
+    if (ranged and len(values) != 2) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values) \
+            or (isinstance(default, int) and not isinstance(value, int)):
+        kind = "LOW,HIGH" if ranged else type(default).__name__
+        raise ConfigError(f"lever {name}: {value!r} is not a {kind} value")
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"lever {name}: {value!r} must be finite")
+    if any(v < 0 for v in values):
         raise ConfigError(f"lever {name}: {value!r} must not be negative")
+    if ranged and values[0] > values[1]:
+        raise ConfigError(f"lever {name}: {value!r} is not a LOW,HIGH range (LOW is above HIGH)")
     if (name.endswith("_share") or name == "parking_occupancy") and any(v > 1 for v in values):
         raise ConfigError(f"lever {name}: {value!r} is a share, at most 1")
 

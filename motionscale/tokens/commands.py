@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
+
+from motionscale.io import dumps
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -28,15 +29,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_check(args: argparse.Namespace) -> int:
     """Run ``tokens check``: print the reconstruction report."""
-    from motionscale.data.sources import read_scenes
+    from motionscale.cliargs import report_skipped
+    from motionscale.data.sources import ReadStats, read_scenes
     from motionscale.examples.config import preset
     from motionscale.tokens.check import check_scenes
 
     config = preset(args.preset)
-    scenes = read_scenes(args.paths, skip_corrupt=args.skip_corrupt)
+    stats = ReadStats()
+    scenes = read_scenes(args.paths, skip_corrupt=args.skip_corrupt, stats=stats)
     report = check_scenes(scenes, config.tokens, config.future_steps, config.scene_steps_per_second)
+    report_skipped(stats)
     if args.json:
-        print(json.dumps(report))
+        print(dumps(report, indent=None))
         return 0
     print(f"{report['agents']} agents in {report['scenes']} scenes, {config.future_steps} tokens "
           f"at {config.tokens.steps_per_second:g} Hz (preset {config.name})")

@@ -4,9 +4,17 @@ The run folder's files are named in :mod:`motionscale.train.run_paths`; ``.lock`
 process training the run.
 
 The checkpoint stores model, optimiser, loader position, RNG state, the loss window, the last
-logged losses and a copy of the settings that decide the result. Reading a run compares that copy
-with config.json, so an edited config (token bins, model size, budget) is refused by field name
-instead of silently giving other numbers.
+logged losses, a copy of the settings that decide the result and the record of the data trained
+on (:func:`data_record`). Reading a run compares that copy with config.json, so an edited config
+(token bins, model size, budget) is refused by field name instead of silently giving other
+numbers; resuming compares the data record with the shards found now (:func:`check_data`).
+
+A checkpoint holds tensors and plain values only (dicts, lists, tuples, strings, numbers; numpy's
+RNG state is saved as its parts, :func:`~motionscale.train.runtime.rng_state`) and is read with
+``torch.load(weights_only=True)``, which builds nothing but those: a file that asks for any other
+object (a pickle whose ``__reduce__`` would run code) is refused before anything in it runs. The
+one allow-list, :func:`legacy_globals`, is numpy's array reconstruction, which checkpoints written
+before the RNG state was kept as plain values need for numpy's key array.
 """
 
 from __future__ import annotations
@@ -14,6 +22,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
+import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +32,7 @@ from typing import Any
 import torch
 
 from motionscale.errors import MotionscaleError
-from motionscale.io import atomic_write, read_json
+from motionscale.io import atomic_write, dumps, read_json
 from motionscale.model.config import ModalitySpec, ModelConfig
 from motionscale.train.config import TrainConfig, from_dict
 from motionscale.train.events import EventWriter
@@ -47,11 +58,17 @@ class RunDirectory(RunPaths):
 
     def load_checkpoint(self, device: str | torch.device = "cpu") -> dict[str, Any]:
         """The checkpoint, or one line saying why it cannot be used (missing, empty, truncated,
-        not a checkpoint, settings differing from config.json)."""
+        not a checkpoint, asking to build objects other than tensors and plain data, settings
+        differing from config.json)."""
         if not self.checkpoint.exists():
             raise MotionscaleError(f"{self.root}: no checkpoint")
         try:
-            state = torch.load(self.checkpoint, map_location=device, weights_only=False)
+            with warnings.catch_warnings(), torch.serialization.safe_globals(legacy_globals()):
+                warnings.simplefilter("ignore")  # torch warns about the pickle protocol of foreign files
+                state = torch.load(self.checkpoint, map_location=device, weights_only=True)
+        except pickle.UnpicklingError as exc:
+            raise MotionscaleError(f"{self.checkpoint}: refused: {refusal_reason(str(exc))}; a checkpoint holds "
+                                   "tensors and plain data only") from None
         except Exception as exc:  # torch raises several types for damaged files
             raise MotionscaleError(f"{self.checkpoint}: not a readable checkpoint ({type(exc).__name__}: "
                                    f"{str(exc).splitlines()[0] if str(exc) else 'empty or truncated'})") from None
@@ -76,6 +93,27 @@ class RunDirectory(RunPaths):
             handle.write("".join(k + "\n" for k in kept))
 
 
+def legacy_globals() -> list:
+    """The one allow-list of checkpoint loading: numpy's array reconstruction (under the names
+    numpy 2 and numpy 1 pickle it by), for the numpy RNG key array of checkpoints written before
+    it was a tensor."""
+    import numpy as np
+
+    reconstruct = np._core.multiarray._reconstruct
+    return [reconstruct, (reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype,
+            type(np.dtype(np.uint32))]
+
+
+def refusal_reason(message: str) -> str:
+    """What a weights-only load refused, from torch's message: the global or class a file asked
+    for (what unpickling it would have run or built), else the pickle instruction it does not allow."""
+    found = re.search(r"GLOBAL ([\w.]+)|but got <class '([\w.]+)'>", message)
+    if found:
+        return f"loading it would run or build {found.group(1) or found.group(2)}"
+    detail = message.partition("WeightsUnpickler error:")[2].strip().split("\n")[0]
+    return f"not a plain-data pickle ({detail or 'weights-only loading failed'})"
+
+
 class MetricsLog:
     """Appends JSON lines and TensorBoard scalars (rank 0 only)."""
 
@@ -85,7 +123,7 @@ class MetricsLog:
 
     def log(self, record: dict[str, Any]) -> None:
         """Write one record (must hold ``step``)."""
-        self._file.write(json.dumps(record) + "\n")
+        self._file.write(dumps(record, indent=None) + "\n")
         self._file.flush()
         scalars = {k: v for k, v in record.items() if isinstance(v, (int, float)) and k != "step"}
         self._events.scalars(record["step"], scalars)
@@ -146,6 +184,46 @@ def check_settings(checkpointed: dict[str, Any], current: dict[str, Any], config
     difference = _first_difference(checkpointed, current, "")
     raise MotionscaleError(f"{config_path}: the run's settings were changed after it started ({difference}); "
                            "restore them, or start a new run")
+
+
+DATA_FINGERPRINT = ("sources", "config_hash", "shards", "index")
+"""The entries of :func:`data_record` that identify the data (the folder's path may change)."""
+
+
+def data_record(shards, given: str) -> dict[str, Any]:
+    """Which data a run trains on, for config.json and the checkpoint: the shards folder (absolute,
+    and as given), the sources they were prepared from, the example config's hash, a hash of the
+    shard list (file names, example counts, byte sizes) and the index file's digest. Cheap: the
+    index is read, no shard is."""
+    from motionscale.shards.store import INDEX
+
+    listing = [[entry["file"], entry["count"], os.path.getsize(path)]
+               for entry, path in zip(shards.manifest["shards"], shards.shard_files)]
+    with open(shards.root / INDEX, "rb") as handle:
+        index = hashlib.file_digest(handle, "sha256").hexdigest()
+    return {"path": os.path.abspath(shards.root), "given": given, "sources": list(shards.manifest.get("sources", [])),
+            "config_hash": shards.config_hash,
+            "shards": hashlib.sha256(json.dumps(listing).encode()).hexdigest(), "index": index}
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def check_data(recorded: dict[str, Any] | None, current: dict[str, Any], run: RunDirectory) -> str | None:
+    """Refuse to resume ``run`` on other data than its checkpoint's record (:func:`data_record`),
+    naming the shards folder and the entries that differ; a checkpoint without a record (written
+    before records were kept) resumes, and the warning saying so is returned."""
+    if recorded is None:
+        return (f"{run.checkpoint} does not record which data the run trained on (written by an older version); "
+                f"resuming on {current['path']} unchecked")
+    differs = [f"{name}: checkpoint {_short(recorded.get(name))}, now {_short(current[name])}"
+               for name in DATA_FINGERPRINT if recorded.get(name) != current[name]]
+    if differs:
+        raise MotionscaleError(f"{current['path']}: not the shards the run {run.root} trained on (from "
+                               f"{recorded.get('path')}): {'; '.join(differs)}; restore them, or train a new run")
+    return None
 
 
 @dataclass(frozen=True)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from motionscale.cliargs import add_settings_arguments
+from motionscale.io import dumps
 from motionscale.train.config import SECTIONS, TrainConfig
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -33,7 +33,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise ConfigError("train.data is required (--data SHARDS or data = ... in the config file)")
     summary = train(config, resume=bool(args.resume), progress=not args.quiet)
     if is_main_process():
-        print(json.dumps(summary, indent=2))
+        print(dumps(summary))
     return 0
 
 

@@ -15,6 +15,7 @@ checkpoint's reading and writing on top of it).
     plots/               pictures of predicted modes of that evaluation
     error.json           why a study run failed (message and traceback tail)
     log.txt              a study run's stdout and stderr
+    worker.pid           the process id of a study run's local worker
 """
 
 from __future__ import annotations
@@ -39,3 +40,4 @@ class RunPaths:
         self.plots = self.root / "plots"
         self.error = self.root / "error.json"
         self.log = self.root / "log.txt"
+        self.worker_pid = self.root / "worker.pid"

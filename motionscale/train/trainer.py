@@ -12,7 +12,7 @@ and the loss window and drops metric lines past the checkpoint, so a run killed 
 resumed writes the same metrics.jsonl as one never interrupted (bitwise on CPU with fixed threads,
 the throughput field aside); resuming a finished run changes nothing; SIGINT / SIGTERM save a
 checkpoint at the next step boundary before leaving; settings changed after the start are
-refused by name. Under ``torchrun`` the global batch is split across ranks (gloo on CPU, NCCL on
+refused by name, and so are shards other than those the run trained on. Under ``torchrun`` the global batch is split across ranks (gloo on CPU, NCCL on
 GPU); losses are summed over valid tokens and all-reduced before dividing, so K ranks compute what
 one would.
 """
@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import random
 import signal
+import sys
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -33,14 +35,16 @@ import torch
 
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.io import exclusive_lock, read_json, write_json
-from motionscale.model.accounting import TRAIN_FLOPS_MULTIPLIER, count_parameters, forward_flops_formula, params_formula
+from motionscale.model.accounting import (TRAIN_FLOPS_MULTIPLIER, check_memory, count_parameters, forward_flops_formula,
+                                          params_formula)
 from motionscale.model.config import ModelConfig
 from motionscale.model.inputs import model_config_for, modality_names, to_model_batch
 from motionscale.model.motionlm import MotionLM
 from motionscale.shards.store import METRES_PER_MILE, target_metres
-from motionscale.train.checkpoint import MetricsLog, RunDirectory, run_settings
+from motionscale.train.checkpoint import MetricsLog, RunDirectory, check_data, data_record, run_settings
 from motionscale.train.config import WARMUP_RULE, TrainConfig, warmup_for
-from motionscale.train.runtime import Distributed, rng_state, set_rng_state, setup_distributed, stop_on_signals
+from motionscale.train.runtime import (Distributed, autocast, rng_state, set_rng_state, setup_distributed,
+                                       stop_on_signals)
 from motionscale.train.schedule import learning_rate
 from motionscale.train.step import Every, LossWindow, train_step, validation_loss
 
@@ -98,6 +102,9 @@ class _Run:
         from motionscale.shards.loader import ShardLoader
 
         self.started = time.perf_counter()
+        given = config.data
+        # Resolved once: config.json names shards that a resume finds from any working directory.
+        config = config.replace(data=os.path.abspath(config.data)) if config.data else config
         self.config, self.run, self.dist = config, run, dist_info
         if config.threads:
             torch.set_num_threads(config.threads)
@@ -118,9 +125,13 @@ class _Run:
                                              layers=config.layers, width=config.width, heads=config.heads,
                                              latent_queries=config.latent_queries, input_scaling=config.input_scaling)
         self.plan = plan_run(config, self.model_config)
+        # Refused by its estimate before anything is allocated, not by the kernel's OOM killer mid-build.
+        check_memory(self.model_config, batch=local_batch, training=True, device=dist_info.device,
+                     bf16=isinstance(autocast(config.precision, dist_info.device), torch.autocast), what="train")
         self.saved = {"train": config.to_dict(), "examples": self.shards.manifest["config"],
                       "examples_config_hash": self.shards.config_hash,
                       "model": dataclasses.asdict(self.model_config), "plan": self.plan.__dict__}
+        self.saved["data"] = data_record(self.shards, given)
 
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
@@ -136,6 +147,7 @@ class _Run:
                                       rank=dist_info.rank, world_size=dist_info.world_size,
                                       num_workers=config.num_workers, shuffle=False, remainder="pad")
         self.step, self.wall_before, self.finished_before = 0, 0.0, False
+        self.checkpoint_step: int | None = None  # the step of the checkpoint on disk
         self.window = LossWindow()
         # Metres travelled by the modeled targets of the examples seen (this rank's share):
         # demonstrated (the AV's own driving) and observed (everyone else's), for transfer studies.
@@ -177,6 +189,9 @@ class _Run:
         state = self.run.load_checkpoint(self.dist.device)
         # The data and sizes as found now must also be those the checkpoint was trained with.
         check_settings(state["settings"], run_settings(self.saved), self.run.config)
+        warning = check_data(state.get("data"), self.saved["data"], self.run)
+        if warning and self.dist.is_main:
+            print(f"motionscale: warning: {warning}", file=sys.stderr)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.train_loader.load_state_dict(state["loader"])
@@ -184,6 +199,7 @@ class _Run:
         self.window.load_state_dict(state["window"])
         self.metres = dict(state["metres"])
         self.step, self.wall_before = int(state["step"]), float(state["wall_time_s"])
+        self.checkpoint_step = self.step
         self.finished_before = self.step >= self.plan.steps
         self.last_train, self.last_val = dict(state["last_train"]), dict(state["last_val"])
         self.init_val = dict(state.get("init_val", {}))
@@ -199,8 +215,18 @@ class _Run:
                 "loader": self.train_loader.state_dict(), "rng": rng_state(), "plan": self.plan.__dict__,
                 "window": self.window.state_dict(), "metres": self.metres,
                 "last_train": self.last_train, "last_val": self.last_val,
-                "settings": run_settings(self.saved), "wall_time_s": self._wall(), "init_val": self.init_val})
+                "settings": run_settings(self.saved), "data": self.saved["data"], "wall_time_s": self._wall(),
+                "init_val": self.init_val})
+        self.checkpoint_step = self.step
         self.last_checkpoint = time.perf_counter()
+
+    def _kept_checkpoint(self) -> str:
+        """What a diverged run leaves: the checkpoint file and its step, or that there is none."""
+        if self.checkpoint_step is None or not self.run.checkpoint.exists():
+            return (f"No checkpoint was written; {self.run.root} cannot be resumed: start a new run with a lower "
+                    "peak_lr or a smaller batch")
+        return (f"The last good checkpoint, of step {self.checkpoint_step}, is kept in {self.run.checkpoint}; resuming "
+                "it repeats the same steps: start a new run with a lower peak_lr or a smaller batch")
 
     def _count_miles(self, raw: dict) -> None:
         metres = target_metres(raw)
@@ -251,9 +277,8 @@ class _Run:
                     stats = train_step(net, batch, self.optimizer, lr=lr, grad_clip=config.grad_clip,
                                        precision=config.precision, dist_info=self.dist)
                     if not stats.finite:
-                        raise TrainingDiverged(
-                            f"loss is {float(stats.sums['all'][0])} at step {self.step}; stopped. The last good "
-                            f"checkpoint is kept in {run.checkpoint} (resume it with a lower peak_lr or a smaller batch)")
+                        raise TrainingDiverged(f"loss is {float(stats.sums['all'][0])} at step {self.step}; stopped. "
+                                               f"{self._kept_checkpoint()}")
                     self.step += 1
                     self.window.add(stats, config.batch)
                     if log_due(self.step):

@@ -9,11 +9,14 @@ from motionscale.cliargs import add_read_options, positive_float, report_skipped
 
 def cmd_show(args: argparse.Namespace) -> int:
     """Draw one scenario's bird's-eye view to an image file."""
-    from motionscale.data.sources import ReadStats, read_scenes
-    from motionscale.errors import DataError
+    from motionscale.data.sources import MAX_ABS_VALUE, ReadStats, read_scenes
+    from motionscale.errors import ConfigError, DataError
     from motionscale.errors import check_output_file
     from motionscale.viz.scene_plot import save_scene_plot
 
+    # Coordinates beyond MAX_ABS_VALUE are read as NaN, so no wider view can show anything.
+    if args.radius is not None and args.radius > MAX_ABS_VALUE:
+        raise ConfigError(f"--radius {args.radius:g} is above the widest view, {MAX_ABS_VALUE:g} m")
     check_output_file(args.out, "--out")
     stats = ReadStats()
     chosen = None
@@ -43,12 +46,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def register_data_commands(data_subparsers) -> None:
     """Add ``show`` to the ``motionscale data`` group (``data_subparsers``: its add_subparsers object)."""
+    from motionscale.data.sources import MAX_ABS_VALUE
+
     show = data_subparsers.add_parser("show", help="draw a scenario's bird's-eye view",
                             description="Draw the map, agent boxes at the current step and their past "
                                         "(solid) and future (dashed) tracks coloured by type.")
     add_read_options(show)
     show.add_argument("--scenario", metavar="ID", help="scenario id to draw (default: the first)")
     show.add_argument("--out", required=True, metavar="FILE", help="image file to write (.png, .pdf, .svg)")
-    show.add_argument("--radius", type=positive_float, metavar="M", help="half-width of the view in metres, > 0 (default: fit)")
+    show.add_argument("--radius", type=positive_float, metavar="M",
+                      help=f"half-width of the view in metres, > 0 and at most {MAX_ABS_VALUE:g} (default: fit)")
     show.add_argument("--current-index", type=int, metavar="T", help="draw at this step instead of the scene's current step")
     show.set_defaults(func=cmd_show)

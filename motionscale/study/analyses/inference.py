@@ -1,11 +1,12 @@
 """``study inference``: inference-compute scaling of a study's models (the report's §6).
 
-For chosen finished runs of a study folder, every rollout count R of a sweep (8, 16, ..., 1024 by
-default) is evaluated on the same validation examples by ``motionscale evaluate --rollouts
-8,16,...`` (one sample of the largest R per example, nested prefixes for the others), with K = 6
-modes for every metric as in the report. What it writes under ``DIR/inference/``:
+For chosen finished runs of a study folder (:mod:`~motionscale.study.analyses.selection`), every
+rollout count R of a sweep (8, 16, ..., 1024 by default) is evaluated on the same validation
+examples by :func:`~motionscale.evaluate.run.evaluate` with ``rollouts = (8, 16, ...)`` (one
+sample of the largest R per example, nested prefixes for the others), with K = 6 modes for every
+metric as in the report. What it writes in the folder's ``inference/``:
 
-- ``evaluations/<run id>-<settings key>.json``: each run's evaluate JSON (and ``.txt``, its
+- ``evaluations/<run id>-<settings key>.json``: each run's evaluation report (and ``.txt``, its
   terminal table). A (run, settings) pair already there is not evaluated again, so a rerun only
   evaluates what is missing; the key hashes what changes the numbers (R list, K, examples, seed);
 - ``table.csv``: one row per (run, R) — run, label, layers, width, params N, training compute,
@@ -19,13 +20,8 @@ modes for every metric as in the report. What it writes under ``DIR/inference/``
   crossings of consecutive sizes listed under ``consecutive``;
 - ``figures/``: ``crossovers_<metric>.png`` (metric against inference FLOPs, log x, one curve per
   size, fits and crossings) and ``qualitative_rollouts`` (one validation scene's modes from 16 and
-  from the largest R rollouts of the smallest chosen model, drawn by ``evaluate --plots``);
+  from the largest R rollouts of the smallest chosen model, drawn by the evaluation's plots);
 - ``inference.json``: the settings, the chosen runs and why, the qualitative images.
-
-Which runs: by default the compute-optimal model of each budget, the finished run whose N is
-nearest (in ln N) the band's iso-FLOP vertex of the validation loss (the lowest-loss run where the
-band has no vertex: fewer than 3 runs); or ``runs`` (ids, or ``all``) or ``sizes`` (``LxW``
-shapes) given on the command line.
 """
 
 from __future__ import annotations
@@ -33,20 +29,23 @@ from __future__ import annotations
 import hashlib
 import html
 import json
-import math
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from motionscale.errors import ConfigError, MotionscaleError
-from motionscale.io import atomic_write, read_json, write_json
+from motionscale.io import atomic_write, plain_name, read_json, write_json
+from motionscale.settings import setting
+from motionscale.study.analyses.rows import write_rows
+from motionscale.study.analyses.selection import ChosenRun, RunSelection, select_runs
+from motionscale.study.folder import StudyFolder
+from motionscale.study.page import ReportSection, cell, check_formats, table_html
 
-INFERENCE_DIR = "inference"
 TABLE_CSV = "table.csv"
 CROSSOVERS_JSON = "crossovers.json"
 MANIFEST_JSON = "inference.json"
-DEFAULT_ROLLOUTS = (8, 16, 32, 64, 128, 256, 512, 1024)
+EVALUATIONS_DIR, QUALITATIVE_DIR, FIGURES_DIR = "evaluations", "qualitative", "figures"
 QUALITATIVE_ROLLOUTS = 16
 """The small R of the qualitative figure (the report's 16 vs 1024; the sweep's smallest R when its
 largest is not above 16)."""
@@ -61,17 +60,19 @@ LABELS = {"min_ade": "minADE [m]", "min_fde": "minFDE [m]", "miss_rate_8s": "mis
 
 @dataclass(frozen=True)
 class InferenceSettings:
-    """How each chosen run is evaluated (``motionscale evaluate`` options of the same names)."""
+    """Which runs, and how each is evaluated (the evaluation settings of the same names)."""
 
-    rollouts: tuple[int, ...] = DEFAULT_ROLLOUTS
-    modes: int = 6
-    """K for minADE / minFDE / wADE and for the WOMD metrics (at most 6)."""
-    max_examples: int = 32
-    seed: int = 0
-    batch: int = 8
-    memory_mb: float = 1024.0
-    threads: int = 0
-    device: str = "auto"
+    rollouts: tuple[int, ...] = setting((8, 16, 32, 64, 128, 256, 512, 1024), "rollout counts R, increasing, "
+                                                                              "comma separated")
+    modes: int = setting(6, "modes K for every metric (at most 6, as the report)")
+    max_examples: int = setting(32, "validation examples")
+    seed: int = setting(0, "sampling seed, the same for every run")
+    batch: int = setting(8, "examples per batch")
+    memory_mb: float = setting(1024.0, "memory budget of one sampling call")
+    threads: int = setting(0, "torch CPU threads (0: torch's default)")
+    device: str = setting("auto", "auto, cpu or cuda")
+    formats: tuple[str, ...] = setting(("png", "svg"), "figure formats, comma separated (png and any of svg, pdf)")
+    selection: RunSelection = setting(RunSelection(), "which finished runs", flag=False)
 
     def __post_init__(self) -> None:
         if not self.rollouts or min(self.rollouts) < 1 or list(self.rollouts) != sorted(set(self.rollouts)):
@@ -80,6 +81,7 @@ class InferenceSettings:
             raise ConfigError(f"--modes must be in 1..6 (the WOMD metrics score at most 6), got {self.modes}")
         if self.max_examples < 1:
             raise ConfigError(f"--max-examples must be >= 1, got {self.max_examples}")
+        check_formats(self.formats)
 
     def key(self) -> str:
         """A short hash of the settings that change the numbers (not batch, memory, threads:
@@ -88,114 +90,28 @@ class InferenceSettings:
                   "seed": self.seed, "device": self.device}
         return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:10]
 
+    def recorded(self) -> dict:
+        """The evaluation settings as ``inference.json`` records them, with their :meth:`key`."""
+        values = {name: getattr(self, name) for name in ("modes", "max_examples", "seed", "batch", "memory_mb",
+                                                         "threads", "device")}
+        return {"rollouts": list(self.rollouts), **values, "key": self.key()}
+
 
 @dataclass(frozen=True)
-class ChosenRun:
-    """One finished run of the study chosen for the inference sweep."""
+class InferenceResult:
+    """What :func:`run` wrote and did."""
 
-    id: str
-    label: str
-    layers: int
-    width: int
-    params: int
-    compute: float
-    budget: float
-    run_dir: str
-    data: str
-    """The shards it was trained on; evaluated on their validation split."""
-    reason: str
-
-
-def _finished(study_dir: Path) -> list[dict]:
-    from motionscale.study.collect import study_rows
-    from motionscale.study.folder import StudyFolder
-
-    done = [row for row in study_rows(StudyFolder(study_dir)) if row["status"] == "done"]
-    if not done:
-        raise ConfigError(f"{study_dir}: no finished run (run `motionscale study run` first)")
-    return done
-
-
-def _optimal(done: list[dict]) -> list[tuple[dict, str]]:
-    """Per budget, the run nearest the iso-FLOP vertex of the validation loss in ln N, or the
-    band's lowest-loss run where the vertex is no minimum inside its sizes."""
-    from motionscale.scaling.isoflop import NON_POSITIVE_CURVATURE, VERTEX_OUTSIDE_RANGE, isoflop_from_table
-    from motionscale.scaling.table import RunsTable
-
-    rows = [r for r in done if r.get("loss") is not None and math.isfinite(float(r["loss"]))]
-    if not rows:
-        raise ConfigError("no finished run has a validation loss: cannot find the compute-optimal models")
-    table = RunsTable("study runs", {k: [r[k] for r in rows] for k in ("params", "examples", "compute", "loss", "band")})
-    picks = []
-    for band in isoflop_from_table(table).bands:
-        members = [rows[i] for i in band.rows]
-        # A vertex picks a run only when it is a minimum inside the sizes run: a concave band's
-        # vertex is its worst point, and one beyond the range says the optimum was not bracketed.
-        unbracketed = {NON_POSITIVE_CURVATURE, VERTEX_OUTSIDE_RANGE} & set(band.flags)
-        if band.x_opt is None or unbracketed:
-            best = min(members, key=lambda r: float(r["loss"]))
-            why = "no iso-FLOP vertex" if band.x_opt is None else "no minimum bracketed"
-            picks.append((best, f"lowest validation loss of band C = {band.compute:.3g} ({why}: "
-                                f"{', '.join(band.flags)})"))
-            continue
-        best = min(members, key=lambda r: abs(math.log(float(r["params"]) / band.x_opt)))
-        flags = f"; band flags: {', '.join(band.flags)}" if band.flags else ""
-        picks.append((best, f"nearest the iso-FLOP vertex N_opt = {band.x_opt:.3g} of band C = {band.compute:.3g}"
-                            f"{flags}"))
-    return picks
-
-
-def _shape(text: str) -> tuple[int, int]:
-    try:
-        layers, width = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--sizes: {text!r} is not LAYERSxWIDTH (e.g. 1x24)") from None
-    return layers, width
-
-
-def select_runs(study_dir: Path, runs: list[str] | None = None, sizes: list[str] | None = None) -> list[ChosenRun]:
-    """The chosen finished runs in increasing N: ``runs`` (ids or unique id prefixes, or
-    ``["all"]``), else ``sizes`` (``LxW``, every finished run of that shape), else the
-    compute-optimal run of each budget (module docstring)."""
-    if runs and sizes:
-        raise ConfigError("give --runs or --sizes, not both")
-    done = _finished(study_dir)
-    if runs == ["all"]:
-        picks = [(row, "every finished run (--runs all)") for row in done]
-    elif runs:
-        picks = []
-        for wanted in runs:
-            match = [row for row in done if row["id"].startswith(wanted)]
-            if len(match) != 1:
-                known = ", ".join(row["id"] for row in done)
-                raise ConfigError(f"--runs {wanted}: {'no' if not match else 'more than one'} finished run of "
-                                  f"{study_dir} has that id (finished: {known})")
-            picks.append((match[0], "named with --runs"))
-    elif sizes:
-        picks = []
-        for text in sizes:
-            layers, width = _shape(text)
-            match = [row for row in done if (row["layers"], row["width"]) == (layers, width)]
-            if not match:
-                known = ", ".join(sorted({f"{row['layers']}x{row['width']}" for row in done}))
-                raise ConfigError(f"--sizes {text}: no finished run of {study_dir} has that shape (finished: {known})")
-            picks += [(row, "named with --sizes") for row in match]
-    else:
-        picks = _optimal(done)
-    unique = {row["id"]: (row, reason) for row, reason in picks}
-    chosen = sorted(unique.values(), key=lambda pick: (float(pick[0]["params"]), float(pick[0]["compute"])))
-    shapes = [(row["layers"], row["width"]) for row, _ in chosen]
-    out = []
-    for row, reason in chosen:
-        job = read_json(Path(row["run_dir"]) / "job.json", "the run's job")
-        label = f"L{row['layers']} d{row['width']}"
-        if shapes.count((row["layers"], row["width"])) > 1:
-            label += f" C={float(row['budget_flops']):.2g}"
-        out.append(ChosenRun(id=row["id"], label=label, layers=int(row["layers"]), width=int(row["width"]),
-                             params=int(row["params"]), compute=float(row["compute"]),
-                             budget=float(row["budget_flops"]), run_dir=str(row["run_dir"]),
-                             data=str(job["train"]["data"]), reason=reason))
-    return out
+    table: Path
+    crossovers_json: Path
+    crossovers: dict
+    """Per metric, the crossovers (``crossovers.json``'s ``metrics``)."""
+    figures: tuple[Path, ...]
+    evaluated: tuple[str, ...]
+    """The runs evaluated now."""
+    skipped: tuple[str, ...]
+    """The runs whose evaluation was already there."""
+    rows: int
+    wall_s: float
 
 
 def _evaluate(run: ChosenRun, settings: InferenceSettings, rollouts: tuple[int, ...], max_examples: int,
@@ -233,7 +149,7 @@ def _metric_columns(metrics) -> dict[str, float | None]:
 
 
 def table_rows(run: ChosenRun, evaluation: Path) -> list[dict]:
-    """The (run, R) rows of one sweep's evaluate JSON, in increasing R."""
+    """The (run, R) rows of one sweep's evaluation report, in increasing R."""
     from motionscale.evaluate.results import EvaluationReport
 
     report = EvaluationReport.read(evaluation)
@@ -250,11 +166,11 @@ def table_rows(run: ChosenRun, evaluation: Path) -> list[dict]:
     return rows
 
 
-def find_crossovers(rows: list[dict], order: list[str]) -> tuple[dict, dict]:
+def find_crossovers(rows: list[dict], order: list[str], source: str = TABLE_CSV) -> tuple[dict, dict]:
     """Per metric of :data:`CROSSOVER_METRICS`, the crossovers of the models' curves
-    (``crossovers_from_table``), with the crossings of consecutive models of ``order`` (labels in
-    increasing N) under ``consecutive``: ``(JSON-ready results, fit objects)``; a metric that
-    cannot be fitted gets ``{"error": why}``."""
+    (``crossovers_from_table`` on the table ``source`` names), with the crossings of consecutive
+    models of ``order`` (labels in increasing N) under ``consecutive``: ``(JSON-ready results, fit
+    objects)``; a metric that cannot be fitted gets ``{"error": why}``."""
     from motionscale.scaling.isoloss import crossovers_from_table
     from motionscale.scaling.table import RunsTable
 
@@ -264,8 +180,7 @@ def find_crossovers(rows: list[dict], order: list[str]) -> tuple[dict, dict]:
         if len(order) < 2:
             out[metric] = {"error": "one model: crossovers need at least two sizes"}
             continue
-        table = RunsTable(f"{INFERENCE_DIR}/{TABLE_CSV}", {k: [row.get(k) for row in rows]
-                                                           for k in ("model", "inference_flops", metric)})
+        table = RunsTable(source, {k: [row.get(k) for row in rows] for k in ("model", "inference_flops", metric)})
         try:
             result = crossovers_from_table(table, metric=metric, higher_is_better=higher)
         except (MotionscaleError, ValueError, RuntimeError) as exc:
@@ -283,6 +198,7 @@ def write_figures(results: dict, rows: list[dict], qualitative: dict | None, dir
     """``crossovers_<metric>.png`` per fitted metric (consecutive crossings marked) and the
     ``qualitative_rollouts`` figure in each format; returns the paths."""
     from motionscale.scaling.plots import plot_crossovers
+    from motionscale.viz.figures import image_row
 
     paths = []
     for metric, result in results.items():
@@ -290,91 +206,72 @@ def write_figures(results: dict, rows: list[dict], qualitative: dict | None, dir
         paths += plot_crossovers(result, directory, models=models, x=[row["inference_flops"] for row in rows],
                                  y=[row[metric] for row in rows])
     if qualitative:
-        paths += [_qualitative(qualitative, directory / f"qualitative_rollouts.{fmt}") for fmt in formats]
+        # The two mode pictures (few and many rollouts, same scene, same model) side by side.
+        images = [(f"{rollouts} rollouts -> {qualitative['modes']} modes", image)
+                  for rollouts, image in sorted(qualitative["images"].items(), key=lambda item: int(item[0]))]
+        title = (f"Modes of one validation scene from few and many rollouts of the same model "
+                 f"({qualitative['label']}, N = {qualitative['params']:,}); modes blue-green, ground truth red")
+        paths += [image_row(images, title, directory / f"qualitative_rollouts.{fmt}", panel=(5.5, 5.8))
+                  for fmt in formats]
     return paths
 
 
-def _qualitative(qualitative: dict, path: Path) -> Path:
-    """The two mode pictures (few and many rollouts, same scene, same model) side by side."""
-    from motionscale.viz.figures import pyplot as _pyplot, save_plot as _save
-
-    plt = _pyplot()
-    images = qualitative["images"]
-    fig, axes = plt.subplots(1, len(images), figsize=(5.5 * len(images), 5.8), squeeze=False)
-    for ax, (rollouts, image) in zip(axes[0], sorted(images.items(), key=lambda item: int(item[0]))):
-        ax.imshow(plt.imread(image))
-        ax.set_title(f"{rollouts} rollouts -> {qualitative['modes']} modes", fontsize=10)
-        ax.axis("off")
-    fig.suptitle(f"Modes of one validation scene from few and many rollouts of the same model "
-                 f"({qualitative['label']}, N = {qualitative['params']:,}); modes blue-green, ground truth red",
-                 fontsize=9)
-    return _save(fig, path)
-
-
-def run_inference(study_dir: str | Path, settings: InferenceSettings = InferenceSettings(), *,
-                  runs: list[str] | None = None, sizes: list[str] | None = None,
-                  formats: tuple[str, ...] = ("png", "svg"), progress: bool = True) -> dict:
-    """Evaluate the chosen runs at every R (resumable) and write ``DIR/inference/`` (module
-    docstring); returns ``{"table", "crossovers", "figures", "evaluated", "skipped", "wall_s"}``."""
-    from motionscale.scaling.table import write_runs_csv
-
-    study_dir = Path(study_dir)
-    if "png" not in formats or any(f not in ("png", "svg", "pdf") for f in formats):
-        raise ConfigError(f"--formats must include png and only png, svg, pdf; got {','.join(formats)}")
-    chosen = select_runs(study_dir, runs, sizes)
-    root = study_dir / INFERENCE_DIR
+def run(folder: StudyFolder, settings: InferenceSettings = InferenceSettings(), *,
+        progress: bool = True) -> InferenceResult:
+    """Evaluate the chosen runs at every R (resumable) and write the folder's ``inference/``
+    (module docstring)."""
+    chosen = select_runs(folder, settings.selection)
+    root = folder.inference
     key = settings.key()
     started = time.perf_counter()
     evaluated, skipped, rows = [], [], []
-    for n, run in enumerate(chosen, 1):
-        out = root / "evaluations" / f"{run.id}-{key}.json"
+    for n, chosen_run in enumerate(chosen, 1):
+        out = root / EVALUATIONS_DIR / f"{chosen_run.id}-{key}.json"
         if out.exists():
-            skipped.append(run.id)
+            skipped.append(chosen_run.id)
         else:
             if progress:
-                print(f"[{n}/{len(chosen)}] {run.label} (run {run.id}, N = {run.params:,}): R = "
+                print(f"[{n}/{len(chosen)}] {chosen_run.label} (run {chosen_run.id}, N = {chosen_run.params:,}): R = "
                       f"{','.join(map(str, settings.rollouts))} on {settings.max_examples} examples", file=sys.stderr)
-            _evaluate(run, settings, settings.rollouts, settings.max_examples, out, progress=progress)
-            evaluated.append(run.id)
-        rows += table_rows(run, out)
+            _evaluate(chosen_run, settings, settings.rollouts, settings.max_examples, out, progress=progress)
+            evaluated.append(chosen_run.id)
+        rows += table_rows(chosen_run, out)
     qualitative = None
     many = settings.rollouts[-1]
     few = QUALITATIVE_ROLLOUTS if QUALITATIVE_ROLLOUTS < many else settings.rollouts[0]
     if few < many:
-        run = chosen[0]
-        folder = root / "qualitative" / f"{run.id}-{key}"
+        smallest = chosen[0]
+        pictures = root / QUALITATIVE_DIR / f"{smallest.id}-{key}"
         images = {}
         for r in (few, many):
-            if progress and not (folder / f"R{r}.json").exists():
-                print(f"qualitative figure: {run.label}, first validation example, R = {r}", file=sys.stderr)
-            _evaluate(run, settings, (r,), 1, folder / f"R{r}.json", plots=folder / f"R{r}", progress=progress)
-            images[str(r)] = str(sorted((folder / f"R{r}").glob("*.png"))[0])
-        qualitative = {"run": run.id, "label": run.label, "params": run.params, "modes": settings.modes,
-                       "images": images}
-    columns = list(dict.fromkeys(k for row in rows for k in row))
-    write_runs_csv(root / TABLE_CSV, {k: ["" if row.get(k) is None else row[k] for row in rows] for k in columns})
-    crossovers, results = find_crossovers(rows, [run.label for run in chosen])
+            if progress and not (pictures / f"R{r}.json").exists():
+                print(f"qualitative figure: {smallest.label}, first validation example, R = {r}", file=sys.stderr)
+            _evaluate(smallest, settings, (r,), 1, pictures / f"R{r}.json", plots=pictures / f"R{r}",
+                      progress=progress)
+            images[str(r)] = str(sorted((pictures / f"R{r}").glob("*.png"))[0])
+        qualitative = {"run": smallest.id, "label": smallest.label, "params": smallest.params,
+                       "modes": settings.modes, "images": images}
+    write_rows(root / TABLE_CSV, rows)
+    crossovers, results = find_crossovers(rows, [r.label for r in chosen], f"{root.name}/{TABLE_CSV}")
     write_json(root / CROSSOVERS_JSON, {"x": "inference_flops (per example, model + aggregation)",
                                         "metrics": crossovers})
-    figures = write_figures(results, rows, qualitative, root / "figures", formats)
+    figures = write_figures(results, rows, qualitative, root / FIGURES_DIR, settings.formats)
     write_json(root / MANIFEST_JSON, {
-        "settings": {**asdict(settings), "rollouts": list(settings.rollouts), "key": key},
-        "runs": [{**asdict(run), "evaluation": str(root / "evaluations" / f"{run.id}-{key}.json")} for run in chosen],
+        "settings": settings.recorded(),
+        "runs": [{**asdict(r), "evaluation": str(root / EVALUATIONS_DIR / f"{r.id}-{key}.json")} for r in chosen],
         "qualitative": qualitative, "figures": [str(p) for p in figures]})
-    return {"table": str(root / TABLE_CSV), "crossovers": str(root / CROSSOVERS_JSON), "figures": [str(p) for p in figures],
-            "evaluated": evaluated, "skipped": skipped, "rows": len(rows), "wall_s": time.perf_counter() - started,
-            "summary": crossovers}
+    return InferenceResult(table=root / TABLE_CSV, crossovers_json=root / CROSSOVERS_JSON, crossovers=crossovers,
+                           figures=tuple(figures), evaluated=tuple(evaluated), skipped=tuple(skipped), rows=len(rows),
+                           wall_s=time.perf_counter() - started)
 
 
-def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
-    """The inference-scaling section of the study report from ``DIR/inference/`` (None when
-    ``study inference`` has not been run): the chosen runs, the table (the four headline
+def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, ...]) -> ReportSection | None:
+    """The inference-scaling section of the study report from the folder's ``inference/`` (None
+    when ``study inference`` has not been run): the chosen runs, the table (the four headline
     metrics), the crossovers of consecutive sizes and the figures, copied into ``figures_dir``."""
     from motionscale.scaling.table import read_runs
-    from motionscale.study.page import cell as _cell, table_html as _table
-    from motionscale.study.sections import ReportSection
 
-    root = Path(study_dir) / INFERENCE_DIR
+    root = folder.inference
     if not (root / MANIFEST_JSON).exists():
         return None
     manifest = read_json(root / MANIFEST_JSON, "the inference study's manifest")
@@ -382,7 +279,9 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
     table = read_runs(root / TABLE_CSV)
     settings = manifest["settings"]
     figures = []
-    for source in map(Path, manifest["figures"]):
+    for listed in manifest["figures"]:
+        # Only the analysis' own figures folder: the manifest is a file of the folder, not a path to trust.
+        source = root / FIGURES_DIR / plain_name(Path(listed).name, "figure", path=root / MANIFEST_JSON)
         if source.suffix.lstrip(".") in formats and source.exists():
             target = Path(figures_dir) / source.name
             with atomic_write(target, "wb") as handle:
@@ -394,12 +293,12 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
              f"example count the encoder once, the KV-cached decoder per rollout and the aggregation. WOMD metrics "
              f"at 8 s, averaged over the object types with predictions. From <code>motionscale study inference</code> "
              f"(<code>{html.escape(str(root / TABLE_CSV))}</code>).</p>"]
-    parts.append(_table(["model", "run", "N", "training C", "why"],
-                        [[html.escape(r["label"]), html.escape(r["id"]), r["params"], r["compute"],
-                          html.escape(r["reason"])] for r in manifest["runs"]]))
+    parts.append(table_html(["model", "run", "N", "training C", "why"],
+                            [[html.escape(r["label"]), html.escape(r["id"]), r["params"], r["compute"],
+                              html.escape(r["reason"])] for r in manifest["runs"]]))
     shown = ["model", "rollouts", "inference_flops", *CROSSOVER_METRICS]
-    parts.append(_table(["model", "R", "inference FLOPs / example", *(LABELS[m] for m in CROSSOVER_METRICS)],
-                        [[_cell(table.raw[c][i]) for c in shown] for i in range(len(table))]))
+    parts.append(table_html(["model", "R", "inference FLOPs / example", *(LABELS[m] for m in CROSSOVER_METRICS)],
+                            [[cell(table.raw[c][i]) for c in shown] for i in range(len(table))]))
     rows = []
     for metric, result in crossovers.items():
         if "error" in result:
@@ -413,7 +312,7 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
     parts.append("<h3>Crossovers of consecutive sizes</h3><p>Each model's curve fitted as metric = a x^b + c "
                  "against inference FLOPs x (<code>motionscale fit crossover</code>); crossings inside the range both "
                  "models were measured on, σ(ln x*) to first order.</p>"
-                 + _table(["metric", "models", "inference FLOPs x*", "σ ln x*", "metric at x*", "note"], rows))
+                 + table_html(["metric", "models", "inference FLOPs x*", "σ ln x*", "metric at x*", "note"], rows))
     captions = {f"crossovers_{m}": f"{LABELS[m]} against inference FLOPs per example (log x), one curve per model "
                                    f"size, fits a x^b + c (±3σ), crossings of consecutive sizes dotted."
                 for m in CROSSOVER_METRICS}
@@ -426,4 +325,3 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
             "crossovers": {m: r.get("consecutive", r) for m, r in crossovers.items()}}
     return ReportSection(key="inference", title="Inference-compute scaling (§6)", body_html="".join(parts),
                          figures=tuple(figures), captions=captions, fits=fits)
-

@@ -1,15 +1,16 @@
-"""Cross-agent transfer (the report's §8, SPEC §8): how many observed miles are worth one
-demonstrated mile.
+"""``study transfer``: cross-agent transfer (the report's §8, SPEC §8): how many observed miles
+are worth one demonstrated mile.
 
 ``study transfer DIR`` (or ``study run`` when the spec has ``[transfer] enabled = true``), on a
 study whose runs are done:
 
 1. prepares the study's scenarios again with the AV excluded from the targets (``include_av =
-   False``: the AV stays in the context, as an input) into ``DIR/transfer/data/shards`` — the same
+   False``: the AV stays in the context, as an input) into ``transfer/data/shards`` — the same
    sources, example settings, validation fraction and so the same validation scenarios;
 2. trains every run of every band again on those examples (the *without-AV* variant: the same
    shapes, budgets, recipe and warm-up, ids of their own) through the study's executors, in
-   ``DIR/transfer/runs/<id>``;
+   ``transfer/runs/<id>``: ``transfer/`` is a :class:`~motionscale.study.folder.StudyFolder` of
+   its own (its ``plan.json``, ``data/``, ``runs/``);
 3. evaluates every run of both variants zero-shot on the validation split of the study's own,
    AV-included shards (:func:`motionscale.evaluate.loss.evaluate_loss`; the AV group loss);
 4. takes per variant and budget the compute-optimal run (lowest AV loss) and fits its AV loss
@@ -18,9 +19,9 @@ study whose runs are done:
    (:func:`motionscale.scaling.isoloss.isoloss`): the ratio ``observed miles / miles with the AV``
    at each loss level is the number of observed miles one demonstrated mile is worth.
 
-Outputs in ``DIR/transfer/``: ``transfer.csv`` (one row per run of both variants) and
-``runs.json`` (the same rows), ``fits.json`` (the iso-loss result, the AV loss against compute
-of each variant, the headline ratio, or why there is none), ``plan.json`` (the without-AV runs),
+Outputs in ``transfer/``: ``transfer.csv`` (one row per run of both variants) and ``runs.json``
+(the same rows), ``fits.json`` (the iso-loss result, the AV loss against compute of each variant,
+the headline ratio, or why there is none), ``plan.json`` (the without-AV runs),
 ``zero_shot/<id>.json`` (each run's losses on the AV-included validation split). The study
 report's transfer section (:func:`report_section`) reads them.
 """
@@ -31,59 +32,76 @@ import dataclasses
 import html
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from motionscale.errors import ConfigError, DataError, SchemaError
 from motionscale.io import read_json, write_json
-from motionscale.study.plan import RUNS_DIR, PlannedRun, example_config, plan_band
+from motionscale.settings import setting
+from motionscale.study.analyses.rows import write_rows
+from motionscale.study.folder import StudyFolder
+from motionscale.study.page import ReportSection, number, table_html
+from motionscale.study.plan import PlannedRun, plan_band, study_example_config
 from motionscale.study.spec import StudySpec
 
 NO_AV = "no-av"
 """The data variant of the runs trained without the AV in the targets."""
 WITH_AV, WITHOUT_AV = "with_av", "without_av"
 """The variant labels of the transfer table."""
-TRANSFER_DIR = "transfer"
-DATA_SHARDS = "data/shards"
 ZERO_SHOT_DIR = "zero_shot"
 TABLE_CSV = "transfer.csv"
 ROWS_JSON = "runs.json"
 FITS_JSON = "fits.json"
-PLAN_JSON = "plan.json"
 X_NAME = "training miles"
 Y_NAME = "AV loss (zero-shot, AV-included validation)"
 
 
-def transfer_dir(study_dir: Path) -> Path:
-    """The folder the analysis writes: ``DIR/transfer``."""
-    return Path(study_dir) / TRANSFER_DIR
+@dataclass(frozen=True)
+class TransferSettings:
+    """How the without-AV runs are executed (the rest comes from the study's spec: its
+    ``[transfer]`` section, recipe and execution)."""
+
+    executor: str | None = setting(None, "override execution.executor", choices=("local", "slurm"))
+    cluster: str | None = setting(None, "submitit cluster for --executor slurm", choices=("slurm", "local", "debug"))
+    retry_failed: bool = setting(False, "run failed transfer runs again")
 
 
-def prepare_without_av(shards: Path, out: Path, *, workers: int, quiet: bool) -> Path:
+@dataclass(frozen=True)
+class TransferResult:
+    """What :func:`run` wrote and found."""
+
+    table: Path
+    fits_json: Path
+    fits: dict
+    runs: int
+    done: int
+    failed: int
+
+
+def prepare_without_av(shards: Path, out: Path, *, workers: int, progress: bool = True) -> Path:
     """Prepare the scenarios of ``shards`` again into ``out`` with the same example settings but
     the AV excluded from the targets (resumes; a finished folder is returned as is)."""
     from motionscale.shards.prepare import prepare_again
 
     prepare_again(shards, out, lambda config: dataclasses.replace(config, include_av=False), workers=workers,
-                  progress=not quiet)
+                  progress=progress)
     return out
 
 
-def plan_transfer(spec: StudySpec, study_dir: Path) -> tuple[list[PlannedRun], list[PlannedRun]]:
-    """``(runs with the AV, runs without it)``: the study's current plan, and the same shapes of
-    every band (widenings included, the band's warm-up reference kept) planned on the without-AV
-    data variant, without open-loop evaluation (only the AV loss is used)."""
-    from motionscale.study.folder import StudyFolder
-
-    with_av = StudyFolder(study_dir).current_plan(spec)
-    examples = example_config(spec)
+def plan_transfer(spec: StudySpec, folder: StudyFolder) -> tuple[list[PlannedRun], list[PlannedRun]]:
+    """``(runs with the AV, runs without it)``: the study's current plan in ``folder``, and the
+    same shapes of every band (widenings included, the band's warm-up reference kept) planned on
+    the without-AV data variant, without open-loop evaluation (only the AV loss is used)."""
+    with_av = folder.current_plan(spec)
+    example_config = study_example_config(spec)
     without_av = []
     for budget in sorted({r.budget_flops for r in with_av}):
         band = [r for r in with_av if r.budget_flops == budget]
         shapes = list(dict.fromkeys((r.layers, r.width, r.widening) for r in band))
         without_av += [dataclasses.replace(r, open_loop=False) for r in
-                       plan_band(spec, budget, shapes, examples, band[0].warmup_reference_steps, variant=NO_AV)]
+                       plan_band(spec, budget, shapes, example_config, band[0].warmup_reference_steps, variant=NO_AV)]
     return with_av, without_av
 
 
@@ -91,8 +109,8 @@ def zero_shot_loss(run_dir: Path, shards: Path, cache: Path, batch_size: int) ->
     """The run's validation losses (overall and per agent group) on ``shards``, cached in ``cache``
     (recomputed when the shards' example config is another than the cached one's). The AV flag
     follows ``evaluate_loss``'s ``auto`` rule: hidden from the runs trained without the AV."""
-    from motionscale.shards import open_shards
     from motionscale.evaluate.loss import evaluate_loss
+    from motionscale.shards import open_shards
 
     config_hash = open_shards(shards).config_hash
     if cache.exists():
@@ -110,27 +128,24 @@ def _finite(value) -> float | None:
     return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
 
 
-def transfer_row(run: PlannedRun, root: Path, shards: Path, cache_dir: Path, batch_size: int) -> dict:
-    """One row of the transfer table for ``run`` (directory ``root/runs/<id>``)."""
-    from motionscale.study.folder import StudyFolder
-
-    run_dir = root / RUNS_DIR / run.id
+def transfer_row(run: PlannedRun, runs_folder: StudyFolder, shards: Path, cache_dir: Path, batch_size: int) -> dict:
+    """One row of the transfer table for ``run``, a run of ``runs_folder`` (the study's, or the
+    without-AV runs' ``transfer/``)."""
+    paths = runs_folder.run(run.id)
     variant = WITHOUT_AV if run.variant == NO_AV else WITH_AV
-    row = {"variant": variant, "id": run.id, "status": StudyFolder(root).run_state(run),
-           "budget_flops": run.budget_flops,
+    row = {"variant": variant, "id": run.id, "status": runs_folder.run_state(run), "budget_flops": run.budget_flops,
            "layers": run.layers, "width": run.width, "seed": run.seed, "params": run.params,
            "compute": run.examples * run.train_flops_per_example, "examples": run.examples,
            "miles_demonstrated": None, "miles_observed": None, "miles": None, "loss_av": None, "loss": None,
-           "own_val_loss": None, "compute_optimal": 0, "run_dir": str(run_dir)}
-    summary_path = run_dir / "summary.json"
-    if not summary_path.exists():
+           "own_val_loss": None, "compute_optimal": 0, "run_dir": str(paths.root)}
+    if not paths.summary.exists():
         return row
-    summary = read_json(summary_path, "a run summary")
+    summary = read_json(paths.summary, "a run summary")
     demonstrated, observed = summary["miles_demonstrated_seen"], summary["miles_observed_seen"]
     if variant == WITHOUT_AV and demonstrated > 0:
         raise DataError(f"a run trained without the AV saw {demonstrated:.4g} demonstrated miles; its data "
-                        f"holds AV targets", path=summary_path)
-    losses = zero_shot_loss(run_dir, shards, cache_dir / f"{run.id}.json", batch_size)
+                        f"holds AV targets", path=paths.summary)
+    losses = zero_shot_loss(paths.root, shards, cache_dir / f"{run.id}.json", batch_size)
     row.update({
         "compute": summary["flops_spent"], "examples": summary["examples_seen"],
         "miles_demonstrated": demonstrated, "miles_observed": observed,
@@ -212,64 +227,61 @@ def transfer_fits(rows: list[dict], levels: int):
     return result, fits
 
 
-def run_transfer(spec: StudySpec, study_dir: Path, *, executor: str | None = None, cluster: str | None = None,
-                 retry_failed: bool = False, quiet: bool = False) -> dict:
-    """Run the transfer analysis of the study in ``study_dir`` (module docstring); returns the
-    output paths, the runs' counts and the fits."""
+def run(folder: StudyFolder, settings: TransferSettings = TransferSettings(), *,
+        progress: bool = True) -> TransferResult:
+    """Run the transfer analysis of the study in ``folder`` (module docstring), with its spec."""
     import torch
     from tqdm import tqdm
 
-    from motionscale.scaling.table import write_runs_csv
     from motionscale.study.data import data_ready, shards_path, split_sizes
     from motionscale.study.executors import make_executor
-    from motionscale.study.folder import StudyFolder
     from motionscale.study.runner import execute_runs
 
-    study_dir = Path(study_dir)
-    root = transfer_dir(study_dir)
-    executor = executor or spec.execution.executor
-    say = (lambda text: None) if quiet else (lambda text: print(text, flush=True))
-    with StudyFolder(study_dir).lock():
-        if not data_ready(spec, study_dir):
-            raise ConfigError(f"{study_dir}: the study's data is not prepared; run `motionscale study run --out "
-                              f"{study_dir}` first")
-        shards = shards_path(spec, study_dir)
-        with_av, without_av = plan_transfer(spec, study_dir)
-        unfinished = [r.id for r in with_av if StudyFolder(study_dir).run_state(r) in ("pending", "partial")]
+    spec = folder.spec()
+    runs_folder = StudyFolder(folder.transfer)
+    executor_name = settings.executor or spec.execution.executor
+    quiet = not progress
+    say = (lambda text: print(text, flush=True)) if progress else (lambda text: None)
+    with folder.lock():
+        if not data_ready(spec, folder):
+            raise ConfigError(f"{folder.root}: the study's data is not prepared; run `motionscale study run --out "
+                              f"{folder.root}` first")
+        shards = shards_path(spec, folder)
+        with_av, without_av = plan_transfer(spec, folder)
+        unfinished = [r.id for r in with_av if folder.run_state(r) in ("pending", "partial")]
         if unfinished:
-            raise ConfigError(f"{study_dir}: {len(unfinished)} of the study's {len(with_av)} runs are not done "
-                              f"(e.g. {unfinished[0]}); finish them with `motionscale study run --out {study_dir}`")
+            raise ConfigError(f"{folder.root}: {len(unfinished)} of the study's {len(with_av)} runs are not done "
+                              f"(e.g. {unfinished[0]}); finish them with `motionscale study run --out {folder.root}`")
         say("== transfer: examples without the AV in the targets ==")
         workers = spec.data.workers or os.cpu_count() or 1
-        no_av = prepare_without_av(shards, root / DATA_SHARDS, workers=workers, quiet=quiet)
+        no_av = prepare_without_av(shards, runs_folder.shards, workers=workers, progress=progress)
         unique, validation = split_sizes(no_av)
-        write_json(root / PLAN_JSON, {"runs": [r.to_dict() for r in without_av], "unique_train_examples": unique,
-                                      "validation_examples": validation})
+        runs_folder.write_plan(without_av, unique, validation)
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
-        device = "cuda" if executor == "local" and torch.cuda.is_available() else "cpu"
-        states = StudyFolder(root).run_states(without_av)
+        device = "cuda" if executor_name == "local" and torch.cuda.is_available() else "cpu"
+        states = runs_folder.run_states(without_av)
         say(f"== transfer runs: {len(without_av)} without the AV, {sum(s == 'done' for s in states.values())} done ==")
-        runs_folder = StudyFolder(root)
         execute_runs(spec, runs_folder, without_av, states, no_av,
-                     make_executor(executor, spec, runs_folder, threads=threads, cluster=cluster),
-                     threads=threads, device=device, validation=validation,
-                     calibration=StudyFolder(study_dir).calibration_file, retry_failed=retry_failed, quiet=quiet)
+                     make_executor(executor_name, spec, runs_folder, threads=threads, cluster=settings.cluster),
+                     threads=threads, device=device, validation=validation, calibration=folder.calibration_file,
+                     retry_failed=settings.retry_failed, quiet=quiet)
         say("== transfer: zero-shot evaluation on the AV-included validation split ==")
         if threads:
             torch.set_num_threads(threads)
         rows = []
-        for run, parent in tqdm([(r, study_dir) for r in with_av] + [(r, root) for r in without_av], unit="run",
-                                desc="zero-shot", disable=quiet):
-            rows.append(transfer_row(run, parent, shards, root / ZERO_SHOT_DIR, max(spec.recipe.batch, 64)))
+        for planned, owner in tqdm([(r, folder) for r in with_av] + [(r, runs_folder) for r in without_av], unit="run",
+                                   desc="zero-shot", disable=quiet):
+            rows.append(transfer_row(planned, owner, shards, runs_folder.root / ZERO_SHOT_DIR,
+                                     max(spec.recipe.batch, 64)))
         rows = mark_compute_optimal(rows)
-        write_runs_csv(root / TABLE_CSV, {k: ["" if r[k] is None else r[k] for r in rows] for k in rows[0]})
-        write_json(root / ROWS_JSON, rows)
+        write_rows(runs_folder.root / TABLE_CSV, rows)
+        write_json(runs_folder.root / ROWS_JSON, rows)
         _, fits = transfer_fits(rows, spec.transfer.levels)
         fits["shards"] = {"with_av": str(shards), "without_av": str(no_av)}
-        write_json(root / FITS_JSON, fits)
-    return {"table": str(root / TABLE_CSV), "fits_path": str(root / FITS_JSON), "fits": fits,
-            "runs": len(rows), "done": sum(r["status"] == "done" for r in rows),
-            "failed": sum(r["status"] == "failed" for r in rows)}
+        write_json(runs_folder.root / FITS_JSON, fits)
+    return TransferResult(table=runs_folder.root / TABLE_CSV, fits_json=runs_folder.root / FITS_JSON, fits=fits,
+                          runs=len(rows), done=sum(r["status"] == "done" for r in rows),
+                          failed=sum(r["status"] == "failed" for r in rows))
 
 
 def headline_text(fits: dict) -> str:
@@ -283,18 +295,12 @@ def headline_text(fits: dict) -> str:
             f"{head['demonstrated_per_10_observed']:.3g} demonstrated")
 
 
-# ---------------------------------------------------------------------------------------------
-# The report section (study.sections)
-
-
 def _plot_loss_vs_compute(rows: list[dict], fits: dict, path: Path) -> Path:
-    import matplotlib
+    """The AV loss of every run of both variants against training compute, the compute-optimal
+    ones marked, with the ``a C^b`` fits."""
+    from motionscale.viz.figures import pyplot, save_plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from motionscale.viz.figures import save_figure
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for variant, color, label in ((WITH_AV, "tab:blue", "trained with the AV"),
                                   (WITHOUT_AV, "tab:orange", "trained without the AV (zero-shot)")):
@@ -312,30 +318,28 @@ def _plot_loss_vs_compute(rows: list[dict], fits: dict, path: Path) -> Path:
     ax.set_ylabel(Y_NAME)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    return save_figure(fig, path, dpi=130, bbox_inches="tight")
+    return save_plot(fig, path)
 
 
-def _table_html(rows: list[dict]) -> str:
-    head = ("variant", "budget", "L", "d", "params", "miles", "AV loss", "loss", "status")
+def _runs_table(rows: list[dict]) -> str:
+    """Every run of both variants, the compute-optimal ones in bold."""
     body = []
     for r in sorted(rows, key=lambda r: (r["variant"], r["budget_flops"], r["params"])):
-        cells = (r["variant"], f"{r['budget_flops']:.3g}", r["layers"], r["width"], r["params"],
-                 "–" if r["miles"] is None else f"{r['miles']:.4g}",
-                 "–" if r["loss_av"] is None else f"{r['loss_av']:.4f}",
-                 "–" if r["loss"] is None else f"{r['loss']:.4f}", r["status"])
-        style = ' style="font-weight:bold"' if r["compute_optimal"] else ""
-        body.append(f"<tr{style}>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
-    return ("<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>" + "".join(body) + "</table>"
-            "<p>Bold: the compute-optimal run of its variant and budget (lowest AV loss).</p>")
+        cells = [html.escape(r["variant"]), number(r["budget_flops"], ".3g"), str(r["layers"]), str(r["width"]),
+                 str(r["params"]), number(r["miles"]), number(r["loss_av"], ".4f"), number(r["loss"], ".4f"),
+                 html.escape(r["status"])]
+        body.append([f"<b>{c}</b>" for c in cells] if r["compute_optimal"] else cells)
+    return (table_html(["variant", "budget", "L", "d", "params", "miles", "AV loss", "loss", "status"], body)
+            + "<p>Bold: the compute-optimal run of its variant and budget (lowest AV loss).</p>")
 
 
-def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
-    """The transfer section of the study report (``study.sections``), or None when ``study
-    transfer`` has not been run in ``study_dir``."""
+def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, ...]) -> ReportSection | None:
+    """The transfer section of the study report from the folder's ``transfer/`` (None when
+    ``study transfer`` has not been run): the headline, the iso-loss levels, the runs and the
+    figures."""
     from motionscale.scaling.plots import plot_isoloss
-    from motionscale.study.sections import ReportSection
 
-    root = transfer_dir(study_dir)
+    root = folder.transfer
     if not (root / FITS_JSON).exists() or not (root / ROWS_JSON).exists():
         return None
     fits = read_json(root / FITS_JSON, "the transfer fits")
@@ -356,15 +360,9 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
                                "observed miles that reach the AV loss of the miles trained with the AV (±3σ)")
     body = f"<p>{html.escape(headline_text(fits))}.</p>"
     if fits.get("isoloss"):
-        body += ("<table><tr><th>AV loss</th><th>miles with AV</th><th>observed miles</th><th>ratio</th>"
-                 "<th>σ(ln ratio)</th></tr>" + "".join(
-                     f"<tr><td>{lv['loss']:.4f}</td><td>{_fmt(lv['x_a'])}</td><td>{_fmt(lv['x_b'])}</td>"
-                     f"<td>{_fmt(lv['ratio'])}</td><td>{_fmt(lv['ratio_sigma_ln'])}</td></tr>"
-                     for lv in fits["isoloss"]["levels"]) + "</table>")
-    body += _table_html(rows)
+        body += table_html(["AV loss", "miles with AV", "observed miles", "ratio", "σ(ln ratio)"],
+                           [[number(lv["loss"], ".4f"), lv["x_a"], lv["x_b"], lv["ratio"], lv["ratio_sigma_ln"]]
+                            for lv in fits["isoloss"]["levels"]])
+    body += _runs_table(rows)
     return ReportSection(key="transfer", title="Cross-agent transfer (observed vs demonstrated miles)",
                          body_html=body, figures=tuple(figures), captions=captions, fits=fits)
-
-
-def _fmt(value) -> str:
-    return "–" if value is None else f"{value:.4g}"

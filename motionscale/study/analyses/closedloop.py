@@ -1,8 +1,8 @@
 """``study closedloop``: do larger pretrained models make safer, more competent planners? (the
 report §5.2: eta against pretraining compute).
 
-For chosen finished runs of a study (by default the compute-optimal run of each budget, as ``study
-inference`` chooses them), every step a call of the stage that does it:
+For chosen finished runs of a study (:mod:`~motionscale.study.analyses.selection`; by default the
+compute-optimal run of each budget), every step a call of the stage that does it:
 
 1. **planner data**, once: the study's scenarios prepared again as planner examples
    (:func:`~motionscale.shards.prepare.prepare_again`, as ``data prepare --planner``: the route
@@ -22,11 +22,10 @@ inference`` chooses them), every step a call of the stage that does it:
 The closed-loop scenes are ``--scenes`` (any source), or SUMO scenarios of the study's synth
 preset made for the loop (:func:`~motionscale.synth.engine.generate_dataset`, ``scenes/``: 35 s
 segments, 30 s after the history, four per shard so ``--agents sumo`` can replay them, a seed
-apart from the study's training scenarios). What it
-writes under ``DIR/closedloop/``: ``settings.json`` (the settings; other settings are refused in
-the same folder), ``table.csv`` (one row per model: N, pretraining C, fine-tune FLOPs, alpha,
-scenarios, failed, eta and its interval, failures per kind, mean outcome metrics) and
-``fits.json``. Every step resumes: a finished fine-tune, calibration or simulation is read, not
+apart from the study's training scenarios). What it writes in the folder's ``closedloop/``:
+``settings.json`` (the settings; other settings are refused in the same folder), ``table.csv``
+(one row per model: N, pretraining C, fine-tune FLOPs, alpha, scenarios, failed, eta and its
+interval, failures per kind, mean outcome metrics) and ``fits.json``. Every step resumes: a finished fine-tune, calibration or simulation is read, not
 redone. ``study report`` reads them (:func:`report_section`).
 """
 
@@ -43,20 +42,28 @@ from pathlib import Path
 import numpy as np
 
 from motionscale.closedloop.settings import SimSettings
+from motionscale.data.sources import SYNTH_MANIFEST_NAME
 from motionscale.errors import ConfigError
 from motionscale.io import keep_settings, read_json, write_json
 from motionscale.settings import setting
+from motionscale.study.analyses.rows import read_rows, write_rows
+from motionscale.study.analyses.selection import ChosenRun, RunSelection, select_runs
+from motionscale.study.folder import StudyFolder
+from motionscale.study.page import ReportSection, cell, table_html
+from motionscale.train.run_paths import RunPaths
 
-CLOSEDLOOP_DIR = "closedloop"
 TABLE_CSV = "table.csv"
 FITS_JSON = "fits.json"
 SETTINGS_JSON = "settings.json"
+SCENES_DIR = "scenes"
+PLANNER_SHARDS_DIR = "planner_shards"
+FINETUNE_DIR, CALIBRATE_DIR, EVAL_DIR = "finetune", "calibrate", "eval"
+"""The folders of each chosen run's fine-tune, alpha calibration and closed-loop evaluation
+(``<folder>/<run id>/``)."""
 SCENE_SEED_OFFSET = 7919
 """Added to the study's synth seed for the closed-loop scenes, so they are not its training scenes."""
 FAILURE_COLUMNS = ("collision", "more_progress", "less_progress")
 METRIC_COLUMNS = ("progress", "logged_progress", "offroad", "kinematic_infeasible_fraction", "comfortable", "seconds")
-
-
 SECTIONS = {"closedloop": "which scenes calibrate and evaluate, the alphas and the fine-tune budget"}
 """The flag group of :class:`ClosedLoopSettings` in ``--help`` (its ``sim`` field has its own)."""
 
@@ -79,6 +86,7 @@ class ClosedLoopSettings:
     target: float = setting(1.0, "more/less-progress failure ratio every model's alpha is calibrated to",
                             "closedloop")
     sim: SimSettings = setting(SimSettings(), "the simulation settings", flag=False)
+    selection: RunSelection = setting(RunSelection(), "which finished runs", flag=False)
 
     def __post_init__(self) -> None:
         if self.finetune_flops is not None and not self.finetune_flops > 0:
@@ -94,15 +102,11 @@ class ClosedLoopSettings:
 
     def recorded(self, finetune_flops: float, scenes: list[str]) -> dict:
         """The settings as saved in ``settings.json``, flat (the budget and scenes resolved; the
-        simulation's as :meth:`~motionscale.closedloop.settings.SimSettings.recorded`)."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "sim"}
+        simulation's as :meth:`~motionscale.closedloop.settings.SimSettings.recorded`; not which
+        runs: a rerun may add runs to the same folder)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("sim", "selection")}
         values.update(finetune_flops=finetune_flops, scenes=scenes, alphas=list(self.alphas))
         return {**values, **self.sim.recorded()}
-
-
-def closedloop_dir(study_dir: Path) -> Path:
-    """The folder the analysis writes: ``DIR/closedloop``."""
-    return Path(study_dir) / CLOSEDLOOP_DIR
 
 
 def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list[str]:
@@ -112,8 +116,8 @@ def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list
     if spec.data.shards or spec.data.sources:
         raise ConfigError("this study's data are not synthesised: give the closed-loop scenes with --scenes "
                           "(scenario files or folders of any source)")
-    scenes = root / "scenes"
-    if not (scenes / "manifest.json").exists():
+    scenes = root / SCENES_DIR
+    if not (scenes / SYNTH_MANIFEST_NAME).exists():
         from motionscale.synth.engine import SynthConfig, generate_dataset
 
         # 35 s segments (30 s after the history), one run of 4 AV choices per shard: what --agents sumo replays.
@@ -123,22 +127,24 @@ def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list
     return [str(scenes)]
 
 
-def _finetune(run, shards: Path, budget: float, directory: Path, seed: int, threads: int, quiet: bool) -> Path:
-    """The run fine-tuned into a planner in ``directory`` (resumed if killed, kept if done)."""
+def _finetune(chosen_run: ChosenRun, shards: Path, budget: float, planner: RunPaths, seed: int, threads: int,
+              quiet: bool) -> RunPaths:
+    """The run fine-tuned into a planner in the run folder ``planner`` (resumed if killed, kept if
+    done)."""
     from motionscale.train.checkpoint import load_run_config
     from motionscale.train.config import from_dict
     from motionscale.train.finetune import finetune_settings
     from motionscale.train.trainer import train
 
-    if (directory / "summary.json").exists():
-        return directory
-    if (directory / "checkpoint.pt").exists():
-        train(load_run_config(directory).replace(out=str(directory)), resume=True, progress=not quiet)
+    if planner.summary.exists():
+        return planner
+    if planner.checkpoint.exists():
+        train(load_run_config(planner.root).replace(out=str(planner.root)), resume=True, progress=not quiet)
     else:
-        values = finetune_settings(run.run_dir, {"data": str(shards), "budget_flops": budget, "seed": seed,
-                                                "threads": threads, "out": str(directory)})
-        train(from_dict(values, source=f"the fine-tune of {run.id}"), progress=not quiet)
-    return directory
+        values = finetune_settings(chosen_run.run_dir, {"data": str(shards), "budget_flops": budget, "seed": seed,
+                                                       "threads": threads, "out": str(planner.root)})
+        train(from_dict(values, source=f"the fine-tune of {chosen_run.id}"), progress=not quiet)
+    return planner
 
 
 def _calibrate(planner: Path, settings: ClosedLoopSettings, scenes: list[str], directory: Path, quiet: bool) -> dict:
@@ -167,17 +173,18 @@ def _simulate(planner: Path, alpha: float, settings: ClosedLoopSettings, scenes:
     return read_json(path, "the closed-loop summary")
 
 
-def table_row(run, finetune: Path, calibration: dict, summary: dict) -> dict:
-    """One model's row of ``table.csv`` (a :class:`~motionscale.study.inference.ChosenRun`, its
-    fine-tune folder, its calibration entry and its evaluation summary)."""
-    trained = read_json(finetune / "summary.json", "the fine-tune's summary")
+def table_row(chosen_run: ChosenRun, planner: RunPaths, calibration: dict, summary: dict) -> dict:
+    """One model's row of ``table.csv``: the chosen run, its fine-tune's run folder, its
+    calibration entry and its evaluation summary."""
+    trained = read_json(planner.summary, "the fine-tune's summary")
     low, high = summary["eta_ci"]
-    return {"run": run.id, "label": run.label, "layers": run.layers, "width": run.width, "params": run.params,
-            "compute": run.compute, "budget": run.budget, "finetune_flops": trained.get("finetune_flops"),
+    return {"run": chosen_run.id, "label": chosen_run.label, "layers": chosen_run.layers, "width": chosen_run.width,
+            "params": chosen_run.params, "compute": chosen_run.compute, "budget": chosen_run.budget,
+            "finetune_flops": trained.get("finetune_flops"),
             "finetune_loss_av": trained.get("val_loss_av"), "alpha": calibration["alpha"],
             "scenarios": summary["scenarios"], "failed": summary["failed"], "eta": summary["eta"],
             "eta_low": low, "eta_high": high, **{k: summary["failures"][k] for k in FAILURE_COLUMNS},
-            **{k: summary["metrics"].get(k) for k in METRIC_COLUMNS}, "finetune": str(finetune)}
+            **{k: summary["metrics"].get(k) for k in METRIC_COLUMNS}, "finetune": str(planner.root)}
 
 
 def wilson_sigma(low: float, high: float, z: float = 1.959964) -> float:
@@ -223,44 +230,56 @@ def _fit_from_rows(rows: list[dict]) -> dict:
     return {**result, "models": len(usable), "x": "pretraining compute C [FLOPs]", "y": "eta (failed share)"}
 
 
-def run_closedloop(study_dir: str | Path, settings: ClosedLoopSettings = ClosedLoopSettings(), *,
-                   runs: list[str] | None = None, sizes: list[str] | None = None, quiet: bool = False) -> dict:
-    """Fine-tune, calibrate and simulate the chosen runs (module doc) and write ``table.csv`` and
-    ``fits.json``; returns their paths, the rows and the fit."""
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """What :func:`run` wrote and found."""
+
+    table: Path
+    fits_json: Path
+    rows: list[dict]
+    """The rows of ``table.csv``, one per model."""
+    fits: dict
+    finetune_flops: float
+
+
+def run(folder: StudyFolder, settings: ClosedLoopSettings = ClosedLoopSettings(), *,
+        progress: bool = True) -> ClosedLoopResult:
+    """Fine-tune, calibrate and simulate the chosen runs (module docstring) and write
+    ``table.csv`` and ``fits.json``."""
     from motionscale.shards.prepare import prepare_again
-    from motionscale.study.ablations import write_table
-    from motionscale.study.inference import select_runs
-    from motionscale.study.folder import StudyFolder
     from motionscale.train.finetune import finetune_budget
 
-    study_dir = Path(study_dir)
-    spec = StudyFolder(study_dir).spec()
-    chosen = select_runs(study_dir, runs, sizes)
-    root = closedloop_dir(study_dir)
-    budget = settings.finetune_flops or finetune_budget(float(r.budget) for r in select_runs(study_dir, ["all"]))
+    quiet = not progress
+    spec = folder.spec()
+    chosen = select_runs(folder, settings.selection)
+    root = folder.closedloop
+    budget = settings.finetune_flops or finetune_budget(
+        float(r.budget) for r in select_runs(folder, RunSelection(runs=("all",))))
     scenes = _scenes(spec, settings, root, quiet)
     keep_settings(root / SETTINGS_JSON, settings.recorded(budget, scenes), "a closed-loop study",
                   f"give the same ones to resume, or remove {root} to start over")
-    data = {run.data for run in chosen}
+    data = {r.data for r in chosen}
     if len(data) != 1:
         raise ConfigError(f"the chosen runs were trained on {len(data)} different data folders; choose runs of one")
-    shards = root / "planner_shards"
+    shards = root / PLANNER_SHARDS_DIR
     workers = spec.data.workers or os.cpu_count() or 1
-    prepare_again(next(iter(data)), shards, lambda config: config.planner(), workers=workers, progress=not quiet)
+    prepare_again(next(iter(data)), shards, lambda config: config.planner(), workers=workers, progress=progress)
     rows = []
-    for index, run in enumerate(chosen):
-        if not quiet:
-            print(f"closed loop {index + 1}/{len(chosen)}: {run.label} ({run.id}; {run.reason})", file=sys.stderr)
-        planner = _finetune(run, shards, budget, root / "finetune" / run.id, settings.sim.seed, settings.sim.threads,
+    for index, chosen_run in enumerate(chosen):
+        if progress:
+            print(f"closed loop {index + 1}/{len(chosen)}: {chosen_run.label} ({chosen_run.id}; {chosen_run.reason})",
+                  file=sys.stderr)
+        planner = _finetune(chosen_run, shards, budget, RunPaths(root / FINETUNE_DIR / chosen_run.id),
+                            settings.sim.seed, settings.sim.threads, quiet)
+        calibration = _calibrate(planner.root, settings, scenes, root / CALIBRATE_DIR / chosen_run.id, quiet)
+        summary = _simulate(planner.root, calibration["alpha"], settings, scenes, root / EVAL_DIR / chosen_run.id,
                             quiet)
-        calibration = _calibrate(planner, settings, scenes, root / "calibrate" / run.id, quiet)
-        summary = _simulate(planner, calibration["alpha"], settings, scenes, root / "eval" / run.id, quiet)
-        rows.append(table_row(run, planner, calibration, summary))
-    write_table(root / TABLE_CSV, rows)
+        rows.append(table_row(chosen_run, planner, calibration, summary))
+    write_rows(root / TABLE_CSV, rows)
     fits = _fit_from_rows(rows)
     write_json(root / FITS_JSON, fits)
-    return {"table": str(root / TABLE_CSV), "fits_path": str(root / FITS_JSON), "rows": rows, "fits": fits,
-            "finetune_flops": budget}
+    return ClosedLoopResult(table=root / TABLE_CSV, fits_json=root / FITS_JSON, rows=rows, fits=fits,
+                            finetune_flops=budget)
 
 
 def headline(fits: dict) -> str:
@@ -274,9 +293,9 @@ def headline(fits: dict) -> str:
 
 def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
     """eta against pretraining compute with the Wilson intervals, labelled per model, and the fit."""
-    from motionscale.viz.figures import pyplot as _pyplot, save_plot as _save
+    from motionscale.viz.figures import pyplot, save_plot
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     points = sorted(rows, key=lambda r: float(r["compute"]))
     c = np.array([float(r["compute"]) for r in points])
@@ -299,16 +318,14 @@ def _figure(rows: list[dict], fits: dict, path: Path) -> Path:
     ax.set_ylabel("eta: share of failed scenarios")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_plot(fig, path)
 
 
-def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
-    """The closed-loop section of the study report from ``DIR/closedloop/`` (None when ``study
-    closedloop`` has not been run): the table per model, the fit and the eta-vs-compute figure."""
-    from motionscale.study.page import cell as _cell, table_html as _table
-    from motionscale.study.sections import ReportSection, read_rows
-
-    root = closedloop_dir(study_dir)
+def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, ...]) -> ReportSection | None:
+    """The closed-loop section of the study report from the folder's ``closedloop/`` (None when
+    ``study closedloop`` has not been run): the table per model, the fit and the eta-vs-compute
+    figure."""
+    root = folder.closedloop
     rows = read_rows(root / TABLE_CSV)
     if not rows:
         return None
@@ -319,10 +336,10 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
     figures = tuple(_figure(rows, fits, figures_dir / f"closedloop_eta.{fmt}") for fmt in formats)
     header = ["model", "run", "N", "pretraining C", "fine-tune FLOPs", "alpha", "scenarios", "failed", "eta (95%)",
               "collision / more / less", "progress [m]", "logged progress [m]"]
-    body = [[html.escape(r["label"]), html.escape(r["run"]), _cell(r["params"]), _cell(r["compute"]),
-             _cell(r["finetune_flops"]), _cell(r["alpha"]), _cell(r["scenarios"]), _cell(r["failed"]),
+    body = [[html.escape(r["label"]), html.escape(r["run"]), cell(r["params"]), cell(r["compute"]),
+             cell(r["finetune_flops"]), cell(r["alpha"]), cell(r["scenarios"]), cell(r["failed"]),
              f"{float(r['eta']):.2f} [{float(r['eta_low']):.2f}, {float(r['eta_high']):.2f}]",
-             " / ".join(str(r[k]) for k in FAILURE_COLUMNS), _cell(r["progress"]), _cell(r["logged_progress"])]
+             " / ".join(str(r[k]) for k in FAILURE_COLUMNS), cell(r["progress"]), cell(r["logged_progress"])]
             for r in rows]
     text = (f"<p>Each model fine-tuned into a route-conditioned planner on {float(settings['finetune_flops']):.3g} FLOPs "
             f"(the same for every size), alpha calibrated to a more/less-progress failure ratio of "
@@ -334,7 +351,7 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
             f"<b>{html.escape(headline(fits))}</b>. From <code>motionscale study closedloop</code> "
             f"(<code>{html.escape(str(root / TABLE_CSV))}</code>); docs/closedloop.md.</p>")
     return ReportSection(key="closedloop", title="Closed-loop planning (eta against pretraining compute)",
-                         body_html=text + _table(header, body), figures=figures,
+                         body_html=text + table_html(header, body), figures=figures,
                          captions={"closedloop_eta": "share of failed closed-loop scenarios against the pretraining "
                                                      "compute of the fine-tuned planner, with the power law + constant"},
                          fits=fits)

@@ -1,13 +1,12 @@
 """``study ablations``: how much a study's models rely on each part of the scene, against size and
 compute.
 
-For chosen finished runs (by default the compute-optimal run of each budget, as ``study
-inference`` chooses them: the run nearest the band's iso-FLOP vertex of the validation loss), the
-validation loss is measured with the full scene and with each scene input hidden by its validity
-(``motionscale evaluate --loss --ablate``, :mod:`motionscale.evaluate.loss`): ``scene`` (all
-of it), ``other_agents`` (the context agents that are not modeled), and every other input by name
-(``roadgraph``, ``traffic_lights``, ...). A model that uses an input loses more when it is hidden.
-What it writes under ``DIR/ablations/``:
+For chosen finished runs (:mod:`~motionscale.study.analyses.selection`; by default the
+compute-optimal run of each budget), the validation loss is measured with the full scene and with
+each scene input hidden by its validity (:func:`motionscale.evaluate.loss.evaluate_loss` with
+``ablations``): ``scene`` (all of it), ``other_agents`` (the context agents that are not modeled),
+and every other input by name (``roadgraph``, ``traffic_lights``, ...). A model that uses an input
+loses more when it is hidden. What it writes in the folder's ``ablations/``:
 
 - ``losses/<run id>.json``: the run's losses, full and per ablation, overall and per agent group.
   A run already there is not evaluated again (finished runs do not change), so a rerun only
@@ -26,63 +25,90 @@ from __future__ import annotations
 import html
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from motionscale.data.scene import AGENT_GROUPS
 from motionscale.io import read_json, write_json
+from motionscale.settings import setting
+from motionscale.study.analyses.rows import read_rows, write_rows
+from motionscale.study.analyses.selection import ChosenRun, RunSelection, select_runs
+from motionscale.study.folder import StudyFolder
+from motionscale.study.page import ReportSection, table_html
 
-ABLATIONS_DIR = "ablations"
 TABLE_CSV = "table.csv"
 MANIFEST_JSON = "ablations.json"
+LOSSES_DIR = "losses"
 FULL = "none"
 """The ``ablation`` of the full-scene rows."""
 LOSS_KEYS = {"loss": "val_loss", **{f"loss_{g}": f"val_loss_{g}" for g in AGENT_GROUPS}}
 """Table column -> key of :func:`~motionscale.evaluate.loss.evaluate_loss`'s losses."""
 
 
-def run_ablations(study_dir: str | Path, *, runs: list[str] | None = None, sizes: list[str] | None = None,
-                  batch: int = 32, device: str = "cpu", progress: bool = True) -> dict:
+@dataclass(frozen=True)
+class AblationSettings:
+    """Which runs, and how their losses are evaluated."""
+
+    batch: int = setting(32, "examples per batch")
+    device: str = setting("auto", "auto, cpu or cuda")
+    selection: RunSelection = setting(RunSelection(), "which finished runs", flag=False)
+
+
+@dataclass(frozen=True)
+class AblationResult:
+    """What :func:`run` wrote and did."""
+
+    table: Path
+    manifest: Path
+    runs: int
+    evaluated: int
+    """The runs evaluated now (the others were already)."""
+
+
+def run(folder: StudyFolder, settings: AblationSettings = AblationSettings(), *,
+        progress: bool = True) -> AblationResult:
     """Evaluate the chosen runs' losses with every ablation their model allows (skipping runs
-    already evaluated) and write ``table.csv`` and ``ablations.json``; returns their paths and
-    the number of runs evaluated now."""
+    already evaluated) and write ``table.csv`` and ``ablations.json``."""
     from tqdm import tqdm
 
-    from motionscale.study.inference import select_runs
-    from motionscale.train.checkpoint import RunDirectory, model_config_from_saved
     from motionscale.evaluate.loss import ablation_names, evaluate_loss
+    from motionscale.train.checkpoint import RunDirectory, model_config_from_saved
+    from motionscale.train.runtime import pick_device
 
-    study_dir = Path(study_dir)
-    root = study_dir / ABLATIONS_DIR
-    chosen = select_runs(study_dir, runs, sizes)
+    root = folder.ablations
+    chosen = select_runs(folder, settings.selection)
+    device = str(pick_device(settings.device))
     evaluated = 0
-    for run in tqdm(chosen, desc="ablations", unit="run", disable=not progress, file=sys.stderr):
-        path = root / "losses" / f"{run.id}.json"
+    for chosen_run in tqdm(chosen, desc="ablations", unit="run", disable=not progress, file=sys.stderr):
+        path = root / LOSSES_DIR / f"{chosen_run.id}.json"
         if path.exists():
             continue
-        directory = RunDirectory(run.run_dir)
+        directory = RunDirectory(chosen_run.run_dir)
         names = ablation_names(model_config_from_saved(directory.saved_config(), directory.config))
-        result = evaluate_loss(run.run_dir, run.data, ablations=names, batch_size=batch, device=device)
+        result = evaluate_loss(chosen_run.run_dir, chosen_run.data, ablations=names, batch_size=settings.batch,
+                               device=device)
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, {"run": run.id, "data": run.data, **result})
+        write_json(path, {"run": chosen_run.id, "data": chosen_run.data, **result})
         evaluated += 1
-    rows = [row for run in chosen for row in table_rows(run, read_json(root / "losses" / f"{run.id}.json",
-                                                                        "the run's ablation losses"))]
-    write_table(root / TABLE_CSV, rows)
+    rows = [row for r in chosen for row in table_rows(r, read_json(root / LOSSES_DIR / f"{r.id}.json",
+                                                                    "the run's ablation losses"))]
+    write_rows(root / TABLE_CSV, rows)
     write_json(root / MANIFEST_JSON, {"runs": [{"id": r.id, "label": r.label, "params": r.params, "compute": r.compute,
                                                 "reason": r.reason} for r in chosen]})
-    return {"table": str(root / TABLE_CSV), "manifest": str(root / MANIFEST_JSON), "runs": len(chosen),
-            "evaluated": evaluated}
+    return AblationResult(table=root / TABLE_CSV, manifest=root / MANIFEST_JSON, runs=len(chosen),
+                          evaluated=evaluated)
 
 
-def table_rows(run, result: dict) -> list[dict]:
-    """The table rows of one run (a :class:`~motionscale.study.inference.ChosenRun`) from its
-    :func:`~motionscale.evaluate.loss.evaluate_loss` result: the full scene first."""
+def table_rows(chosen_run: ChosenRun, result: dict) -> list[dict]:
+    """The table rows of one run from its :func:`~motionscale.evaluate.loss.evaluate_loss`
+    result: the full scene first."""
     def losses(values: dict) -> dict:
         return {column: values.get(key) for column, key in LOSS_KEYS.items()}
 
     full = losses(result["loss"])
-    base = {"run": run.id, "label": run.label, "layers": run.layers, "width": run.width, "params": run.params,
-            "compute": run.compute, "budget": run.budget, "examples": result["examples"]}
+    base = {"run": chosen_run.id, "label": chosen_run.label, "layers": chosen_run.layers, "width": chosen_run.width,
+            "params": chosen_run.params, "compute": chosen_run.compute, "budget": chosen_run.budget,
+            "examples": result["examples"]}
     rows = []
     for name, values in [(FULL, result["loss"]), *result["ablations"].items()]:
         row = {**base, "ablation": name, **losses(values)}
@@ -93,22 +119,14 @@ def table_rows(run, result: dict) -> list[dict]:
     return rows
 
 
-def write_table(path: Path, rows: list[dict]) -> None:
-    """``rows`` as a CSV (atomically), empty cells for missing values."""
-    from motionscale.scaling.table import write_runs_csv
-
-    names = list(dict.fromkeys(key for row in rows for key in row))
-    write_runs_csv(path, {name: ["" if row.get(name) is None else row[name] for row in rows] for name in names})
-
-
 def _figure(rows: list[dict], path: Path) -> Path:
     """Loss increase per ablation against N (left) and training compute C (right), log x."""
-    from motionscale.viz.figures import colors as _colors, pyplot as _pyplot, save_plot as _save
+    from motionscale.viz.figures import colors, pyplot, save_plot
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     names = list(dict.fromkeys(r["ablation"] for r in rows if r["ablation"] != FULL))
-    for name, color in zip(names, _colors(len(names))):
+    for name, color in zip(names, colors(len(names))):
         mine = sorted((r for r in rows if r["ablation"] == name), key=lambda r: (float(r["params"]), float(r["compute"])))
         for ax, x in zip(axes, ("params", "compute")):
             points = sorted((float(r[x]), float(r["delta"])) for r in mine if r["delta"] not in ("", None))
@@ -120,16 +138,13 @@ def _figure(rows: list[dict], path: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("validation loss increase [nats / token]")
     axes[1].legend(fontsize=8)
-    return _save(fig, path)
+    return save_plot(fig, path)
 
 
-def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...]):
-    """The scene-reliance section of the study report from ``DIR/ablations/`` (None when ``study
-    ablations`` has not been run): the loss per ablation and run, and the figure."""
-    from motionscale.study.page import table_html as _table
-    from motionscale.study.sections import ReportSection, read_rows
-
-    root = Path(study_dir) / ABLATIONS_DIR
+def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, ...]) -> ReportSection | None:
+    """The scene-reliance section of the study report from the folder's ``ablations/`` (None when
+    ``study ablations`` has not been run): the loss per ablation and run, and the figure."""
+    root = folder.ablations
     rows = read_rows(root / TABLE_CSV)
     if not rows:
         return None
@@ -147,7 +162,7 @@ def report_section(study_dir: Path, figures_dir: Path, formats: tuple[str, ...])
             f"(<code>{html.escape(str(root / TABLE_CSV))}</code>); docs/diagnostics.md.</p>")
     fits = {name: {r["run"]: _number(r["delta"]) for r in rows if r["ablation"] == name}
             for name in dict.fromkeys(r["ablation"] for r in rows) if name != FULL}
-    return ReportSection(key="ablations", title="Scene reliance (ablations)", body_html=text + _table(header, body),
+    return ReportSection(key="ablations", title="Scene reliance (ablations)", body_html=text + table_html(header, body),
                          figures=figures, captions={"ablations": "validation loss increase when an input is hidden, "
                                                                  "against model size N and training compute C"},
                          fits=fits)
