@@ -8,7 +8,8 @@ functions so ``--help`` is fast.
 Any :class:`~motionscale.errors.MotionscaleError`, and any :class:`OSError` (a full disk, a
 missing permission, an output path that is a file), is printed as one line and exits with status
 2. SIGTERM ends a command like Ctrl-C does, through the ``finally`` blocks, so temporary files
-and folders are removed (exit status 143).
+and folders are removed (exit status 143); SIGINT interrupts a command also when it was started in
+the background with SIGINT ignored.
 """
 
 from __future__ import annotations
@@ -102,6 +103,11 @@ def _sigterm_unwinds():
     def handler(signum, frame):
         raise _Terminated
 
+    # A non-interactive shell starts a background command (`cmd &`) with SIGINT ignored, and
+    # Python keeps it so: `kill -INT` would then be lost on a long study or synth.
+    ignored_interrupt = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored_interrupt:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = signal.signal(signal.SIGTERM, handler)
     try:
         yield
@@ -111,6 +117,8 @@ def _sigterm_unwinds():
     finally:
         if previous is not None:  # None: a handler installed outside Python, which cannot be restored
             signal.signal(signal.SIGTERM, previous)
+        if ignored_interrupt:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,8 @@ missing (an existing shard is never rewritten: it holds exactly what a rebuild w
 
 from __future__ import annotations
 
-import concurrent.futures
+import functools
+import multiprocessing
 import os
 from collections import Counter
 from dataclasses import MISSING, dataclass
@@ -172,6 +173,11 @@ def plan_units(sources: Iterable[str | os.PathLike], examples_per_shard: int) ->
     av2_files = sorted(dict.fromkeys(os.path.abspath(p) for p in av2))
     groups += [tuple(av2_files[i:i + examples_per_shard]) for i in range(0, len(av2_files), examples_per_shard)]
     return [Unit(i, g) for i, g in enumerate(groups)]
+
+
+def _run_unit_of(args: tuple, unit: Unit) -> dict:
+    """:func:`run_unit` with the unit last, for a process pool's ``imap_unordered``."""
+    return run_unit(unit, *args)
 
 
 def run_unit(unit: Unit, config: ExampleConfig, out: Path, examples_per_shard: int, val_fraction: float,
@@ -436,12 +442,9 @@ def _prepare_locked(sources, config: ExampleConfig, out: Path, units: list, plan
             for unit in todo:
                 finished(run_unit(unit, *args))
         else:
-            with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
-                futures = [pool.submit(run_unit, unit, *args) for unit in todo]
-                try:
-                    for future in concurrent.futures.as_completed(futures):
-                        finished(future.result())
-                except BaseException:
-                    pool.shutdown(wait=True, cancel_futures=True)
-                    raise
+            # Leaving the pool terminates its workers: an interrupted or failed prepare stops at once
+            # (every unit's shards are written atomically, so a re-run completes the rest).
+            with multiprocessing.get_context().Pool(min(workers, len(todo))) as pool:
+                for record in pool.imap_unordered(functools.partial(_run_unit_of, args), todo):
+                    finished(record)
     return _finalise(out, plan, config, [records[u.index] for u in units])

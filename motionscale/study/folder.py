@@ -3,6 +3,7 @@
 Layout::
 
     spec.toml            the resolved spec (a later run with another spec is refused)
+    spec_record.json     its fields and digest as the study started (an edited spec.toml is refused)
     plan.json            the current plan (the window runs plus any widening)
     widenings.json       sizes added to bands whose vertex fell outside their sizes
     calibration.json     measured seconds per training step per shape and precision
@@ -27,7 +28,7 @@ import os
 from pathlib import Path
 
 from motionscale.errors import ConfigError
-from motionscale.io import atomic_write, differing_keys, exclusive_lock, plain_name, read_json, write_json
+from motionscale.io import atomic_write, differing_keys, exclusive_lock, json_safe, plain_name, read_json, write_json
 from motionscale.scaling.table import RunsTable, read_runs
 from motionscale.study.plan import PlannedRun, estimate_seconds, plan_study
 from motionscale.study.spec import StudySpec, load_spec
@@ -47,6 +48,7 @@ class StudyFolder:
     def __init__(self, root: str | os.PathLike) -> None:
         self.root = Path(root)
         self.spec_file = self.root / "spec.toml"
+        self.spec_record = self.root / "spec_record.json"
         self.plan_file = self.root / "plan.json"
         self.widenings_file = self.root / "widenings.json"
         self.calibration_file = self.root / "calibration.json"
@@ -78,11 +80,23 @@ class StudyFolder:
         return RunPaths(self.runs_dir / plain_name(run_id, "run id", path=self.plan_file))
 
     def spec(self) -> StudySpec:
-        """The spec recorded in the folder."""
+        """The spec recorded in the folder; a ``spec.toml`` edited since the study started (its
+        fields against ``spec_record.json``, written with it) is refused, naming the fields, as
+        its runs, plan and table were made from the recorded one."""
         if not self.spec_file.exists():
             raise ConfigError(f"{self.root}: not a study folder (no {self.spec_file.name}; "
                               "`motionscale study run` makes one)")
-        return load_spec(self.spec_file)
+        spec = load_spec(self.spec_file)
+        if self.spec_record.exists():
+            recorded = read_json(self.spec_record, "the study's recorded spec")
+            if not isinstance(recorded, dict) or not isinstance(recorded.get("fields"), dict):
+                raise ConfigError(f"{self.spec_record}: not a recorded study spec (no 'fields' table)")
+            if recorded.get("digest") != spec.digest():
+                fields = differing_keys(recorded["fields"], _fields(spec))
+                raise ConfigError(f"{self.spec_file}: edited since the study started (differing from "
+                                  f"{self.spec_record.name}: {', '.join(fields) or 'the digest'}); restore those "
+                                  "settings, or start a new study folder with the edited spec")
+        return spec
 
     def bind(self, spec: StudySpec) -> None:
         """Record ``spec`` in the folder, or refuse a spec other than the recorded one, naming
@@ -90,8 +104,9 @@ class StudyFolder:
         if not self.spec_file.exists():
             with atomic_write(self.spec_file, "w") as handle:
                 handle.write(spec.to_toml())
-            return
-        recorded = load_spec(self.spec_file)
+        recorded = self.spec()
+        if not self.spec_record.exists():  # a study folder made before the record existed gets it now
+            write_json(self.spec_record, {"digest": recorded.digest(), "fields": _fields(recorded)})
         if recorded.digest() != spec.digest():
             fields = differing_keys(_fields(recorded), _fields(spec))
             raise ConfigError(f"{self.spec_file}: this folder holds a study of another spec (differing: "
@@ -112,7 +127,9 @@ class StudyFolder:
                                     "validation_examples": validation_examples})
 
     def plan(self) -> list[PlannedRun]:
-        """The runs recorded in ``plan.json``."""
+        """The runs recorded in ``plan.json`` (refused under an edited spec: :meth:`spec`)."""
+        if self.spec_file.exists():
+            self.spec()
         plan = read_record(self.plan_file, None)
         if plan is None:
             raise ConfigError(f"{self.root}: no {self.plan_file.name} (not a study folder, or `study run` never "
@@ -171,6 +188,6 @@ class StudyFolder:
 
 
 def _fields(spec: StudySpec) -> dict:
-    """``section.field -> value`` of a spec (what its digest covers)."""
-    return {f"{section}.{name}": value for section, table in spec.to_dict().items() if isinstance(table, dict)
-            for name, value in table.items()}
+    """``section.field -> value`` of a spec (what its digest covers), as JSON holds them."""
+    return json_safe({f"{section}.{name}": value for section, table in spec.to_dict().items()
+                      if isinstance(table, dict) for name, value in table.items()})

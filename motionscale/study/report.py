@@ -32,7 +32,7 @@ def write_report(folder: StudyFolder, *, bootstrap: int = 200, formats=("png", "
     figures = write_figures(results, table, folder.report_figures, formats)
     sections = collect_sections(folder, folder.report_figures, tuple(formats))
     fits["sections"] = {section.key: section.fits for section in sections}
-    spec_text = folder.spec_file.read_text() if folder.spec_file.exists() else "(no spec.toml in the study folder)"
+    spec_text = folder.spec().to_toml() if folder.spec_file.exists() else "(no spec.toml in the study folder)"
     title = f"Scaling study report: {folder.root.resolve().name}"
     with atomic_write(folder.report_fits, "w") as handle:
         json.dump(fits, handle, indent=1)

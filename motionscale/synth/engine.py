@@ -12,7 +12,7 @@ re-run skips the shards already on disk. ``manifest.json`` records settings and 
 
 from __future__ import annotations
 
-import concurrent.futures
+import functools
 import hashlib
 import json
 import math
@@ -200,6 +200,11 @@ def simulate_scenes(config: SynthConfig, run_seed: int, num_segments: int, id_of
     return scenes, rejected, params.warmup_seconds + steps * STEP_SECONDS
 
 
+def _numbered_shard(config: SynthConfig, out_dir: Path, shard: int) -> tuple[int, ShardReport]:
+    """``(shard, its report)`` of :func:`generate_shard`, for a process pool's ``imap_unordered``."""
+    return shard, generate_shard(config, shard, out_dir)
+
+
 def generate_shard(config: SynthConfig, shard: int, out_dir: Path,
                    progress: Callable[[int], None] | None = None) -> ShardReport:
     """Simulate, serialise and atomically write shard ``shard``; returns its counts."""
@@ -342,12 +347,11 @@ def _generate_locked(config: SynthConfig, out_dir: Path, workers: int, show_prog
                 shards[f"{shard:05d}"] = asdict(generate_shard(config, shard, out_dir, bar.update))
                 _write_manifest(out_dir, config, shards)
         else:
-            context = multiprocessing.get_context("spawn")
-            with concurrent.futures.ProcessPoolExecutor(min(workers, len(todo)), mp_context=context) as pool:
-                futures = {pool.submit(generate_shard, config, shard, out_dir): shard for shard in todo}
-                for future in concurrent.futures.as_completed(futures):
-                    report = future.result()
-                    shards[f"{futures[future]:05d}"] = asdict(report)
+            # Leaving the pool terminates its workers: Ctrl-C or an error stops every simulation at
+            # once (shards are written atomically; a re-run completes the missing ones).
+            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+                for shard, report in pool.imap_unordered(functools.partial(_numbered_shard, config, out_dir), todo):
+                    shards[f"{shard:05d}"] = asdict(report)
                     _write_manifest(out_dir, config, shards)
                     bar.update(report.scenarios)
     return _write_manifest(out_dir, config, shards)
