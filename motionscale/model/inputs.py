@@ -83,13 +83,18 @@ class ModelBatch:
 
 
 def to_model_batch(batch: Mapping[str, Tensor], modalities: list[str], device: torch.device | str = "cpu") -> ModelBatch:
-    """Move a loader batch to ``device`` and cast it to what the model expects."""
-    def get(key: str) -> Tensor:
+    """Move a loader batch to ``device`` and cast it to what the model expects. The agent groups
+    are looked up where the batch is (the host, for a loader's batch) and moved with it, so the
+    group table is never copied to the device."""
+    def raw(key: str) -> Tensor:
         try:
-            return batch[key].to(device, non_blocking=True)
+            return batch[key]
         except KeyError:
             raise SchemaError(f"the examples have no {key!r}: they were prepared by an older motionscale; "
                               f"run `motionscale data prepare` again", field=key) from None
+
+    def get(key: str) -> Tensor:
+        return raw(key).to(device, non_blocking=True)
 
     scene = {}
     for name in modalities:
@@ -105,9 +110,9 @@ def to_model_batch(batch: Mapping[str, Tensor], modalities: list[str], device: t
         types=types, valid=agent_valid, is_av=is_av,
         state=modeled_state(get("modeled/current_xy").float(), get("modeled/current_heading").float(),
                             get("modeled/reference_delta").float()))
+    groups = agent_group(raw("modeled/is_av"), raw("modeled/object_type")).to(device, non_blocking=True)
     return ModelBatch(scene=scene, agents=agents, tokens=get("modeled/tokens").long(),
-                      mask=get("modeled/token_valid").bool() & agent_valid[:, :, None],
-                      groups=agent_group(is_av, types))
+                      mask=get("modeled/token_valid").bool() & agent_valid[:, :, None], groups=groups)
 
 
 def batch_loss_sums(logits: Tensor, batch: ModelBatch) -> dict[str, Tensor]:

@@ -217,6 +217,10 @@ class MotionLM(nn.Module):
         for name, spec in cfg.modalities.items():
             if spec.scales is not None:
                 self.register_buffer(f"inverse_scale_{name}", 1.0 / torch.tensor(spec.scales), persistent=False)
+        # Index tables of the agent slots and decoder steps, on the model's device with it: a
+        # forward or decode step indexes them instead of copying a fresh host tensor to the GPU.
+        self.register_buffer("agent_slots", torch.arange(cfg.num_agents), persistent=False)
+        self.register_buffer("step_index", torch.arange(cfg.num_steps), persistent=False)
         if per_step:
             self.input_time = nn.ParameterDict(
                 {name: nn.Parameter(torch.zeros(spec.num_steps, d)) for name, spec in cfg.modalities.items()})
@@ -288,11 +292,11 @@ class MotionLM(nn.Module):
             if cfg.scene_encoding == "per_step":
                 x = self.input_proj[name](features) + self.input_time[name]
                 x, mask = x.reshape(b, rows * spec.num_steps, -1), mask.reshape(b, rows * spec.num_steps)
-                row_token = torch.arange(cfg.num_agents) * spec.num_steps + spec.num_steps - 1
+                row_token = self.agent_slots * spec.num_steps + spec.num_steps - 1
             else:
                 x = self.input_proj[name](features.reshape(b, rows, -1))
                 mask = mask.reshape(b, rows, -1).any(dim=-1)
-                row_token = torch.arange(cfg.num_agents)
+                row_token = self.agent_slots
             if name == cfg.agent_modality:
                 agent_index = offset + row_token
             tokens.append(x + self.modality_type[index])
@@ -301,7 +305,7 @@ class MotionLM(nn.Module):
         if cfg.global_tokens:
             tokens.append(self.global_tokens.expand(tokens[0].shape[0], -1, -1))
             valid.append(torch.ones(tokens[-1].shape[:2], dtype=torch.bool, device=tokens[0].device))
-        return torch.cat(tokens, dim=1), torch.cat(valid, dim=1), agent_index.to(tokens[0].device)
+        return torch.cat(tokens, dim=1), torch.cat(valid, dim=1), agent_index
 
     def encode(self, scene: SceneInputs) -> SceneEncoding:
         """Embed the scene and run the encoder stack.
@@ -404,7 +408,7 @@ class MotionLM(nn.Module):
             if t != 0:
                 raise ValueError("prev_tokens is required after step 0")
             prev_tokens = torch.full((b, m), self.start_token, dtype=torch.long, device=state.agent_inputs.device)
-        steps = torch.tensor([t], device=prev_tokens.device)
+        steps = self.step_index[t:t + 1]
         x = self.embed_inputs(prev_tokens[:, :, None], steps, state.agent_inputs)
         end = (t + 1) * m
         self_mask = None if state.agents_all_valid else staircase_mask(state.agent_valid, steps, t + 1)

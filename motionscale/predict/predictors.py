@@ -58,6 +58,23 @@ def rollout_bytes(model_cfg) -> int:
                 + heads * model_cfg.num_agents * tokens)
 
 
+CPU_SAMPLING_MB = 1024.0
+"""The sampling memory budget on the CPU (``memory_mb`` None)."""
+GPU_SAMPLING_SHARE = 0.5
+"""Share of a GPU's free memory (at the predictor's start) a sampling call may take (``memory_mb`` None)."""
+
+
+def sampling_memory_mb(device) -> float:
+    """The default sampling budget on ``device``: :data:`CPU_SAMPLING_MB` on the CPU,
+    :data:`GPU_SAMPLING_SHARE` of a CUDA device's free memory."""
+    import torch
+
+    device = torch.device(device)
+    if device.type != "cuda":
+        return CPU_SAMPLING_MB
+    return GPU_SAMPLING_SHARE * torch.cuda.mem_get_info(device)[0] / 2**20
+
+
 def rollout_chunks(examples: int, rollouts: int, row_bytes: int, memory_bytes: int) -> list[int]:
     """Sizes of the rollout chunks sampled per call for ``examples`` examples so that ``examples
     x chunk`` rows fit in ``memory_bytes`` (at least one rollout per call)."""
@@ -72,14 +89,16 @@ class ModelPredictor:
     :class:`~motionscale.predict.aggregate.AggregationConfig`: per agent by default, threshold,
     rounds and mode scores).
 
-    Every example gets its own ``torch.Generator``, seeded from ``seed`` and the example's
-    position in the order examples are predicted, so a run is deterministic for a seed on one
-    device whatever the batch size and memory budget (which sets the rollout chunks), and the
-    first R rollouts of an example are the same for every larger R (nested sweeps).
+    Every example gets its own CPU ``torch.Generator``, seeded from ``seed`` and the example's
+    position in the order examples are predicted, so a run is deterministic for a seed whatever
+    the batch size and memory budget (which sets the rollout chunks) and draws the same random
+    numbers on every device, and the first R rollouts of an example are the same for every larger
+    R (nested sweeps). The scenes of a batch are encoded once for all its rollout chunks.
+    ``memory_mb`` (one sampling call's budget) defaults by device (:func:`sampling_memory_mb`).
     """
 
     def __init__(self, model, config: ExampleConfig, *, rollouts: int = 64, top_p: float = 0.95,
-                 temperature: float = 1.0, seed: int = 0, device: str = "cpu", memory_mb: float = 1024.0,
+                 temperature: float = 1.0, seed: int = 0, device: str = "cpu", memory_mb: float | None = None,
                  aggregation: AggregationConfig = AggregationConfig()) -> None:
         import torch
 
@@ -87,6 +106,7 @@ class ModelPredictor:
 
         if rollouts < 1:
             raise ConfigError(f"--rollouts must be >= 1, got {rollouts}")
+        memory_mb = sampling_memory_mb(device) if memory_mb is None else memory_mb
         if not memory_mb > 0:
             raise ConfigError(f"--memory-mb must be positive, got {memory_mb}")
         on_device = next(model.parameters()).device == torch.device(device)
@@ -127,17 +147,17 @@ class ModelPredictor:
         import torch
 
         from motionscale.model.inputs import modality_names, to_model_batch
-        from motionscale.predict.sampling import sample_rollouts
+        from motionscale.predict.sampling import encode_scene, sample_rollouts
 
         batch = to_model_batch({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
                                modality_names(arrays), self.device)
         chunks = rollout_chunks(batch.size, rollouts or self.rollouts, rollout_bytes(self.model.cfg),
                                  self.memory_mb * 2**20)
         first, self.examples_drawn = self.examples_drawn, self.examples_drawn + batch.size
-        generators = [torch.Generator(device=self.device).manual_seed(example_seed(self.seed, first + b))
-                      for b in range(batch.size)]
+        generators = [torch.Generator().manual_seed(example_seed(self.seed, first + b)) for b in range(batch.size)]
+        encoding = encode_scene(self.model, batch.scene)
         parts = [sample_rollouts(self.model, batch.scene, batch.agents, n, self.sampling, generators,
-                                 log_likelihood=log_likelihood) for n in chunks]
+                                 log_likelihood=log_likelihood, encoding=encoding) for n in chunks]
         if not log_likelihood:
             return torch.cat(parts, dim=1)
         return tuple(torch.cat([part[i] for part in parts], dim=1) for i in range(2))

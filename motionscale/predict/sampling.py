@@ -1,4 +1,11 @@
-"""Sample R joint rollouts of motion tokens per example, step by step through the KV cache."""
+"""Sample R joint rollouts of motion tokens per example, step by step through the KV cache.
+
+One rule on every device: the uniforms come from CPU generators (moved to the model's device once
+per call), and the nucleus token is chosen by the same steps on the CPU (numpy, the fast path)
+and elsewhere (torch, :func:`_nucleus_token_torch`), tested token-identical on the CPU. A GPU
+can still differ from the CPU where its logits round differently and a uniform falls within that
+rounding of a boundary of the distribution.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +17,7 @@ from torch import Tensor
 
 from motionscale.errors import ConfigError
 from motionscale.model.config import ModelConfig
-from motionscale.model.motionlm import ModeledInputs, MotionLM, SceneInputs
+from motionscale.model.motionlm import ModeledInputs, MotionLM, SceneEncoding, SceneInputs
 
 
 @dataclass(frozen=True)
@@ -33,23 +40,27 @@ def top_p_sample(logits: Tensor, cfg: SamplingConfig, generator: torch.Generator
 
     Sampled by inverting the cumulative distribution of the tokens in descending probability with
     one uniform number per row (cheaper on CPU than ``torch.multinomial``, which draws an
-    exponential per vocabulary entry): ``uniform [...]`` when given, else drawn from ``generator``.
+    exponential per vocabulary entry): ``uniform [...]`` when given, else drawn from ``generator``
+    (on the generator's device, default the CPU, then moved to the logits').
     """
     flat = logits.reshape(-1, logits.shape[-1]).float()
     if cfg.temperature != 1.0:
         flat = flat / cfg.temperature
     probs = torch.softmax(flat, dim=-1)
     if uniform is None:
-        uniform = torch.rand(probs.shape[0], generator=generator, device=probs.device)
-    uniform = uniform.reshape(-1).to(probs.dtype)
+        uniform = torch.rand(probs.shape[0], generator=generator, device=_generator_device(generator))
+    uniform = uniform.reshape(-1).to(probs.device, probs.dtype)
     if cfg.top_p >= 1.0:
-        tokens = _invert_cdf(probs, None, uniform)
+        tokens = _invert_cdf(probs, uniform)
     elif probs.device.type == "cpu":
         tokens = torch.from_numpy(_nucleus_token_cpu(probs.numpy(), cfg.top_p, uniform.numpy()))
     else:
-        ranked, order = probs.sort(dim=-1, descending=True)
-        tokens = _invert_cdf(_nucleus(ranked, cfg.top_p), order, uniform)
+        tokens = _nucleus_token_torch(probs, cfg.top_p, uniform)
     return tokens.view(logits.shape[:-1])
+
+
+def _generator_device(generator: torch.Generator | None) -> torch.device:
+    return generator.device if generator is not None else torch.device("cpu")
 
 
 def _nucleus_token_cpu(probs: np.ndarray, top_p: float, uniform: np.ndarray) -> np.ndarray:
@@ -67,18 +78,23 @@ def _nucleus_token_cpu(probs: np.ndarray, top_p: float, uniform: np.ndarray) -> 
     return np.argmax(probs == value[:, None], axis=-1)
 
 
-def _nucleus(ranked: Tensor, top_p: float) -> Tensor:
-    """Probabilities in descending order with those outside the nucleus zeroed: a token stays when
-    the mass before it is below ``top_p`` (the most likely token always stays)."""
-    return ranked * ((ranked.cumsum(dim=-1) - ranked) < top_p)
+def _nucleus_token_torch(probs: Tensor, top_p: float, uniform: Tensor) -> Tensor:
+    """:func:`_nucleus_token_cpu` in torch, step for step, on any device (no host sync): sorted
+    probabilities, the nucleus (a token stays when the mass before it is below ``top_p``), the
+    inverted CDF of the kept ones, and the lowest token index holding the sampled probability."""
+    ranked = probs.sort(dim=-1, descending=True).values
+    kept = torch.where(ranked.cumsum(dim=-1) - ranked < top_p, ranked, 0.0)
+    cdf = kept.cumsum(dim=-1)
+    index = (cdf <= uniform[:, None] * cdf[:, -1:]).sum(dim=-1).clamp_max(probs.shape[-1] - 1)
+    value = ranked.gather(-1, index[:, None])
+    return (probs == value).to(torch.uint8).argmax(dim=-1)
 
 
-def _invert_cdf(probs: Tensor, order: Tensor | None, uniform: Tensor) -> Tensor:
+def _invert_cdf(probs: Tensor, uniform: Tensor) -> Tensor:
     """The token of each row whose cumulative (unnormalised) mass first exceeds ``uniform`` times
-    the row's total; ``order`` maps the columns of ``probs`` back to token ids."""
+    the row's total."""
     cdf = probs.cumsum(dim=-1)
-    index = torch.searchsorted(cdf, uniform[:, None] * cdf[:, -1:], right=True).clamp_max(cdf.shape[-1] - 1)
-    return (index if order is None else order.gather(-1, index))[:, 0]
+    return torch.searchsorted(cdf, uniform[:, None] * cdf[:, -1:], right=True).clamp_max(cdf.shape[-1] - 1)[:, 0]
 
 
 @torch.no_grad()
@@ -90,33 +106,50 @@ def sample_rollouts(
     cfg: SamplingConfig = SamplingConfig(),
     generator: torch.Generator | list[torch.Generator] | None = None,
     log_likelihood: bool = False,
+    encoding: SceneEncoding | None = None,
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Tokens ``[B, R, M, T]`` of ``rollouts`` joint samples per example; with ``log_likelihood``
     also each agent's summed log-probability of its sampled tokens ``[B, R, M]`` under the model
     (temperature 1, no nucleus cut), conditioned as sampled, so summed over the agents it is the
     rollout's joint log-likelihood.
 
-    The scene is encoded once per example; every step costs one cached decoder pass over the
-    ``B x R x M`` new positions. Deterministic for a seeded ``generator`` on a fixed device, and
-    nested: with the same generator state, the first r rollouts of a call for R are the rollouts
-    of a call for r (so are those of consecutive calls for r and R - r). ``generator`` may be a
-    list of one generator per example: each example's rollouts then depend on its own generator
-    only, not on the batch it is in.
+    The scene is encoded once per example (``encoding``: its :func:`encode_scene`, for a caller
+    sampling the same scenes in several calls); every step costs one cached decoder pass over the
+    ``B x R x M`` new positions. Deterministic for a seeded ``generator``, and nested: with the
+    same generator state, the first r rollouts of a call for R are the rollouts of a call for r
+    (so are those of consecutive calls for r and R - r). ``generator`` may be a list of one
+    generator per example: each example's rollouts then depend on its own generator only, not on
+    the batch it is in. The uniforms are drawn on the generators' device (the CPU for CPU
+    generators, whatever the model's) and moved to the model's once, so a CPU generator gives a
+    model on a GPU the random numbers it gives one on the CPU.
     """
     if rollouts < 1:
         raise ConfigError(f"rollouts must be >= 1, got {rollouts}")
     was_training = model.training
     model.eval()  # no dropout while sampling; the caller's mode is restored below
     try:
-        tokens, total = _sample(model, scene, agents, rollouts, cfg, generator, log_likelihood)
+        tokens, total = _sample(model, encoding if encoding is not None else model.encode(scene), agents, rollouts, cfg, generator,
+                                log_likelihood)
         return (tokens, total) if log_likelihood else tokens
     finally:
         model.train(was_training)
 
 
-def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts: int, cfg: SamplingConfig,
+@torch.no_grad()
+def encode_scene(model: MotionLM, scene: SceneInputs) -> SceneEncoding:
+    """The scene's encoding as :func:`sample_rollouts` makes it (eval mode, no autograd; the
+    model's mode restored), to pass to several calls on the same scenes."""
+    was_training = model.training
+    model.eval()
+    try:
+        return model.encode(scene)
+    finally:
+        model.train(was_training)
+
+
+def _sample(model: MotionLM, encoding: SceneEncoding, agents: ModeledInputs, rollouts: int, cfg: SamplingConfig,
             generator, log_likelihood: bool) -> tuple[Tensor, Tensor | None]:
-    state = model.start_decode(model.encode(scene), agents, rollouts)
+    state = model.start_decode(encoding, agents, rollouts)
     b, m, steps = agents.types.shape[0], model.cfg.num_agents, model.cfg.num_steps
     device = agents.types.device
     # All uniforms up front, rollout-major: rollout r of every example takes the same numbers
@@ -125,10 +158,11 @@ def _sample(model: MotionLM, scene: SceneInputs, agents: ModeledInputs, rollouts
     if isinstance(generator, (list, tuple)):
         if len(generator) != b:
             raise ConfigError(f"{len(generator)} generators for {b} examples")
-        uniform = torch.stack([torch.rand(rollouts, steps, m, generator=g, device=device) for g in generator])
+        uniform = torch.stack([torch.rand(rollouts, steps, m, generator=g, device=g.device) for g in generator])
     else:
-        uniform = torch.rand(rollouts, b, steps, m, generator=generator, device=device).transpose(0, 1)
-    uniform = uniform.reshape(b * rollouts, steps, m)
+        uniform = torch.rand(rollouts, b, steps, m, generator=generator,
+                             device=_generator_device(generator)).transpose(0, 1)
+    uniform = uniform.reshape(b * rollouts, steps, m).to(device)
     tokens = torch.empty(b * rollouts, m, steps, dtype=torch.long, device=device)
     total = torch.zeros(b * rollouts, m, device=device) if log_likelihood else None
     previous = None

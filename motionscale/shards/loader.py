@@ -34,7 +34,14 @@ robin, so the output order — and with it every batch — is the same for any `
 Position. ``state_dict()`` records the epoch and the number of batches of it already *yielded*
 (batches prefetched by workers but not yet yielded are not counted, and are rebuilt after a
 restore). ``load_state_dict`` checks that the order-defining settings match and continues from
-there; ``num_workers`` may differ. With ``infinite=False`` one ``iter()`` runs to the end of the
+there; ``num_workers`` may differ, and so may ``world_size`` and ``batch_size`` as long as
+``batch_size * world_size`` (the global batch) is the same: the permutation, its cut into global
+batches and the position (global batches yielded) do not depend on how a global batch is split
+over ranks, so a run resumed on another number of ranks sees the same global batches.
+
+Pinned memory. With ``pin_memory=True`` (a CUDA run) every batch comes in page-locked memory, so
+its host-to-device copy runs without blocking (``.to(device, non_blocking=True)``); with workers
+torch's DataLoader pins, without them the loader does. With ``infinite=False`` one ``iter()`` runs to the end of the
 current epoch, after which the position moves to the start of the next.
 """
 
@@ -50,7 +57,7 @@ from motionscale.errors import ConfigError
 from motionscale.shards.store import ShardSet
 
 REMAINDERS = ("drop", "pad")
-ORDER_KEYS = ("seed", "split", "batch_size", "world_size", "num_examples", "remainder", "shuffle")
+ORDER_KEYS = ("seed", "split", "global_batch", "num_examples", "remainder", "shuffle")
 """State entries that define the order; a state with other values cannot be restored."""
 
 
@@ -160,6 +167,8 @@ class ShardLoader:
         stream = _BatchStream(self.shards, self.indices, self, start, stop)
         if self.num_workers == 0:
             batches: Any = iter(stream)
+            if self.pin_memory:
+                batches = ({name: value.pin_memory() for name, value in batch.items()} for batch in batches)
         else:
             batches = iter(torch.utils.data.DataLoader(stream, batch_size=None, num_workers=self.num_workers,
                                                        prefetch_factor=self.prefetch_factor,
@@ -174,12 +183,16 @@ class ShardLoader:
         """The position (``epoch``, ``position`` = batches of it yielded) and the order's settings."""
         return {"epoch": self.epoch, "position": self.position, "seed": self.seed, "split": self.split,
                 "batch_size": self.batch_size, "world_size": self.world_size, "rank": self.rank,
+                "global_batch": self.batch_size * self.world_size,
                 "num_examples": int(self.indices.size), "remainder": self.remainder, "shuffle": self.shuffle,
                 "batches_per_epoch": self._per_epoch}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Continue from ``state`` (from :meth:`state_dict` of a loader with the same order settings)."""
+        """Continue from ``state`` (from :meth:`state_dict` of a loader with the same order settings,
+        on any number of ranks with the same global batch)."""
         mine = self.state_dict()
+        if "global_batch" not in state and "batch_size" in state and "world_size" in state:
+            state = {**state, "global_batch": state["batch_size"] * state["world_size"]}  # written before it was kept
         differs = [f"{k}: saved {state.get(k)!r}, here {mine[k]!r}" for k in ORDER_KEYS if state.get(k) != mine[k]]
         if differs:
             raise ConfigError("loader state does not match this loader (" + "; ".join(differs) + ")")

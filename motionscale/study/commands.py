@@ -9,6 +9,7 @@ import json
 import os
 from pathlib import Path
 
+from motionscale.cliargs import non_negative_int
 from motionscale.errors import ConfigError
 
 
@@ -23,7 +24,8 @@ def _spec(args: argparse.Namespace):
 def _plan(args: argparse.Namespace) -> int:
     from motionscale.study.data import data_ready, shards_path, split_sizes
     from motionscale.study.folder import StudyFolder
-    from motionscale.study.plan import calibrate, choose_precision, estimate_seconds, estimated_unique_examples, plan_study
+    from motionscale.study.plan import (calibrate, choose_precision, estimate_seconds, estimated_unique_examples,
+                                        job_target, plan_study)
 
     spec = _spec(args)
     folder = StudyFolder(args.out) if args.out else None
@@ -35,14 +37,16 @@ def _plan(args: argparse.Namespace) -> int:
         sizes = estimated_unique_examples(spec)
         source = "estimated from the synth recipe" if sizes else "unknown until the data is prepared"
     threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
+    target = job_target(spec)
     timings = {} if args.no_calibration else calibrate(
-        spec, runs, threads=threads, cache=folder.calibration_file if folder and folder.root.is_dir() else None)
+        spec, runs, threads=threads, cache=folder.calibration_file if folder and folder.root.is_dir() else None,
+        target=target)
     slots = max(1, (os.cpu_count() or 1) // threads)
     validation = sizes[1] if sizes else 0
     factor = folder.measured_factor(runs, timings, validation, spec.recipe.batch) if folder else None
     warnings, rows = [], []
     for r in runs:
-        precision = choose_precision(spec, r, timings, "cpu")
+        precision = choose_precision(spec, r, timings, target)
         est = estimate_seconds(r, timings, precision, validation, spec.recipe.batch)
         if est is not None and factor:
             est *= factor[0]
@@ -322,7 +326,7 @@ def register(subparsers) -> None:
                                         "without L_inf, per agent group, open-loop metrics, approach-3 parametric "
                                         "fit with bootstrap) and write DIR/report/report.html, fits.json and figures.")
     report.add_argument("dir", metavar="DIR", help="study folder (with runs.csv from study collect / run)")
-    report.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples of the parametric fit (200)")
+    report.add_argument("--bootstrap", type=non_negative_int, default=200, help="bootstrap resamples of the parametric fit (200)")
     report.add_argument("--formats", default="png,svg", help="figure formats, comma separated (png,svg)")
     report.set_defaults(func=_report)
 

@@ -3,15 +3,19 @@
 ``executor.execute(jobs, progress)`` runs every :class:`Job` (each a run directory with its
 ``job.json``) and returns ``{job id: Outcome}``; ``progress`` is told when a run starts and ends.
 A job's success or failure is only ever read from its run directory (``summary.json``,
-``error.json``), so every executor leaves the same state behind.
+``error.json``), so every executor leaves the same state behind. ``executor.target`` (a
+:class:`~motionscale.study.plan.JobTarget`) says where its jobs train, which the plan's
+calibration, precision and memory settings follow.
 
 - :class:`LocalExecutor`: a pool of worker processes on this machine, ``slots`` at a time, each
   with ``threads`` torch threads (so ``slots x threads`` = the cores: runs never oversubscribe) or
   one GPU each; longest runs first, which packs a pool best. Workers die with the study
   (``PR_SET_PDEATHSIG``), so a killed study leaves no orphan training on the cores.
-- :class:`SlurmExecutor`: one submitit job array; each job is a checkpointable callable that
-  submitit requeues on preemption or timeout, and that resumes the run from its checkpoint.
-  A multi-GPU run is ``torchrun --nproc_per_node G`` inside its job. ``cluster="local"`` runs
+- :class:`SlurmExecutor`: one submitit job array, its resources from the spec's ``[execution]``
+  section (:func:`slurm_parameters`). Each job runs :class:`RunJob`: the worker as a child
+  process (``python -m torch.distributed.run`` from this interpreter for several GPUs or nodes,
+  :func:`launch_command`); on preemption or the time limit (submitit's USR2, or SIGTERM) the
+  child saves a checkpoint and the job is requeued, to resume from it. ``cluster="local"`` runs
   the same code path with submitit's local executor (CI).
 """
 
@@ -19,15 +23,19 @@ from __future__ import annotations
 
 import ctypes
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from motionscale.study.folder import StudyFolder
+from motionscale.study.plan import CPU, JobTarget, job_target
+from motionscale.study.spec import MEM_GB_PER_CPU
 from motionscale.train.run_paths import RunPaths
 
 
@@ -95,14 +103,17 @@ def worker_env(threads: int, gpu: int | None = None) -> dict[str, str]:
 
 
 class LocalExecutor:
-    """Worker processes on this machine, ``slots`` at once (one per GPU when ``gpus``)."""
+    """Worker processes on this machine, ``slots`` at once (one per GPU when ``gpus``), training
+    on ``target``."""
 
     name = "local"
 
-    def __init__(self, slots: int, gpus: list[int] | None = None, poll_s: float = 0.2) -> None:
+    def __init__(self, slots: int, gpus: list[int] | None = None, poll_s: float = 0.2,
+                 target: JobTarget = CPU) -> None:
         self.slots = max(1, slots)
         self.gpus = gpus or []
         self.poll_s = poll_s
+        self.target = target
 
     def execute(self, jobs: list[Job], progress: Progress) -> dict[str, Outcome]:
         """Run ``jobs`` to their end, longest first; returns their outcomes."""
@@ -144,53 +155,167 @@ class LocalExecutor:
         return outcomes
 
 
-class RunJob:
-    """The callable a slurm job runs: the worker in this process, or under torchrun for several
-    GPUs. Submitit pickles it; its ``checkpoint`` requeues it (the run resumes from its checkpoint)."""
+WORKER = "motionscale.study.worker"
+"""The module a job runs on its run directory."""
 
-    def __init__(self, gpus: int = 1) -> None:
-        self.gpus = gpus
+PREEMPTED_STATUSES = (128 + signal.SIGTERM, 128 + signal.SIGUSR2)
+"""Exit statuses of a worker whose training stopped on SIGTERM / SIGUSR2 after saving its
+checkpoint (:class:`motionscale.train.trainer.Preempted`): requeued, not failed."""
+
+PREEMPTION_WAIT_S = 60.0
+"""How long a job told to stop waits for its worker's checkpoint before it is requeued anyway
+(submitit signals 90 s before the time limit)."""
+
+RENDEZVOUS_PORTS = (29500, 20000)
+"""A multi-node run's rendezvous port: the first + (crc32 of the job id) mod the second, so jobs
+sharing a first node do not collide."""
+
+
+def preemption_signal() -> int:
+    """The signal submitit sends before preemption or the time limit (``SUBMITIT_PREEMPT_SIGNAL``,
+    default USR2)."""
+    return getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"))
+
+
+def rendezvous() -> tuple[str, int, str]:
+    """``(host, port, id)`` of this SLURM job's ``torch.distributed.run`` rendezvous: its first
+    node (``SLURM_JOB_NODELIST``), a port from the job id (:data:`RENDEZVOUS_PORTS`), the job id."""
+    import submitit
+
+    env = submitit.JobEnvironment()
+    base, spread = RENDEZVOUS_PORTS
+    return env.hostnames[0], base + zlib.crc32(str(env.job_id).encode()) % spread, str(env.job_id)
+
+
+def launch_command(run_dir: str, gpus: int, nodes: int = 1, module: str = WORKER) -> list[str]:
+    """The command a job runs on one node: ``python -m MODULE RUN_DIR`` for one GPU or none, else
+    ``python -m torch.distributed.run`` (from this interpreter, so the venv's torch whatever PATH
+    holds) with ``gpus`` processes, ``--standalone`` on one node, a c10d rendezvous at the job's
+    first node (:func:`rendezvous`) over ``nodes``."""
+    if nodes <= 1 and gpus <= 1:
+        return [sys.executable, "-m", module, run_dir]
+    command = [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={max(1, gpus)}"]
+    if nodes <= 1:
+        command.append("--standalone")
+    else:
+        host, port, job = rendezvous()
+        command += [f"--nnodes={nodes}", "--rdzv_backend=c10d", f"--rdzv_endpoint={host}:{port}", f"--rdzv_id={job}"]
+    return command + ["-m", module, run_dir]
+
+
+def _job_child() -> None:
+    # The launcher must outlive submitit's signal (torch.distributed.run would die of USR2); the
+    # trainer installs its own handler, so an ignored USR2 reaches it as a stop request.
+    signal.signal(preemption_signal(), signal.SIG_IGN)
+    _die_with_parent()
+
+
+class RunJob:
+    """The callable a slurm job runs: the worker on its run directory as a child process
+    (:func:`launch_command`). Submitit pickles it. On submitit's signal its :meth:`checkpoint`
+    passes the signal to the worker, waits for its checkpoint and returns the same job for
+    submitit to requeue; a SIGTERM (the scheduler preempting) or a worker ending as preempted
+    (:data:`PREEMPTED_STATUSES`) requeues the same way."""
+
+    def __init__(self, gpus: int = 1, nodes: int = 1, module: str = WORKER) -> None:
+        self.gpus, self.nodes, self.module = gpus, nodes, module
+        self._child: subprocess.Popen | None = None
+        self._terminated = False
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"gpus": self.gpus, "nodes": self.nodes, "module": self.module}  # not the running child
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state)
 
     def __call__(self, run_dir: str) -> str:
         """Finish the run in ``run_dir``; returns ``"ok"`` or the one-line error (never raises, so
-        a failed run does not cost requeues)."""
-        from motionscale.study import worker
-
-        if self.gpus > 1:
-            code = subprocess.call(["torchrun", "--standalone", f"--nproc_per_node={self.gpus}", "-m",
-                                    "motionscale.study.worker", run_dir])
-        else:
-            code = worker.main([run_dir])
+        a failed run does not cost requeues), or requeues the job."""
+        previous = signal.signal(signal.SIGTERM, self._on_sigterm)
+        try:
+            self._child = subprocess.Popen(launch_command(run_dir, self.gpus, self.nodes, self.module),
+                                           stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_job_child)
+            code = self._child.wait()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        if self._terminated or code in PREEMPTED_STATUSES:
+            # What submitit does on its own signal: checkpoint(), then requeue (rank 0 only).
+            handler = signal.getsignal(preemption_signal())
+            if callable(handler):
+                handler(preemption_signal(), None)
+            return "preempted"
         return "ok" if code == 0 else outcome_of(Path(run_dir), f"worker exited with status {code}").error
 
+    def _on_sigterm(self, signum, frame) -> None:
+        self._terminated = True
+        self._signal_child(signum)
+
+    def _signal_child(self, signum: int) -> None:
+        if self._child is not None and self._child.returncode is None:
+            try:
+                os.killpg(self._child.pid, signum)
+            except ProcessLookupError:
+                pass
+
+    def _wait_for_child(self, timeout_s: float) -> None:
+        # Called from a signal handler that interrupted Popen.wait, which holds the Popen's lock:
+        # watch for the exit without reaping it (WNOWAIT), the interrupted wait still does.
+        deadline = time.monotonic() + timeout_s
+        while self._child is not None and self._child.returncode is None and time.monotonic() < deadline:
+            try:
+                if os.waitid(os.P_PID, self._child.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None:
+                    return
+            except ChildProcessError:
+                return
+            time.sleep(0.05)
+
     def checkpoint(self, run_dir: str):
-        """Requeue the same run (called by submitit on preemption or timeout)."""
+        """Have the worker save its checkpoint (the signal passed on to its process group, at
+        most :data:`PREEMPTION_WAIT_S` of waiting), then requeue the same run (submitit calls
+        this on its signal)."""
         import submitit
 
+        self._signal_child(preemption_signal())
+        self._wait_for_child(PREEMPTION_WAIT_S)
         return submitit.helpers.DelayedSubmission(self, run_dir)
 
 
+def slurm_parameters(spec, name: str = "motionscale-study") -> dict[str, Any]:
+    """The submitit parameters of a study's slurm jobs, from its ``[execution]`` section: one task
+    per node on ``slurm_nodes`` nodes, ``slurm_gpus_per_run`` GPUs and ``slurm_cpus_per_run`` CPUs
+    per GPU (per job without GPUs) on each, ``slurm_mem_gb`` of memory per node (0:
+    :data:`~motionscale.study.spec.MEM_GB_PER_CPU` per CPU), the time limit, partition, account,
+    constraint and array parallelism."""
+    x = spec.execution
+    cpus = x.slurm_cpus_per_run * max(1, x.slurm_gpus_per_run)
+    parameters: dict[str, Any] = {
+        "name": name, "timeout_min": x.slurm_timeout_min, "nodes": x.slurm_nodes, "tasks_per_node": 1,
+        "cpus_per_task": cpus, "mem_gb": x.slurm_mem_gb or MEM_GB_PER_CPU * cpus,
+        "slurm_array_parallelism": x.slurm_array_parallelism}
+    if x.slurm_gpus_per_run:
+        parameters["gpus_per_node"] = x.slurm_gpus_per_run
+    for name in ("slurm_partition", "slurm_account", "slurm_constraint"):
+        if getattr(x, name):
+            parameters[name] = getattr(x, name)
+    return parameters
+
+
 class SlurmExecutor:
-    """One submitit job array over the runs (``cluster="local"``: submitit's local executor)."""
+    """One submitit job array over the runs (``cluster="local"``: submitit's local executor), with
+    submitit ``parameters`` (:func:`slurm_parameters`), each job a :class:`RunJob` of ``gpus``
+    GPUs on each of ``nodes`` nodes, training on ``target``."""
 
     name = "slurm"
 
-    def __init__(self, folder: Path, *, cluster: str | None = None, partition: str = "", account: str = "",
-                 timeout_min: int = 240, cpus_per_run: int = 8, gpus_per_run: int = 1, array_parallelism: int = 64,
-                 max_requeues: int = 3, poll_s: float = 2.0) -> None:
+    def __init__(self, folder: Path, parameters: dict[str, Any], *, cluster: str | None = None, gpus: int = 1,
+                 nodes: int = 1, max_requeues: int = 3, target: JobTarget = CPU, poll_s: float = 2.0) -> None:
         self.folder = folder
         self.cluster = cluster
-        self.gpus = gpus_per_run
-        self.poll_s = poll_s
-        self.parameters: dict = {"timeout_min": timeout_min, "cpus_per_task": cpus_per_run,
-                                 "slurm_array_parallelism": array_parallelism, "name": "motionscale-study"}
+        self.parameters = dict(parameters)
+        self.gpus, self.nodes = gpus, nodes
         self.max_requeues = max_requeues
-        if gpus_per_run:
-            self.parameters["gpus_per_node"] = gpus_per_run
-        if partition:
-            self.parameters["slurm_partition"] = partition
-        if account:
-            self.parameters["slurm_account"] = account
+        self.target = target
+        self.poll_s = poll_s
 
     def execute(self, jobs: list[Job], progress: Progress) -> dict[str, Outcome]:
         """Submit the array, wait for every job, return the outcomes."""
@@ -204,7 +329,7 @@ class SlurmExecutor:
             params.pop("gpus_per_node", None)  # the local executor would demand visible GPUs
         executor.update_parameters(**params)
         ordered = sorted(jobs, key=lambda j: -j.estimate_s)
-        submitted = executor.map_array(RunJob(self.gpus), [str(j.run_dir) for j in ordered])
+        submitted = executor.map_array(RunJob(self.gpus, self.nodes), [str(j.run_dir) for j in ordered])
         started = time.perf_counter()
         for job in ordered:
             progress.started(job)
@@ -229,16 +354,19 @@ class SlurmExecutor:
 
 def make_executor(name: str, spec, folder: StudyFolder, *, threads: int, cluster: str | None = None):
     """The executor ``name`` configured from the spec's ``[execution]`` section (the slurm one
-    keeps submitit's files in the folder's ``slurm/``)."""
+    keeps submitit's files in the folder's ``slurm/``), with the
+    :func:`~motionscale.study.plan.job_target` of where its jobs run (submitit's local cluster:
+    this machine)."""
     x = spec.execution
     if name == "local":
         gpus = _gpus()
         slots = len(gpus) if gpus else max(1, (os.cpu_count() or 1) // max(1, threads))
-        return LocalExecutor(slots, gpus)
-    return SlurmExecutor(folder.slurm, cluster=cluster, partition=x.slurm_partition, account=x.slurm_account,
-                         timeout_min=x.slurm_timeout_min, cpus_per_run=x.slurm_cpus_per_run,
-                         gpus_per_run=x.slurm_gpus_per_run, array_parallelism=x.slurm_array_parallelism,
-                         max_requeues=x.slurm_max_requeues)
+        return LocalExecutor(slots, gpus, target=job_target(spec, "local", len(gpus)))
+    # submitit's own choice when no cluster is named: SLURM where srun is, else this machine.
+    on_slurm = (cluster or ("slurm" if shutil.which("srun") else "local")) == "slurm"
+    target = job_target(spec, "slurm") if on_slurm else job_target(spec, "local")
+    return SlurmExecutor(folder.slurm, slurm_parameters(spec), cluster=cluster, gpus=x.slurm_gpus_per_run,
+                         nodes=x.slurm_nodes, max_requeues=x.slurm_max_requeues, target=target)
 
 
 def _gpus() -> list[int]:

@@ -1,5 +1,7 @@
 """From a study spec to its runs: model shapes per budget, the TrainConfig of every run, its id,
-steps, examples, epochs, and a wall-time estimate from a short measured calibration.
+steps, examples, epochs, and what depends on where the runs train (:class:`JobTarget`): a
+wall-time estimate (a short measured calibration on the CPU, the FLOP count at an assumed MFU on
+GPUs), the precision and, for GPU jobs, micro-batches and activation checkpointing that fit.
 
 A run's id is the hash of its resolved TrainConfig (without the paths and the thread count, which
 say where and how it runs, not what it computes) and of the data spec: the same spec plans the
@@ -16,7 +18,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from motionscale.errors import ConfigError
 from motionscale.study.spec import StudySpec
+
 
 @dataclass(frozen=True)
 class PlannedRun:
@@ -232,33 +236,105 @@ def plan_study(spec: StudySpec, example_config=None, widenings: dict[str, list[l
 
 
 # ---------------------------------------------------------------------------------------------
-# Calibration: a few measured training steps per shape and precision.
+# Where the jobs train, and what that sets per run: the step time (measured on CPU, from the FLOP
+# count on a GPU), the precision and, on a GPU, the micro-batches and activation checkpointing.
 
 
-def _step_seconds(example_config, layers: int, width: int, heads: int, batch: int, threads: int, bf16: bool,
-                  min_seconds: float) -> float:
+@dataclass(frozen=True)
+class JobTarget:
+    """Where a study's runs train: this machine's CPU cores (``device = "cpu"``), or
+    ``gpus_per_node`` GPUs of type ``gpu`` on each of ``nodes`` nodes, whose step times are
+    estimated from the FLOP count at ``mfu`` of the peak; ``threads`` (slurm jobs: the job's CPUs
+    per rank; 0 for the caller's own thread count)."""
+
+    device: str = "cpu"
+    gpu: Any = None
+    """A :class:`motionscale.study.gpus.GpuType` (with the spec's peak and memory overrides)."""
+    gpus_per_node: int = 0
+    nodes: int = 1
+    mfu: float = 0.0
+    threads: int = 0
+
+    @property
+    def ranks(self) -> int:
+        """Processes training one run (one per GPU)."""
+        return max(1, self.gpus_per_node) * self.nodes
+
+
+CPU = JobTarget()
+"""Runs on this machine's cores."""
+
+
+def job_target(spec: StudySpec, executor: str | None = None, local_gpus: int | None = None) -> JobTarget:
+    """The :class:`JobTarget` of the spec's runs under ``executor`` (default the spec's):
+    ``slurm`` with ``execution.slurm_gpus_per_run`` GPUs: the spec's GPU type (``slurm_gpu``,
+    ``gpu_peak_flops``, ``gpu_memory_gb``) and ``gpu_mfu``, each rank with the job's CPUs per GPU
+    as threads; ``slurm`` without GPUs: the CPU; ``local``: one local GPU per run when
+    ``local_gpus`` (default: the CUDA devices visible here) is > 0 (type by its name), else the CPU."""
+    import dataclasses as dc
+
+    from motionscale.study.gpus import GpuType, gpu_for_device_name, gpu_type
+
+    x = spec.execution
+    executor = executor or x.executor
+    if executor == "slurm":
+        if not x.slurm_gpus_per_run:
+            return JobTarget(threads=x.slurm_cpus_per_run)
+        gpu = gpu_type(x.slurm_gpu)
+        if x.gpu_peak_flops:
+            gpu = dc.replace(gpu, bf16_flops=x.gpu_peak_flops if gpu.native_bf16 else 0.0, tf32_flops=x.gpu_peak_flops,
+                             fp32_flops=x.gpu_peak_flops)
+        if x.gpu_memory_gb:
+            gpu = dc.replace(gpu, memory_bytes=int(x.gpu_memory_gb * 10**9))
+        return JobTarget("cuda", gpu, x.slurm_gpus_per_run, x.slurm_nodes, x.gpu_mfu, x.slurm_cpus_per_run)
+    if local_gpus is None:
+        import torch
+
+        local_gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if not local_gpus:
+        return CPU
+    import torch
+
+    name = torch.cuda.get_device_name(0)
+    gpu = gpu_for_device_name(name) or GpuType(name, 0.0, 0.0, 0.0, torch.cuda.get_device_properties(0).total_memory,
+                                                 torch.cuda.get_device_capability(0))
+    return JobTarget("cuda", gpu, 1, 1, x.gpu_mfu)
+
+
+def synthetic_step(cfg, batch: int, *, bf16: bool, device: str = "cpu", compiled: bool = False):
+    """One training step (forward, backward, AdamW) of a fresh ``cfg`` model on a synthetic batch
+    of ``batch`` examples on ``device``, as a function to call and time; bf16 autocast with
+    ``bf16``, the model ``torch.compile``'d with ``compiled``."""
     import torch
 
     from motionscale.model.accounting import dummy_batch
     from motionscale.model.loss import token_loss
     from motionscale.model.motionlm import MotionLM
 
-    if threads:
-        torch.set_num_threads(threads)
     torch.manual_seed(0)
-    cfg = model_config(example_config, layers, width, heads)
-    model = MotionLM(cfg)
+    model = MotionLM(cfg).to(device)
+    net = torch.compile(model) if compiled else model
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    scene, agents, tokens = dummy_batch(cfg, batch)
+    scene, agents, tokens = dummy_batch(cfg, batch, device=device)
     valid = torch.ones_like(tokens, dtype=torch.bool)
 
     def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss = token_loss(model(scene, agents, tokens), tokens, valid)
+        with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16):
+            loss = token_loss(net(scene, agents, tokens), tokens, valid)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
 
+    return step
+
+
+def _step_seconds(example_config, layers: int, width: int, heads: int, batch: int, threads: int, bf16: bool,
+                  min_seconds: float) -> float:
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    step = synthetic_step(model_config(example_config, layers, width, heads), batch, bf16=bf16)
     step()
     reps, start = 0, time.perf_counter()
     while reps < 2 or time.perf_counter() - start < min_seconds:
@@ -267,16 +343,36 @@ def _step_seconds(example_config, layers: int, width: int, heads: int, batch: in
     return (time.perf_counter() - start) / reps
 
 
-def calibrate(spec: StudySpec, runs: list[PlannedRun], *, threads: int, cache: Path | None = None,
-              min_seconds: float = 0.3, device: str = "cpu") -> dict[str, dict[str, float]]:
-    """Seconds per training step of every shape of ``runs`` in fp32 and bf16 autocast on this
-    machine (``"LxD" -> {"fp32": s, "bf16": s}``), cached in ``cache`` across calls.
+def gpu_step_seconds(run: PlannedRun, batch: int, target: JobTarget, precision: str) -> float | None:
+    """Seconds of one training step of ``run`` on ``target``'s GPUs: the step's training FLOPs
+    (``batch x train_flops_per_example``) over the ranks' peak at ``precision`` times the MFU;
+    None when the GPU's peak is unknown."""
+    peak = target.gpu.peak_flops(precision) if target.gpu is not None else 0.0
+    if not peak or not target.mfu:
+        return None
+    return batch * run.train_flops_per_example / (target.ranks * peak * target.mfu)
 
-    On a GPU no calibration is made (bf16 is the report's and always faster there).
-    """
+
+def calibrate(spec: StudySpec, runs: list[PlannedRun], *, threads: int, cache: Path | None = None,
+              min_seconds: float = 0.3, target: JobTarget | None = None) -> dict[str, dict[str, float]]:
+    """Seconds per training step of every shape of ``runs`` (``"LxD" -> {"fp32": s, "bf16": s}``)
+    on ``target`` (default :func:`job_target` of the spec): on the CPU, measured in fp32 and
+    bf16 autocast on this machine and cached in ``cache`` across calls; on GPUs, estimated by
+    :func:`gpu_step_seconds` (nothing is timed on the submitting host), for the precisions the
+    GPU runs natively."""
     from motionscale.io import atomic_write
 
-    key = f"batch{spec.recipe.batch}_threads{threads}_{device}"
+    target = target or job_target(spec)
+    if target.device != "cpu":
+        precisions = ("fp32", "bf16") if target.gpu is not None and target.gpu.native_bf16 else ("fp32",)
+        estimated: dict[str, dict[str, float]] = {}
+        for run in runs:
+            for precision in precisions:
+                seconds = gpu_step_seconds(run, spec.recipe.batch, target, precision)
+                if seconds is not None:
+                    estimated.setdefault(f"{run.layers}x{run.width}", {})[precision] = seconds
+        return estimated
+    key = f"batch{spec.recipe.batch}_threads{threads}_cpu"
     table: dict[str, Any] = {}
     if cache is not None and cache.exists():
         try:
@@ -290,7 +386,7 @@ def calibrate(spec: StudySpec, runs: list[PlannedRun], *, threads: int, cache: P
     for layers, width in sorted({(r.layers, r.width) for r in runs}):
         shape = f"{layers}x{width}"
         for precision in wanted:
-            if precision in found.get(shape, {}) or device != "cpu":
+            if precision in found.get(shape, {}):
                 continue
             seconds = _step_seconds(example_config, layers, width, spec.grid.heads, spec.recipe.batch, threads,
                                     precision == "bf16", min_seconds)
@@ -307,16 +403,91 @@ BF16_MARGIN = 0.9
 measurement is noisy on a shared machine and fp32 is the reference arithmetic."""
 
 
-def choose_precision(spec: StudySpec, run: PlannedRun, timings: dict[str, dict[str, float]], device: str) -> str:
-    """The precision a run trains in: the spec's, or for ``auto`` the faster one measured."""
+def choose_precision(spec: StudySpec, run: PlannedRun, timings: dict[str, dict[str, float]],
+                     target: JobTarget = CPU) -> str:
+    """The precision a run trains in: the spec's, or for ``auto`` on a GPU target bf16 where the
+    GPU has native bf16 (compute capability >= 8.0, as the trainer resolves it there) and fp32
+    elsewhere, on the CPU the faster one measured. bf16 asked of a GPU without native bf16 is
+    refused."""
+    gpu = target.gpu if target.device != "cpu" else None
+    if spec.recipe.precision == "bf16" and gpu is not None and not gpu.native_bf16:
+        raise ConfigError(f"recipe.precision is bf16, but the jobs' GPU ({gpu.name}, execution.slurm_gpu) has no "
+                          "native bf16 (compute capability < 8.0): use fp32 or auto")
     if spec.recipe.precision != "auto":
         return spec.recipe.precision
-    if device != "cpu":
-        return "bf16"
+    if target.device != "cpu":
+        return "bf16" if gpu is not None and gpu.native_bf16 else "fp32"
     t = timings.get(f"{run.layers}x{run.width}", {})
     if "bf16" in t and "fp32" in t and t["bf16"] < BF16_MARGIN * t["fp32"]:
         return "bf16"
     return "fp32"
+
+
+GPU_MEMORY_FRACTION = 0.85
+"""Share of a GPU's memory a run's estimate may fill: the rest is the CUDA context, the
+allocator's fragmentation and the estimate's own error (~10 %)."""
+
+
+def training_bytes(cfg, micro_batch: int, *, bf16: bool, checkpointing: bool, ranks: int = 1) -> int:
+    """Bytes one rank needs to train ``cfg`` at ``micro_batch`` examples per forward/backward on a
+    GPU (:func:`~motionscale.model.accounting.memory_estimate` without attention weights, which the
+    fused kernels do not keep; bf16 activations with ``bf16``), plus DDP's gradient buckets (one
+    more gradient copy) when ``ranks > 1``. With ``checkpointing`` the activations are those of
+    one encoder and one decoder layer (recomputed in the backward pass) and the logits, plus
+    each further layer's input."""
+    import dataclasses as dc
+
+    from motionscale.model.accounting import memory_estimate
+
+    width = 2 if bf16 else 4
+    full = memory_estimate(cfg, micro_batch, training=True, activation_bytes=width, attention_weights=False)
+    activations = full.activations
+    if checkpointing:
+        one_layer = memory_estimate(dc.replace(cfg, layers=1), micro_batch, training=True, activation_bytes=width,
+                                    attention_weights=False).activations
+        activations = one_layer + width * micro_batch * (cfg.layers - 1) * (cfg.scene_tokens + cfg.decoder_tokens) * cfg.width
+    buckets = full.gradients if ranks > 1 else 0
+    return full.weights + full.gradients + full.optimizer + buckets + activations
+
+
+def memory_plan(cfg, rank_batch: int, *, bf16: bool, memory_bytes: int, ranks: int = 1) -> tuple[int, bool]:
+    """``(micro_batch, activation_checkpointing)`` of a GPU run: the largest divisor of the
+    rank's share ``rank_batch`` whose :func:`training_bytes` fit :data:`GPU_MEMORY_FRACTION` of
+    ``memory_bytes`` (0 when the whole share fits), without activation checkpointing when one
+    fits, else with it; a shape that fits neither way even at one example is refused."""
+    budget = GPU_MEMORY_FRACTION * memory_bytes
+    divisors = [m for m in range(rank_batch, 0, -1) if rank_batch % m == 0]
+    for checkpointing in (False, True):
+        for micro in divisors:
+            if training_bytes(cfg, micro, bf16=bf16, checkpointing=checkpointing, ranks=ranks) <= budget:
+                return (0 if micro == rank_batch else micro), checkpointing
+    need = training_bytes(cfg, 1, bf16=bf16, checkpointing=True, ranks=ranks)
+    raise ConfigError(f"a model of {cfg.layers} layers x width {cfg.width} needs an estimated {need / 1e9:.3g} GB per "
+                      f"GPU even at one example per micro-batch with activation checkpointing, more than "
+                      f"{GPU_MEMORY_FRACTION:.0%} of the GPU's {memory_bytes / 1e9:.3g} GB (execution.slurm_gpu / "
+                      "gpu_memory_gb)")
+
+
+def job_settings(spec: StudySpec, run: PlannedRun, timings: dict[str, dict[str, float]], target: JobTarget,
+                 example_config=None) -> dict[str, Any]:
+    """The TrainConfig settings a run's job gets on ``target`` beyond its planned ones (they say
+    how it runs, not what it computes, so its id does not cover them): the
+    :func:`choose_precision`; on GPUs also ``device = "cuda"`` (a job that lands without a GPU
+    fails instead of training on the CPU), the :func:`memory_plan`'s ``micro_batch`` and
+    ``activation_checkpointing``, and on slurm the job's CPUs per rank as ``threads``."""
+    precision = choose_precision(spec, run, timings, target)
+    settings: dict[str, Any] = {"precision": precision}
+    if target.threads:
+        settings["threads"] = target.threads
+    if target.device == "cpu":
+        return settings
+    cfg = model_config(example_config or study_example_config(spec), run.layers, run.width, spec.grid.heads)
+    if spec.recipe.batch % target.ranks:
+        raise ConfigError(f"recipe.batch {spec.recipe.batch} is not divisible by the {target.ranks} GPUs of a run "
+                          "(execution.slurm_nodes x slurm_gpus_per_run)")
+    micro, checkpointing = memory_plan(cfg, spec.recipe.batch // target.ranks, bf16=precision == "bf16",
+                                       memory_bytes=target.gpu.memory_bytes, ranks=target.ranks)
+    return {**settings, "device": "cuda", "micro_batch": micro, "activation_checkpointing": checkpointing}
 
 
 def estimate_seconds(run: PlannedRun, timings: dict[str, dict[str, float]], precision: str,

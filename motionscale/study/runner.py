@@ -15,7 +15,7 @@ from motionscale.io import read_json, write_json
 from motionscale.study.collect import collect_study
 from motionscale.study.executors import Job, Outcome, make_executor
 from motionscale.study.folder import StudyFolder, read_record
-from motionscale.study.plan import PlannedRun, calibrate, choose_precision, estimate_seconds, widened_shapes
+from motionscale.study.plan import PlannedRun, calibrate, estimate_seconds, job_settings, widened_shapes
 from motionscale.study.spec import StudySpec
 
 
@@ -81,12 +81,12 @@ class ProgressLine:
             self.show()
 
 
-def _job(spec: StudySpec, run: PlannedRun, folder: StudyFolder, shards: Path, threads: int, precision: str,
+def _job(spec: StudySpec, run: PlannedRun, folder: StudyFolder, shards: Path, threads: int, settings: dict,
          estimate: float | None) -> Job:
     paths = folder.run(run.id)
     paths.root.mkdir(parents=True, exist_ok=True)
     train = {**run.train, "data": str(shards.resolve()), "out": str(paths.root.resolve()), "threads": threads,
-             "precision": precision}
+             **settings}
     e = spec.evaluation
     evaluate = ({"rollouts": e.rollouts, "modes": e.modes, "max_examples": e.max_examples,
                  "plot_examples": e.plot_examples} if run.open_loop else None)
@@ -100,22 +100,24 @@ def pending_runs(runs: list[PlannedRun], states: dict[str, str], retry_failed: b
 
 
 def execute_runs(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], states: dict[str, str], shards: Path,
-                 executor, *, threads: int, device: str, validation: int, calibration: Path, retry_failed: bool,
+                 executor, *, threads: int, validation: int, calibration: Path, retry_failed: bool,
                  quiet: bool) -> None:
     """Calibrate and execute the :func:`pending_runs` of ``runs`` (``states``: their
     :meth:`~StudyFolder.run_states` in ``folder``) on ``shards``, in the folder's ``runs/<id>``,
     by ``executor`` (:func:`~motionscale.study.executors.make_executor`), with a progress line
-    over all of ``runs``."""
+    over all of ``runs``. The calibration, precision and memory settings are those of the
+    executor's :class:`~motionscale.study.plan.JobTarget` (``executor.target``): the device its
+    jobs train on, not this host's unless they run here."""
     todo = pending_runs(runs, states, retry_failed)
     if not todo:
         return
-    timings = calibrate(spec, todo, threads=threads, cache=calibration, device=device)
+    timings = calibrate(spec, todo, threads=threads, cache=calibration, target=executor.target)
     jobs = []
     for r in todo:
         folder.run(r.id).error.unlink(missing_ok=True)
-        precision = choose_precision(spec, r, timings, device)
-        jobs.append(_job(spec, r, folder, shards, threads, precision,
-                         estimate_seconds(r, timings, precision, validation, spec.recipe.batch)))
+        settings = job_settings(spec, r, timings, executor.target)
+        jobs.append(_job(spec, r, folder, shards, threads, settings,
+                         estimate_seconds(r, timings, settings["precision"], validation, spec.recipe.batch)))
     failed_before = 0 if retry_failed else sum(s == "failed" for s in states.values())
     progress = ProgressLine(len(runs), sum(s == "done" for s in states.values()), failed_before,
                             getattr(executor, "slots", 1), quiet)
@@ -185,7 +187,6 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None
         data_s = time.time() - started
         unique, validation = split_sizes(shards)
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
-        device = "cuda" if _has_cuda() and executor_name == "local" else "cpu"
         executor = make_executor(executor_name, spec, folder, threads=threads, cluster=cluster)
         slots = getattr(executor, "slots", 1)
         notes: list[str] = []
@@ -203,9 +204,8 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None
             if not quiet:
                 print(f"== runs (round {rounds + 1}): {len(runs)} planned, {sum(s == 'done' for s in states.values())} "
                       f"done, {len(todo)} to run ==", flush=True)
-            execute_runs(spec, folder, runs, states, shards, executor, threads=threads, device=device,
-                         validation=validation, calibration=folder.calibration_file, retry_failed=retry_failed,
-                         quiet=quiet)
+            execute_runs(spec, folder, runs, states, shards, executor, threads=threads, validation=validation,
+                         calibration=folder.calibration_file, retry_failed=retry_failed, quiet=quiet)
             rounds += 1
             widen_notes = _widen(spec, folder, runs)
             notes += widen_notes
@@ -224,9 +224,3 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None
     summary = {"runs": len(final), "done": sum(s == "done" for s in final.values()),
                "failed": sum(s == "failed" for s in final.values()), "notes": list(dict.fromkeys(notes)), **table}
     return summary
-
-
-def _has_cuda() -> bool:
-    import torch
-
-    return torch.cuda.is_available()

@@ -114,6 +114,8 @@ NOT_RECIPE = {
     "eval_every": "the plan sets it per run (one validation pass, at the end)",
     "checkpoint_every": "the plan sets it per run (five checkpoints)",
     "init": "the study trains from scratch (fine-tunes are the closed-loop analysis's)",
+    "micro_batch": "the plan sets it per GPU run from a memory estimate ([execution] slurm_gpu / gpu_memory_gb)",
+    "activation_checkpointing": "the plan sets it per GPU run from a memory estimate",
 }
 """TrainConfig settings ``[recipe]`` refuses, with who sets them instead."""
 
@@ -175,19 +177,57 @@ class SeedsSpec:
 
 @dataclass(frozen=True)
 class ExecutionSpec:
-    """How runs are executed (``study run --executor`` overrides ``executor``)."""
+    """How runs are executed (``study run --executor`` overrides ``executor``); docs/study.md
+    "Execution" and docs/training.md "SLURM" describe the slurm settings."""
 
     executor: str = "local"
     threads_per_run: int = 1
     """torch threads per run (0: every core for one run at a time); the local executor runs
-    ``cores // threads_per_run`` runs at once, or one per GPU."""
+    ``cores // threads_per_run`` runs at once, or one per GPU. A slurm job's runs use its CPUs."""
     slurm_partition: str = ""
     slurm_account: str = ""
     slurm_timeout_min: int = 240
+    """The time limit of one job; a run that needs longer is requeued from its checkpoint."""
     slurm_cpus_per_run: int = 8
+    """CPUs per GPU of a job (a job of G GPUs per node asks for G x this per node), or of the
+    whole job when it has no GPU."""
     slurm_gpus_per_run: int = 1
+    """GPUs per node of a run's job (0: a CPU job)."""
     slurm_array_parallelism: int = 64
     slurm_max_requeues: int = 3
+    """Requeues after the time limit (preemptions requeue without limit)."""
+    slurm_nodes: int = 1
+    """Nodes per run: above 1, every node runs ``torch.distributed.run`` with its GPUs, rendezvous
+    at the job's first node."""
+    slurm_mem_gb: int = 0
+    """Host memory per node in GB (0: :data:`MEM_GB_PER_CPU` per CPU asked)."""
+    slurm_constraint: str = ""
+    """sbatch ``--constraint`` (e.g. the feature naming the GPU type on the cluster)."""
+    slurm_gpu: str = "h100"
+    """The GPU type the jobs get (motionscale.study.gpus.GPUS): its peak FLOP/s, memory and
+    native bf16 plan the runs' time estimates, precision and micro-batches."""
+    gpu_mfu: float = 0.3
+    """Model FLOP utilisation assumed for the GPU time estimates (bench/gpu_check.py measures it)."""
+    gpu_peak_flops: float = 0.0
+    """Dense peak FLOP/s at the runs' precision (0: the slurm_gpu type's)."""
+    gpu_memory_gb: float = 0.0
+    """Memory of one GPU in GB (0: the slurm_gpu type's)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``[execution]`` table: :data:`EXECUTION_ENTRIES`, then the other settings where
+        they differ from their defaults (so a spec's text and digest stay as they were)."""
+        values = dataclasses.asdict(self)
+        return {**{name: values[name] for name in EXECUTION_ENTRIES},
+                **{f.name: values[f.name] for f in dataclasses.fields(self)
+                   if f.name not in EXECUTION_ENTRIES and values[f.name] != f.default}}
+
+
+EXECUTION_ENTRIES = ("executor", "threads_per_run", "slurm_partition", "slurm_account", "slurm_timeout_min",
+                     "slurm_cpus_per_run", "slurm_gpus_per_run", "slurm_array_parallelism", "slurm_max_requeues")
+"""The ``[execution]`` entries a resolved spec always writes; the others only where given."""
+
+MEM_GB_PER_CPU = 4
+"""Host memory per CPU a slurm job asks for when ``execution.slurm_mem_gb`` is 0."""
 
 
 @dataclass(frozen=True)
@@ -229,6 +269,7 @@ class StudySpec:
         """Every field, sections as tables (JSON-ready)."""
         values = dataclasses.asdict(self)
         values["recipe"] = self.recipe.to_dict()
+        values["execution"] = self.execution.to_dict()
         return json.loads(json.dumps(values))
 
     def to_toml(self) -> str:
@@ -386,6 +427,18 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
             raise bad(f"execution.{name}", f"must be >= 1, got {getattr(x, name)}")
     if x.slurm_gpus_per_run < 0 or x.slurm_max_requeues < 0:
         raise bad("execution.slurm_gpus_per_run/slurm_max_requeues", "must be >= 0")
+    if x.slurm_nodes < 1:
+        raise bad("execution.slurm_nodes", f"must be >= 1, got {x.slurm_nodes}")
+    if x.slurm_nodes > 1 and x.slurm_gpus_per_run < 1:
+        raise bad("execution.slurm_nodes", f"({x.slurm_nodes}) > 1 needs GPUs (execution.slurm_gpus_per_run >= 1)")
+    if x.slurm_mem_gb < 0:
+        raise bad("execution.slurm_mem_gb", f"must be >= 0 (0: {MEM_GB_PER_CPU} GB per CPU), got {x.slurm_mem_gb}")
+    from motionscale.study.gpus import gpu_type
+    gpu_type(x.slurm_gpu, f"{source}: execution.slurm_gpu")
+    if not 0 < x.gpu_mfu <= 1:
+        raise bad("execution.gpu_mfu", f"must be in (0, 1], got {x.gpu_mfu}")
+    if x.gpu_peak_flops < 0 or x.gpu_memory_gb < 0:
+        raise bad("execution.gpu_peak_flops/gpu_memory_gb", "must be >= 0 (0: the slurm_gpu type's)")
     if spec.transfer.levels < 1:
         raise bad("transfer.levels", f"must be >= 1, got {spec.transfer.levels}")
     if spec.transfer.enabled and len(b.flops) < MIN_TRANSFER_BUDGETS:

@@ -39,9 +39,10 @@ from motionscale.train.events import EventWriter
 from motionscale.train.run_paths import RunPaths
 
 RUNTIME_SETTINGS = ("data", "out", "threads", "num_workers", "device", "compile", "log_every", "eval_every",
-                    "eval_batches", "checkpoint_every", "checkpoint_every_s")
+                    "eval_batches", "checkpoint_every", "checkpoint_every_s", "micro_batch", "activation_checkpointing")
 """Train settings that may change between attempts of a run without changing its result (where it
-runs, how often it logs); every other setting is part of the run's identity."""
+runs, how often it logs, how the batch is cut into micro-batches and whether activations are
+recomputed: the same update to float tolerance); every other setting is part of the run's identity."""
 
 
 class RunDirectory(RunPaths):
@@ -57,15 +58,17 @@ class RunDirectory(RunPaths):
             torch.save(state, handle)
 
     def load_checkpoint(self, device: str | torch.device = "cpu") -> dict[str, Any]:
-        """The checkpoint, or one line saying why it cannot be used (missing, empty, truncated,
-        not a checkpoint, asking to build objects other than tensors and plain data, settings
-        differing from config.json)."""
+        """The checkpoint, read to the CPU, then its tensors moved to ``device`` but the RNG states
+        (``rng``), which ``torch.set_rng_state`` / ``torch.cuda.set_rng_state`` take on the CPU
+        only; or one line saying
+        why it cannot be used (missing, empty, truncated, not a checkpoint, asking to build
+        objects other than tensors and plain data, settings differing from config.json)."""
         if not self.checkpoint.exists():
             raise MotionscaleError(f"{self.root}: no checkpoint")
         try:
             with warnings.catch_warnings(), torch.serialization.safe_globals(legacy_globals()):
                 warnings.simplefilter("ignore")  # torch warns about the pickle protocol of foreign files
-                state = torch.load(self.checkpoint, map_location=device, weights_only=True)
+                state = torch.load(self.checkpoint, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as exc:
             raise MotionscaleError(f"{self.checkpoint}: refused: {refusal_reason(str(exc))}; a checkpoint holds "
                                    "tensors and plain data only") from None
@@ -75,7 +78,7 @@ class RunDirectory(RunPaths):
         if not isinstance(state, dict) or "model" not in state or "settings" not in state:
             raise MotionscaleError(f"{self.checkpoint}: not a motionscale checkpoint of this version")
         check_settings(state["settings"], run_settings(self.saved_config()), self.config)
-        return state
+        return {key: value if key == "rng" else _moved(value, torch.device(device)) for key, value in state.items()}
 
     def truncate_metrics(self, last_step: int) -> None:
         """Drop metric lines logged after ``last_step`` (written by a run killed past its checkpoint)."""
@@ -91,6 +94,17 @@ class RunDirectory(RunPaths):
                 kept.append(line)
         with atomic_write(self.metrics, "w") as handle:
             handle.write("".join(k + "\n" for k in kept))
+
+
+def _moved(value: Any, device: torch.device) -> Any:
+    """``value`` with every tensor in it (nested in dicts, lists and tuples) on ``device``."""
+    if isinstance(value, torch.Tensor):
+        return value.to(device)
+    if isinstance(value, dict):
+        return {k: _moved(v, device) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_moved(v, device) for v in value)
+    return value
 
 
 def legacy_globals() -> list:

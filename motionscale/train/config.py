@@ -25,7 +25,8 @@ SECTIONS = {
     "optim": "AdamW and gradient clipping",
     "schedule": "the learning-rate warm-up (then a cosine to min_lr)",
     "cadence": "how often to validate, checkpoint and log",
-    "runtime": "where and how it runs: device, threads, workers, compile and the numeric precision",
+    "runtime": "where and how it runs: device, threads, workers, compile, the numeric precision and memory "
+               "(micro-batches, activation checkpointing)",
 }
 """The sections of :class:`TrainConfig`: each field belongs to one (``motionscale train --help``
 groups the flags by them; a config file may give them as ``[train.SECTION]`` or ``[SECTION]``
@@ -79,16 +80,22 @@ class TrainConfig:
     checkpoint_every_s: float = setting(900.0, "also checkpoint when this many seconds passed since the last one (0: off)", "cadence")
     log_every: int = setting(10, "steps between metric lines", "cadence")
 
-    num_workers: int = setting(0, "DataLoader worker processes", "runtime")
+    num_workers: int = setting(0, "DataLoader worker processes (0: by device: none on CPU; on CUDA up to 4 per "
+                                   "rank, from the CPUs this process may use)", "runtime")
     device: str = setting("auto", "auto, cpu or cuda", "runtime")
-    precision: str = setting("auto", "auto (bf16 autocast on GPU, fp32 on CPU), fp32 or bf16", "runtime")
+    precision: str = setting("auto", "auto (bf16 autocast on a GPU with native bf16, compute capability >= 8.0; "
+                                     "fp32 elsewhere), fp32 or bf16; config.json keeps the resolved one", "runtime")
     compile: bool = setting(False, "torch.compile the model", "runtime")
     threads: int = setting(0, "torch CPU threads (0: torch's default)", "runtime")
+    micro_batch: int = setting(0, "examples per forward/backward on each rank; the rank's share of the batch is "
+                                  "accumulated over micro-batches of this size (0: the whole share at once)", "runtime")
+    activation_checkpointing: bool = setting(False, "recompute each layer's activations in the backward pass "
+                                                    "instead of storing them", "runtime")
 
     def __post_init__(self) -> None:
         positive = ("layers", "width", "batch", "log_every")
         non_negative = ("heads", "latent_queries", "warmup_steps", "warmup_reference_steps", "eval_every", "eval_batches",
-                        "checkpoint_every", "num_workers", "threads", "max_steps", "seed")
+                        "checkpoint_every", "num_workers", "threads", "max_steps", "seed", "micro_batch")
         for name in positive + non_negative:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
@@ -116,6 +123,12 @@ class TrainConfig:
             raise ConfigError(f"train.device must be auto, cpu or cuda, got {self.device!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ConfigError(f"train.precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if self.micro_batch and self.batch % self.micro_batch:
+            # The per-rank share is checked when the world size is known (micro_batch_size).
+            raise ConfigError(f"train.micro_batch {self.micro_batch} must divide train.batch {self.batch}")
+        if not isinstance(self.activation_checkpointing, bool):
+            raise ConfigError(f"train.activation_checkpointing must be true or false, got "
+                              f"{self.activation_checkpointing!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """All settings as a JSON-serialisable dict."""
@@ -140,6 +153,18 @@ def from_dict(values: dict[str, Any], source: str = "config") -> TrainConfig:
             value = float(value)
         coerced[name] = value
     return TrainConfig(**coerced)
+
+
+def micro_batch_size(config: TrainConfig, world_size: int) -> int:
+    """Examples per forward/backward on each of ``world_size`` ranks: ``micro_batch``, or the
+    rank's whole share (``batch / world_size``) when it is 0; refused unless it divides the share."""
+    if config.batch % world_size:
+        raise ConfigError(f"train.batch {config.batch} is not divisible by the {world_size} ranks")
+    share = config.batch // world_size
+    if config.micro_batch and share % config.micro_batch:
+        raise ConfigError(f"train.micro_batch {config.micro_batch} must divide each rank's share of the batch "
+                          f"({config.batch} / {world_size} ranks = {share})")
+    return config.micro_batch or share
 
 
 def section_of(name: str) -> str:

@@ -4,17 +4,22 @@ A run is planned from its budget: ``examples = budget_flops / train_flops_per_ex
 Appendix A forward FLOPs) and ``steps = ceil(examples / batch)``. The loop is made of the parts in
 :mod:`~motionscale.train.step` (one step, validation, the loss window, cadences),
 :mod:`~motionscale.train.checkpoint` (the run directory and its checkpoint) and
-:mod:`~motionscale.train.runtime` (device, torchrun job, RNG, stop requests).
+:mod:`~motionscale.train.runtime` (device, torchrun job, precision, RNG, stop requests).
 
 Guarantees (docs/training.md): one process at a time trains a run directory (a lock; a second
 one exits naming the holder); resuming restores model, optimiser, step, loader position, RNG state
 and the loss window and drops metric lines past the checkpoint, so a run killed at any moment and
 resumed writes the same metrics.jsonl as one never interrupted (bitwise on CPU with fixed threads,
-the throughput field aside); resuming a finished run changes nothing; SIGINT / SIGTERM save a
-checkpoint at the next step boundary before leaving; settings changed after the start are
-refused by name, and so are shards other than those the run trained on. Under ``torchrun`` the global batch is split across ranks (gloo on CPU, NCCL on
-GPU); losses are summed over valid tokens and all-reduced before dividing, so K ranks compute what
-one would.
+the throughput field aside); resuming a finished run changes nothing; SIGINT, SIGTERM and SIGUSR2
+save a checkpoint at the next sync point before leaving (SIGTERM / SIGUSR2 as :class:`Preempted`);
+settings changed after the start are refused by name, and so are shards other than those the run
+trained on. Under ``torchrun`` the global batch is split across ranks (gloo on CPU, NCCL on GPU);
+losses are summed over valid tokens and all-reduced before dividing, so K ranks compute what one
+would, and a run may resume on another number of ranks.
+
+Sync points. A step reads nothing back from the device (:mod:`~motionscale.train.step`); the
+loop reads the loss sums, the finiteness of the loss and the stop flags at the steps where it
+logs, validates or checkpoints (at least every ``log_every`` steps), the same steps on every rank.
 """
 
 from __future__ import annotations
@@ -42,11 +47,12 @@ from motionscale.model.inputs import model_config_for, modality_names, to_model_
 from motionscale.model.motionlm import MotionLM
 from motionscale.shards.store import METRES_PER_MILE, target_metres
 from motionscale.train.checkpoint import MetricsLog, RunDirectory, check_data, data_record, run_settings
-from motionscale.train.config import WARMUP_RULE, TrainConfig, warmup_for
-from motionscale.train.runtime import (Distributed, autocast, rng_state, set_rng_state, setup_distributed,
-                                       stop_on_signals)
+from motionscale.train.config import WARMUP_RULE, TrainConfig, micro_batch_size, warmup_for
+from motionscale.train.runtime import (Distributed, loader_workers, resolve_precision, rng_state, set_rng_state,
+                                       setup_distributed, stop_on_signals, to_device)
 from motionscale.train.schedule import learning_rate
-from motionscale.train.step import Every, LossWindow, train_step, validation_loss
+from motionscale.train.step import (Divergence, Every, LossWindow, checkpoint_activations, micro_batches, train_step,
+                                    validation_loss)
 
 MAX_PLANNED_STEPS = 100_000_000
 """A budget that plans more optimiser steps than this is refused as a typo (1e8 steps of the
@@ -55,6 +61,24 @@ report's batch 512 is 5e10 examples)."""
 
 class TrainingDiverged(MotionscaleError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+class Preempted(SystemExit):
+    """The run stopped on SIGTERM or SIGUSR2 (a scheduler ending the job, or submitit's warning
+    before preemption or the time limit) after saving the checkpoint of ``step`` in ``run``: to be
+    requeued and resumed, not a failure. A :class:`SystemExit` with status 128 + ``signal``
+    (143, 140), so ``motionscale train`` exits with it and ``except Exception`` does not catch
+    it; a scheduler's job catches ``Preempted`` to requeue the run."""
+
+    def __init__(self, signum: int, step: int, run: str) -> None:
+        super().__init__(128 + signum)
+        self.signal, self.step, self.run = signum, step, run
+
+
+HOST_VALUES = ("interrupt", "preempt", "checkpoint_overdue", "metres_demonstrated", "metres_observed")
+"""What each step adds, from the host, to its one all-reduce (:func:`~motionscale.train.step.train_step`):
+the ranks that got SIGINT, that got SIGTERM / SIGUSR2, whose checkpoint interval has passed, and
+the metres travelled by the modeled targets of the rank's examples."""
 
 
 @dataclass(frozen=True)
@@ -108,9 +132,10 @@ class _Run:
         self.config, self.run, self.dist = config, run, dist_info
         if config.threads:
             torch.set_num_threads(config.threads)
-        if dist_info.world_size > 1 and config.batch % dist_info.world_size:
-            raise ConfigError(f"train.batch {config.batch} is not divisible by the {dist_info.world_size} ranks")
         local_batch = config.batch // dist_info.world_size
+        self.micro = micro_batch_size(config, dist_info.world_size)
+        config = self._settle_precision(config, resume)
+        self.config = config
         self.shards = open_shards(config.data)
         if config.init:
             from motionscale.train.finetune import check_planner_examples
@@ -126,8 +151,8 @@ class _Run:
                                              latent_queries=config.latent_queries, input_scaling=config.input_scaling)
         self.plan = plan_run(config, self.model_config)
         # Refused by its estimate before anything is allocated, not by the kernel's OOM killer mid-build.
-        check_memory(self.model_config, batch=local_batch, training=True, device=dist_info.device,
-                     bf16=isinstance(autocast(config.precision, dist_info.device), torch.autocast), what="train")
+        check_memory(self.model_config, batch=self.micro, training=True, device=dist_info.device,
+                     bf16=self.precision == "bf16", what="train")
         self.saved = {"train": config.to_dict(), "examples": self.shards.manifest["config"],
                       "examples_config_hash": self.shards.config_hash,
                       "model": dataclasses.asdict(self.model_config), "plan": self.plan.__dict__}
@@ -137,21 +162,25 @@ class _Run:
         np.random.seed(config.seed)
         random.seed(config.seed)
         self.model = MotionLM(self.model_config).to(dist_info.device)
+        if config.activation_checkpointing:
+            checkpoint_activations(self.model)
         self.optimizer = torch.optim.AdamW(self.model.parameter_groups(config.weight_decay), lr=config.peak_lr,
                                            betas=(config.beta1, config.beta2))
+        # On CUDA the batches are gathered by worker processes into pinned memory while the GPU trains.
+        workers, pinned = loader_workers(config.num_workers, dist_info.device), dist_info.device.type == "cuda"
         self.train_loader = ShardLoader(self.shards, split="train", batch_size=local_batch, seed=config.seed,
                                         rank=dist_info.rank, world_size=dist_info.world_size,
-                                        num_workers=config.num_workers, infinite=True)
+                                        num_workers=workers, infinite=True, pin_memory=pinned)
         # Validation sees every example once: the last global batch is padded, the padding weighted out.
-        self.val_loader = ShardLoader(self.shards, split="validation", batch_size=local_batch, seed=config.seed,
+        self.val_loader = ShardLoader(self.shards, split="validation", batch_size=self.micro, seed=config.seed,
                                       rank=dist_info.rank, world_size=dist_info.world_size,
-                                      num_workers=config.num_workers, shuffle=False, remainder="pad")
+                                      num_workers=workers, shuffle=False, remainder="pad", pin_memory=pinned)
         self.step, self.wall_before, self.finished_before = 0, 0.0, False
         self.checkpoint_step: int | None = None  # the step of the checkpoint on disk
-        self.window = LossWindow()
-        # Metres travelled by the modeled targets of the examples seen (this rank's share):
+        self.window = LossWindow(dist_info.device)
+        # Metres travelled by the modeled targets of the examples seen (all ranks'), on the device:
         # demonstrated (the AV's own driving) and observed (everyone else's), for transfer studies.
-        self.metres = {"demonstrated": 0.0, "observed": 0.0}
+        self.metres = torch.zeros(2, dtype=torch.float64, device=dist_info.device)
         self.last_train: dict[str, float] = {}
         self.last_val: dict[str, float] = {}
         self.init_val: dict[str, float] = {}  # a fine-tune's validation loss before its first step
@@ -164,6 +193,23 @@ class _Run:
                 raise MotionscaleError(f"{run.root} already holds a run; use --resume to continue it or pick another --out")
             run.root.mkdir(parents=True, exist_ok=True)
             write_json(run.config, self.saved)
+
+    def _settle_precision(self, config: TrainConfig, resume: bool) -> TrainConfig:
+        """Set ``self.precision`` (fp32 or bf16) and return ``config`` with it as the run keeps
+        it: a new run saves the resolved precision in config.json; a resumed run keeps the one it
+        started with (``auto`` given on resume means that one), saying so where ``auto`` would
+        choose another here, and refusing bf16 where the GPU lacks it (:func:`resolve_precision`)."""
+        device = self.dist.device
+        if resume and config.precision == "auto" and self.run.config.exists():
+            config = config.replace(precision=self.run.saved_config()["train"].get("precision", "auto"))
+        self.precision = resolve_precision(config.precision, device)
+        if not resume:
+            return config.replace(precision=self.precision)
+        here = resolve_precision("auto", device)
+        if here != self.precision and self.dist.is_main:
+            print(f"motionscale: note: the run keeps its precision {self.precision} ({config.precision} when it "
+                  f"started); auto would choose {here} on {device}", file=sys.stderr)
+        return config
 
     def _load_init(self) -> None:
         """Fill the model from the init run (:mod:`motionscale.train.finetune`) and note it in config.json."""
@@ -186,7 +232,9 @@ class _Run:
     def _restore(self) -> None:
         from motionscale.train.checkpoint import check_settings
 
-        state = self.run.load_checkpoint(self.dist.device)
+        # On the CPU: the RNG states stay there, the model and optimiser state go to the device
+        # as they are loaded into it.
+        state = self.run.load_checkpoint("cpu")
         # The data and sizes as found now must also be those the checkpoint was trained with.
         check_settings(state["settings"], run_settings(self.saved), self.run.config)
         warning = check_data(state.get("data"), self.saved["data"], self.run)
@@ -197,7 +245,8 @@ class _Run:
         self.train_loader.load_state_dict(state["loader"])
         set_rng_state(state["rng"])
         self.window.load_state_dict(state["window"])
-        self.metres = dict(state["metres"])
+        self.metres = torch.tensor([state["metres"]["demonstrated"], state["metres"]["observed"]],
+                                   dtype=torch.float64, device=self.dist.device)
         self.step, self.wall_before = int(state["step"]), float(state["wall_time_s"])
         self.checkpoint_step = self.step
         self.finished_before = self.step >= self.plan.steps
@@ -209,11 +258,14 @@ class _Run:
             self.run.truncate_metrics(self.step)
 
     def _checkpoint(self) -> None:
+        """Save the state of ``self.step`` (rank 0 writes); only called once the sync point found
+        every step up to it finite."""
         if self.dist.is_main:
+            demonstrated, observed = self.metres.tolist()
             self.run.save_checkpoint({
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step,
                 "loader": self.train_loader.state_dict(), "rng": rng_state(), "plan": self.plan.__dict__,
-                "window": self.window.state_dict(), "metres": self.metres,
+                "window": self.window.state_dict(), "metres": {"demonstrated": demonstrated, "observed": observed},
                 "last_train": self.last_train, "last_val": self.last_val,
                 "settings": run_settings(self.saved), "data": self.saved["data"], "wall_time_s": self._wall(),
                 "init_val": self.init_val})
@@ -228,12 +280,13 @@ class _Run:
         return (f"The last good checkpoint, of step {self.checkpoint_step}, is kept in {self.run.checkpoint}; resuming "
                 "it repeats the same steps: start a new run with a lower peak_lr or a smaller batch")
 
-    def _count_miles(self, raw: dict) -> None:
+    @staticmethod
+    def _metres(raw: dict) -> list[float]:
+        """Metres travelled by the modeled targets of a loader batch: the AV's, everyone else's."""
         metres = target_metres(raw)
         if "example_index" in raw:
             metres = metres[np.asarray(raw["example_index"]) >= 0]
-        self.metres["demonstrated"] += float(metres[:, 0].sum())
-        self.metres["observed"] += float(metres[:, 1].sum())
+        return [float(metres[:, 0].sum()), float(metres[:, 1].sum())]
 
     def _wall(self) -> float:
         return self.wall_before + time.perf_counter() - self.started
@@ -262,25 +315,38 @@ class _Run:
         window_started = time.perf_counter()
         batches = iter(self.train_loader)
         if self.config.init and self.step == 0:
-            self.init_val = validation_loss(net, self.val_loader, self.modalities, precision=config.precision,
+            self.init_val = validation_loss(net, self.val_loader, self.modalities, precision=self.precision,
                                             max_batches=config.eval_batches, dist_info=self.dist)
             if log is not None:
                 log.log({"step": 0, "examples": 0, **self.init_val})
         net.train()
+        divergence = Divergence(self.step, self.dist.device)
         try:
             with stop_on_signals() as stop:
                 while self.step < plan.steps:
                     lr = learning_rate(self.step, plan.steps, plan.warmup_steps, config.peak_lr, config.min_lr)
                     raw = next(batches)
-                    self._count_miles(raw)
-                    batch = to_model_batch(raw, self.modalities, self.dist.device)
-                    stats = train_step(net, batch, self.optimizer, lr=lr, grad_clip=config.grad_clip,
-                                       precision=config.precision, dist_info=self.dist)
-                    if not stats.finite:
-                        raise TrainingDiverged(f"loss is {float(stats.sums['all'][0])} at step {self.step}; stopped. "
-                                               f"{self._kept_checkpoint()}")
+                    overdue = bool(config.checkpoint_every_s) and (time.perf_counter() - self.last_checkpoint
+                                                                   >= config.checkpoint_every_s)
+                    host = to_device([float(bool(stop) and not stop.preempted), float(stop.preempted), float(overdue),
+                                      *self._metres(raw)], self.dist.device)
+                    pieces = [to_model_batch(piece, self.modalities, self.dist.device)
+                              for piece in micro_batches(raw, self.micro)]
+                    stats = train_step(net, pieces, self.optimizer, lr=lr, grad_clip=config.grad_clip,
+                                       precision=self.precision, dist_info=self.dist, host=host)
                     self.step += 1
                     self.window.add(stats, config.batch)
+                    self.metres += stats.host[HOST_VALUES.index("metres_demonstrated"):]
+                    divergence.add(stats)
+                    if bar is not None:
+                        bar.update(1)
+                    if not (log_due(self.step) or eval_due(self.step) or checkpoint_due(self.step)):
+                        continue  # not a sync point: nothing is read back from the device
+                    diverged = divergence.first()
+                    if diverged is not None:
+                        raise TrainingDiverged(f"loss is {diverged[1]} at step {diverged[0]}; stopped. "
+                                               f"{self._kept_checkpoint()}")
+                    interrupt, preempt, overdue_somewhere = (value > 0 for value in stats.host[:3].tolist())
                     if log_due(self.step):
                         self.last_train = self.window.means("train")
                         record = {"step": self.step, "examples": self.step * config.batch,
@@ -294,20 +360,16 @@ class _Run:
                         if bar is not None:
                             bar.set_postfix(loss=f"{self.last_train['train_loss']:.3f}",
                                             ex_s=f"{record['examples_per_s']:.0f}")
-                        self.window, window_started = LossWindow(), time.perf_counter()
+                        self.window, window_started = LossWindow(self.dist.device), time.perf_counter()
                     if eval_due(self.step):
-                        self.last_val = validation_loss(net, self.val_loader, self.modalities, precision=config.precision,
+                        self.last_val = validation_loss(net, self.val_loader, self.modalities, precision=self.precision,
                                                         max_batches=config.eval_batches, dist_info=self.dist)
                         if log is not None:
                             log.log({"step": self.step, "examples": self.step * config.batch, **self.last_val})
-                    stopping = self.dist.all_reduce(torch.tensor([float(bool(stop))])).item() > 0
-                    overdue = config.checkpoint_every_s and time.perf_counter() - self.last_checkpoint >= config.checkpoint_every_s
-                    if checkpoint_due(self.step) or overdue or stopping:
+                    if checkpoint_due(self.step) or overdue_somewhere or interrupt or preempt:
                         self._checkpoint()
-                    if bar is not None:
-                        bar.update(1)
-                    if stopping:
-                        _leave(stop.signal, self.step, run)
+                    if interrupt or preempt:
+                        self._leave(stop.signal if stop.preempted else signal.SIGTERM if preempt else None)
         finally:
             if bar is not None:
                 bar.close()
@@ -316,7 +378,19 @@ class _Run:
         summary = self._summary()
         if self.dist.is_main:
             write_json(run.summary, summary)
+        self.dist.barrier()  # no rank leaves before rank 0 wrote the finished run
         return summary
+
+    def _leave(self, signum: int | None) -> None:
+        """End the attempt after a stop request, the checkpoint of this step saved (and every rank
+        past it): :class:`Preempted` for SIGTERM / SIGUSR2 on any rank, else KeyboardInterrupt."""
+        self.dist.barrier()
+        if self.dist.is_main:
+            print(f"\nmotionscale: stopped at step {self.step}; checkpoint saved, continue with "
+                  f"`motionscale train --resume {self.run.root}`", file=sys.stderr)
+        if signum is not None:
+            raise Preempted(signum, self.step, str(self.run.root))
+        raise KeyboardInterrupt
 
     def _summary(self) -> dict[str, Any]:
         plan, config, mc = self.plan, self.config, self.model_config
@@ -324,8 +398,7 @@ class _Run:
         # A run found finished keeps the wall time of the attempt that finished it.
         wall = self.wall_before if self.finished_before else self._wall()
         seen = plan.steps * config.batch
-        metres = self.dist.all_reduce(torch.tensor([self.metres["demonstrated"], self.metres["observed"]],
-                                                   dtype=torch.float64, device=self.dist.device)).tolist()
+        metres = self.metres.tolist()  # every rank's, summed step by step
         return {
             "params": params_formula(mc.layers, mc.layers, mc.width),
             "params_counted_non_embedding": counted["non_embedding"], "params_total": counted["total"],
@@ -355,14 +428,3 @@ class _Run:
                 "pretrain_flops": init["pretrain_flops"], "finetune_budget_flops": self.config.budget_flops,
                 "finetune_flops": seen * self.plan.train_flops_per_example, "init_parameters": init["parameters"],
                 **{f"{name}_at_start": value for name, value in self.init_val.items()}}
-
-
-def _leave(signum: int | None, step: int, run: RunDirectory) -> None:
-    """End the process after a stop request, the checkpoint of ``step`` saved."""
-    import sys
-
-    print(f"\nmotionscale: stopped at step {step}; checkpoint saved, continue with "
-          f"`motionscale train --resume {run.root}`", file=sys.stderr)
-    if signum == signal.SIGTERM:
-        raise SystemExit(128 + signal.SIGTERM)
-    raise KeyboardInterrupt

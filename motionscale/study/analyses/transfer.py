@@ -258,12 +258,11 @@ def run(folder: StudyFolder, settings: TransferSettings = TransferSettings(), *,
         unique, validation = split_sizes(no_av)
         runs_folder.write_plan(without_av, unique, validation)
         threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
-        device = "cuda" if executor_name == "local" and torch.cuda.is_available() else "cpu"
         states = runs_folder.run_states(without_av)
         say(f"== transfer runs: {len(without_av)} without the AV, {sum(s == 'done' for s in states.values())} done ==")
         execute_runs(spec, runs_folder, without_av, states, no_av,
                      make_executor(executor_name, spec, runs_folder, threads=threads, cluster=settings.cluster),
-                     threads=threads, device=device, validation=validation, calibration=folder.calibration_file,
+                     threads=threads, validation=validation, calibration=folder.calibration_file,
                      retry_failed=settings.retry_failed, quiet=quiet)
         say("== transfer: zero-shot evaluation on the AV-included validation split ==")
         if threads:
