@@ -110,7 +110,8 @@ class StudyFolder:
         if recorded.digest() != spec.digest():
             fields = differing_keys(_fields(recorded), _fields(spec))
             raise ConfigError(f"{self.spec_file}: this folder holds a study of another spec (differing: "
-                              f"{', '.join(fields)}); give that spec (or `--spec {self.spec_file}`) or a new --out")
+                              f"{', '.join(fields)}); give that spec, or none (`study run --out {self.root}` "
+                              "resumes with the recorded one), or a new --out")
 
     def widenings(self) -> dict[str, list]:
         """The sizes added to bands so far (``widenings.json``: budget -> shapes)."""
