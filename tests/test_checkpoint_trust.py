@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 
+from factories import sumo_shards
 from motionscale.cli import main
 from motionscale.train import step as step_module
 from motionscale.train.config import TrainConfig
@@ -34,11 +35,8 @@ def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("trust_data")
     counts = []
     for seed in (5, 10):
-        assert main(["data", "synth", "--out", str(root / f"sumo{seed}"), "--scenarios", "8", "--seed", str(seed),
-                     "--segment-seconds", "9.1"]) == 0
-        assert main(["data", "prepare", str(root / f"sumo{seed}"), "--preset", "womd", "--out",
-                     str(root / f"shards{seed}"), "--val-fraction", "0.25"]) == 0
-        counts.append(json.loads((root / f"shards{seed}" / "manifest.json").read_text())["counts"])
+        shards = sumo_shards(root, scenarios=8, seed=seed, name=str(seed))
+        counts.append(json.loads((shards / "manifest.json").read_text())["counts"])
     assert [(c["train"], c["validation"]) for c in counts] == [(5, 3), (5, 3)], counts
     assert main(["data", "prepare", str(root / "sumo5"), "--preset", "womd", "--planner", "--out",
                  str(root / "planner"), "--val-fraction", "0.25"]) == 0

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from factories import sumo_shards
 from motionscale.cli import main
 from motionscale.errors import MotionscaleError
 from motionscale.train import step as step_module
@@ -25,12 +26,7 @@ CLI = [sys.executable, "-m", "motionscale.cli"]
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train_data")
-    assert main(["data", "synth", "--out", str(root / "sumo"), "--scenarios", "24", "--seed", "5",
-                 "--segment-seconds", "9.1"]) == 0
-    assert main(["data", "prepare", str(root / "sumo"), "--preset", "womd", "--out", str(root / "shards"),
-                 "--val-fraction", "0.25"]) == 0
-    return root / "shards"
+    return sumo_shards(tmp_path_factory.mktemp("train_data"), scenarios=24, seed=5)
 
 
 def tiny(shards, out, **changes):

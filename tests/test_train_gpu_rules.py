@@ -16,7 +16,7 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from motionscale.cli import main
+from factories import sumo_shards
 from motionscale.errors import ConfigError, MotionscaleError
 from motionscale.train import runtime, trainer
 from motionscale.train.checkpoint import RunDirectory
@@ -28,12 +28,7 @@ SYNC_STEPS = (2, 4, 6, 8)  # log_every 2 (validation and checkpoints every 4) ov
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    root = tmp_path_factory.mktemp("gpu_rules_data")
-    assert main(["data", "synth", "--out", str(root / "sumo"), "--scenarios", "16", "--seed", "3",
-                 "--segment-seconds", "9.1"]) == 0
-    assert main(["data", "prepare", str(root / "sumo"), "--preset", "womd", "--out", str(root / "shards"),
-                 "--val-fraction", "0.25"]) == 0
-    return root / "shards"
+    return sumo_shards(tmp_path_factory.mktemp("gpu_rules_data"), scenarios=16, seed=3)
 
 
 def tiny(shards, out, **changes) -> TrainConfig:

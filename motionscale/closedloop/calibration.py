@@ -85,12 +85,9 @@ def calibrate_alpha(planners: Sequence[str], data: Sequence[str], out: str | Pat
     alpha of ``alphas`` among ``settings.agents`` and choose the alpha whose more/less-progress
     ratio is nearest ``target`` (module doc). Refuses a calibration set sharing a scenario with the
     scenes of ``exclude`` (the evaluation set). Writes ``out`` and returns the result."""
-    import torch
-
     from motionscale.errors import check_output_dir
     from motionscale.io import write_json
 
-    torch.set_num_threads(max(settings.threads, 1))
     out = Path(check_output_dir(out, "--out"))
     alphas = tuple(sorted({float(a) for a in alphas}))
     if exclude:

@@ -26,6 +26,7 @@ from motionscale.closedloop.simulator import Agents, Planner, Timer, run_scenari
 from motionscale.data.scene import Scene
 from motionscale.errors import ConfigError, DataError
 from motionscale.io import atomic_write, keep_settings, safe_name, write_json
+from motionscale.model.threads import torch_threads
 
 ModelLoader = Callable[[str], tuple]
 """How a run directory becomes ``(model, example config)`` (``train.checkpoint.load_trained_model``)."""
@@ -81,27 +82,27 @@ def evaluate_closed_loop(scenes: Iterable[Scene], planner: Planner, agents: Agen
     outcomes = _read_rows(csv_path) if csv_path.is_file() else []
     done = {o.scenario_id for o in outcomes}
     skipped: dict[str, str] = {}
-    bar = tqdm(total=limit, unit="scenario", desc="closed loop", disable=not progress)
     seen = 0
-    for scene in scenes:
-        if limit is not None and seen >= limit:
-            break
-        seen += 1
-        bar.update(1)
-        if scene.scenario_id in done:
-            continue
-        try:
-            outcome, world = run_scenario(scene, planner, agents, settings, alpha=alpha, pad=pad, timer=timer,
-                                          record_plans=record_plans)
-        except DataError as exc:
-            skipped[scene.scenario_id] = str(exc)
-            continue
-        outcomes.append(outcome)
-        done.add(scene.scenario_id)
-        _write_rows(csv_path, outcomes)
-        if on_scenario is not None:  # after the row is safe: a failed picture loses no result
-            on_scenario(world, outcome)
-    bar.close()
+    with tqdm(total=limit, unit="scenario", desc="closed loop", disable=not progress) as bar, \
+            torch_threads(max(settings.threads, 1)):
+        for scene in scenes:
+            if limit is not None and seen >= limit:
+                break
+            seen += 1
+            bar.update(1)
+            if scene.scenario_id in done:
+                continue
+            try:
+                outcome, world = run_scenario(scene, planner, agents, settings, alpha=alpha, pad=pad, timer=timer,
+                                              record_plans=record_plans)
+            except DataError as exc:
+                skipped[scene.scenario_id] = str(exc)
+                continue
+            outcomes.append(outcome)
+            done.add(scene.scenario_id)
+            _write_rows(csv_path, outcomes)
+            if on_scenario is not None:  # after the row is safe: a failed picture loses no result
+                on_scenario(world, outcome)
     summary = {**eta_summary(outcomes), "skipped": skipped, "settings": recorded,
                "note": simulated_length_note(outcomes, settings.seconds)}
     write_json(out / SUMMARY_NAME, summary)
@@ -198,11 +199,8 @@ def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSe
     among ``settings.agents``, into the folder ``out`` (module doc; resumes); the first ``gif``
     newly simulated scenarios are drawn in ``out/render/``, each named by its scenario id
     (:func:`motionscale.io.safe_name`)."""
-    import torch
-
     from motionscale.errors import check_output_dir
 
-    torch.set_num_threads(max(settings.threads, 1))
     out = check_output_dir(out, "--out")
     ego, pad_planner = make_planner(planner, settings, alpha, load_model)
     if planner == "sumo" and settings.agents != "sumo":

@@ -11,7 +11,7 @@ def _loss_only(args: argparse.Namespace, settings) -> int:
     """``--loss``: the checkpoint's cross-entropy on the shards, per agent group and ablation."""
     from motionscale.errors import ConfigError, check_output_file
     from motionscale.evaluate.loss import evaluate_loss
-    from motionscale.evaluate.run import torch_threads
+    from motionscale.model.threads import torch_threads
     from motionscale.io import dumps, write_json
     from motionscale.train.runtime import pick_device
 

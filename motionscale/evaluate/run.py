@@ -6,33 +6,15 @@ report, also written to ``settings.out`` and drawn to ``settings.plots`` when as
 
 from __future__ import annotations
 
-import contextlib
-
 from motionscale.evaluate.results import EvaluationReport
 from motionscale.evaluate.settings import EvaluationSettings
+from motionscale.model.threads import torch_threads
 
 REPORT_SETTINGS = ("preset", "horizon_s", "agents", "modes", "womd_modes", "rollouts", "rollout_counts",
                    "inference_flops_per_example", "top_p", "temperature", "seed", "threshold", "iterations",
                    "aggregation", "mode_scores", "score_temperature", "batch", "memory_mb", "max_examples")
 """The keys of a report's ``settings``, in order; a predictor's setting that a baseline does not
 have (rollouts, sampling, aggregation) is None."""
-
-
-@contextlib.contextmanager
-def torch_threads(threads: int):
-    """torch's CPU threads set to ``threads`` (0: unchanged) for the block, then restored, so an
-    in-process caller keeps its own setting."""
-    if not threads:
-        yield
-        return
-    import torch
-
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _check_model_memory(settings: EvaluationSettings, device: str) -> None:
