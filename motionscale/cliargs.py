@@ -1,7 +1,7 @@
 """Argument types and shared arguments of the command modules.
 
-A leaf: it imports nothing of motionscale, so every stage's ``commands.py`` can use it without
-importing the command tree (``cli.py``) or another stage.
+A leaf: it imports nothing of motionscale but the leaf :mod:`motionscale.settings`, so every
+stage's ``commands.py`` can use it without importing the command tree (``cli.py``) or another stage.
 """
 
 from __future__ import annotations
@@ -77,13 +77,15 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls: type, *, sectio
     are switches that turn the setting on; ``tuple[...]`` fields take comma-separated values."""
     import dataclasses
 
+    from motionscale.settings import help_of
+
     groups = {name: parser.add_argument_group(f"{name} settings", about) for name, about in (sections or {}).items()}
     for f in dataclasses.fields(cls):
         if f.name in skip or not f.metadata.get("flag", True):
             continue
         target = groups.get(f.metadata.get("section", ""), parser)
         flag = "--" + f.name.replace("_", "-")
-        text = f.metadata["help"].replace("%", "%%")
+        text = help_of(f)
         if f.type == "bool":
             target.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=text)
             continue
