@@ -353,6 +353,7 @@ def test_the_flags_and_their_defaults_are_the_settings_fields():
     import dataclasses
 
     from motionscale.evaluate import EvaluationSettings
+    from motionscale.predict.aggregate import AggregationConfig
     from motionscale.settings import overrides
 
     parser = cli.build_parser()
@@ -362,11 +363,14 @@ def test_the_flags_and_their_defaults_are_the_settings_fields():
     assert EvaluationSettings(**overrides(EvaluationSettings, vars(args))) == EvaluationSettings(data=("x",),
                                                                                                baseline="ctrv")
     given = parser.parse_args(["evaluate", "--data", "x", "y", "--checkpoint", "r", "--rollouts", "16,8,16",
-                               "--score-temperature", "1", "--mode-scores", "likelihood", "--max-examples", "5"])
+                               "--score-temperature", "0.5", "--mode-scores", "likelihood", "--max-examples", "5"])
     settings = EvaluationSettings(**overrides(EvaluationSettings, vars(given)))
     assert settings.data == ("x", "y") and settings.rollouts == (8, 16) and settings.max_examples == 5
     assert settings.aggregation_config().mode_scores == "likelihood"
-    assert settings.aggregation_config().score_temperature == 1.0
+    assert settings.aggregation_config().score_temperature == 0.5
+    # Unless told, the plain shares of rollouts, as the report scores its modes.
+    assert EvaluationSettings(data=("x",), baseline="ctrv").aggregation_config() == AggregationConfig()
+    assert AggregationConfig().score_temperature == 1.0
 
 
 @pytest.mark.parametrize("values, field", [

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import mmap
 import re
 from pathlib import Path
 
@@ -85,9 +86,17 @@ def test_real_samples_prepare_and_read_back_equal_to_built_examples(data_dir, tm
         expected = built[str(shards.index["scenario_id"][i])]
         assert list(read) == list(expected)
         for name, array in expected.items():
-            assert isinstance(read[name], np.memmap), name
+            assert _mapped(read[name]), name  # a view of the file's pages, not a copy
             assert read[name].dtype == array.dtype and read[name].shape == array.shape, name
             np.testing.assert_array_equal(read[name], array, err_msg=name)
+
+
+def _mapped(array: np.ndarray) -> bool:
+    """Whether ``array`` is a read-only view whose memory is a file mapping."""
+    base = array
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    return isinstance(base, mmap.mmap) and not array.flags.writeable
 
 
 def test_generated_scenes_counts_and_skip_reasons(prepared):

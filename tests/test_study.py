@@ -8,6 +8,7 @@ import csv
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -32,7 +33,9 @@ TINY = {
     "budgets": {"flops": [7.5e8]},
     "window": {"guess_params": 1000.0, "guess_compute": 7.5e8, "half_width_decades": 0.3, "widen_sizes": 0},
     # fp32 fixed: "auto" picks per shape from a timing, which may differ between the tests' studies.
-    "recipe": {"batch": 4, "peak_lr": 3e-3, "min_lr": 3e-4, "log_every": 5, "precision": "fp32"},
+    # Its 54 training examples are seen up to 9 times: the mechanics, not the results, are tested.
+    "recipe": {"batch": 4, "peak_lr": 3e-3, "min_lr": 3e-4, "log_every": 5, "precision": "fp32",
+               "allow_over_max_epochs": True},
     "evaluation": {"open_loop": "none"},
 }
 LOSS_COLUMNS = ("params", "examples", "compute", "steps", "precision", "loss", "loss_av", "loss_vehicle", "train_loss")
@@ -129,7 +132,8 @@ PRESET_PINS = {
     "": ("b4045266d5667ad4", "89a8bb01da9f0a0d", "57e4693c33428cfc"),
     "cpu-mini": ("ebec2c911157c520", "59fe4a8622255e84", "6682aeed306d4bf4"),
     "cpu-mini-transfer": ("7340667a81a1bcb6", "1e45af5035a1b115", "bc84991f44117626"),
-    "paper": ("b1c1a75f6ff690d4", "5ea2af079cadfc07", "d8055adb9825b05d"),
+    "paper": ("53b3c40cd34f4b2c", "358a2727308c448f", "89fa98fdb062e119"),
+    "gpu-quick": ("992e43cd664ddb35", "01c216a37ffcbc08", "68aa1d7a5be39635"),
 }
 
 
@@ -334,3 +338,14 @@ def test_cpu_mini_study_finds_iso_flop_vertices_inside_its_sizes(tmp_path):
     assert len(inside) >= 3, fits["bands"]
     assert fits["n_opt"] is not None and fits["d_opt"] is not None
     print(f"cpu-mini: {time.time() - started:.0f} s, load {os.getloadavg()}")
+
+
+def test_run_refuses_a_plan_beyond_max_epochs_before_any_run_trains(tiny_spec, tmp_path, capsys):
+    recipe = {k: v for k, v in TINY["recipe"].items() if k != "allow_over_max_epochs"}
+    spec = tmp_path / "repeats.toml"
+    spec.write_text(_toml({**TINY, "recipe": recipe}, shards=tiny_spec.parent / "reference" / "data" / "shards"))
+    study = tmp_path / "study"
+    assert main(["study", "run", str(spec), "--out", str(study), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(r"recipe\.max_epochs: [1-3] of 3 planned runs would see their \d+ unique", err[0])
+    assert not list(study.glob("runs/*/job.json")) and not list(study.glob("runs/*/summary.json"))

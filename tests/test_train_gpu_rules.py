@@ -453,6 +453,16 @@ def test_the_resolved_precision_is_saved_and_a_resume_elsewhere_keeps_it(shards,
         train(tiny(shards, run, precision="fp32"), resume=True, progress=False)
 
 
+def test_bf16_on_a_cpu_without_bf16_hardware_warns_of_its_measured_cost(shards, tmp_path, monkeypatch, capsys):
+    for hardware in (False, True):
+        monkeypatch.setattr(trainer, "cpu_bf16_hardware", lambda: hardware)
+        capsys.readouterr()
+        train(tiny(shards, tmp_path / f"run{hardware}", precision="bf16", max_steps=2), progress=False)
+        warned = runtime.EMULATED_BF16 in capsys.readouterr().err
+        assert warned == (not hardware)
+    assert "4x to 24x slower than fp32" in runtime.EMULATED_BF16
+
+
 def test_tf32_is_enabled_on_cuda_only(monkeypatch):
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)

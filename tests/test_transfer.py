@@ -194,6 +194,7 @@ peak_lr = 3e-3
 min_lr = 3e-4
 log_every = 5
 precision = "fp32"
+allow_over_max_epochs = true
 [evaluation]
 open_loop = "none"
 [transfer]

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 from motionscale.errors import ConfigError
 from motionscale.evaluate.evaluator import AGENT_SETS
 from motionscale.metrics import MotionMetricsConfig
-from motionscale.predict.aggregate import (AGGREGATIONS, EVALUATION_SCORE_TEMPERATURE, MODE_SCORES, AggregationConfig,
-                                           check_aggregation_memory)
+from motionscale.predict.aggregate import AGGREGATIONS, MODE_SCORES, AggregationConfig, check_aggregation_memory
 from motionscale.predict.predictors import BASELINES
 from motionscale.settings import setting
 
@@ -37,8 +36,8 @@ class EvaluationSettings:
     ``data``: a shard directory (its validation split) or scenario files. ``rollouts`` holds the
     rollout counts R, sorted and distinct; several evaluate every R from one sample of the
     largest. The aggregation fields are those of
-    :class:`~motionscale.predict.aggregate.AggregationConfig` (:meth:`aggregation_config`), with
-    the evaluation's own score temperature."""
+    :class:`~motionscale.predict.aggregate.AggregationConfig` (:meth:`aggregation_config`) and
+    share its defaults."""
 
     checkpoint: str | None = setting(None, "run directory of `motionscale train` (its last checkpoint and example "
                                            "config)", "predictor")
@@ -67,9 +66,9 @@ class EvaluationSettings:
     mode_scores: str = setting(_AGGREGATION.mode_scores, "a mode's probability: the share of rollouts in it, or their "
                                                          "summed likelihood under the model (docs/diagnostics.md)",
                                "aggregation", choices=MODE_SCORES)
-    score_temperature: float = setting(EVALUATION_SCORE_TEMPERATURE,
-                                       "mode probabilities become mass^(1/T), renormalised (1: the plain shares; the "
-                                       "default 0.5 earned the best WOMD mAP on SUMO validation, docs/diagnostics.md)",
+    score_temperature: float = setting(_AGGREGATION.score_temperature,
+                                       "mode probabilities become mass^(1/T), renormalised (1: the plain shares, the "
+                                       "report's; T < 1 sharpens them, which moves mAP and wADE, docs/diagnostics.md)",
                                        "aggregation")
 
     modes: int = setting(12, "modes K for minADE / minFDE / wADE", "metrics")

@@ -24,6 +24,8 @@ def loss_sums(logits: Tensor, targets: Tensor, mask: Tensor, groups: Tensor) -> 
     ce = F.cross_entropy(logits.flatten(0, 2).float(), targets.flatten(), reduction="none").view(targets.shape)
     mask = mask.bool()
     out = {"all": torch.stack([(ce * mask).sum(), mask.sum().to(ce.dtype)])}
+    # The groups' sums are reported, never differentiated: kept out of the autograd graph.
+    ce = ce.detach()
     for g, name in enumerate(AGENT_GROUPS):
         member = mask & (groups == g)[:, :, None]
         out[name] = torch.stack([(ce * member).sum(), member.sum().to(ce.dtype)])

@@ -84,12 +84,6 @@ class AggregationConfig:
             raise ConfigError(f"aggregation.memory_mb must be a finite number > 0, got {self.memory_mb}")
 
 
-EVALUATION_SCORE_TEMPERATURE = 0.5
-"""The score temperature ``motionscale evaluate`` uses unless told: on the demo's SUMO validation
-split it earned the best mean WOMD mAP at 8 s of the options measured, on two sampling seeds
-(docs/diagnostics.md); :class:`AggregationConfig` defaults to the plain shares (T = 1)."""
-
-
 @dataclass(frozen=True)
 class AggregatedModes:
     """K joint modes per example: ``trajectories [B, K, M, T, 2]``, ``probabilities [B, K]``

@@ -16,8 +16,45 @@ sigma the standard deviation of the t-distributed error; with 5 runs or fewer th
 infinite and the band is flagged ``no_error_estimate``. ``band_errors="gaussian"`` keeps the plain
 least-squares standard errors (what ``curve_fit`` reports), usable from 4 runs.
 
+Seeds. Runs of a band at the same ``x`` (equal to 1e-9 relative: one size trained with several
+seeds) are that size's replicates. With ``m`` sizes, ``n`` runs and ``n_j`` seeds of mean ``ybar_j``
+at size ``j``, the runs' least-squares parabola is the parabola through the size means weighted by
+``n_j``, i.e. with the errors ``sigma / sqrt(n_j)`` of a common seed noise ``sigma``: the
+coefficients are the same either way. What the seeds add is a measure of ``sigma`` that does not
+rest on the parabola being the right curve. The residual sum of squares splits into the seeds'
+spread ``SS_seed = sum (y - ybar_j)^2`` on ``nu_seed = n - m`` dof (seeds - 1 per size, summed: the
+band's pooled within-size variance ``s_seed^2``, which a size with one seed also gets) and the means'
+lack of fit ``SS_lof = sum n_j (ybar_j - L(x_j))^2`` on ``nu_lof = m - 3``;
+``F = SS_lof / (nu_lof s_seed^2)`` is the weighted parabola's reduced chi-square against the seed
+errors (the squared Birge ratio). Two error models follow (``Parabola.error_model``):
+
+- ``seeds``: ``F`` consistent with 1 (``p >= LACK_OF_FIT_P`` on ``(nu_lof, nu_seed)``): the means
+  scatter about the parabola as the seeds scatter about the means, both sums estimate
+  ``sigma^2``, and their pool ``s^2 = (SS_seed + SS_lof) / (n - 3)`` on ``n - 3`` dof is the better
+  estimate (more dof: a smaller Student factor, and weights that are less noisy) — the same
+  number the runs give read without seeds, checked against the seeds.
+- ``seeds_lack_of_fit``: ``F`` significantly above 1. Each size then carries a deviation of its own
+  that its seeds share (a shape that trains better or worse than its neighbours, a curve that is
+  not quite a parabola), so its seeds are not independent points of the parabola: the seed
+  errors are inflated by the Birge ratio, ``s^2 = F s_seed^2 = SS_lof / nu_lof``, on ``m - 3`` dof
+  (Student factor ``nu_lof / (nu_lof - 2)``; with 5 sizes or fewer no error estimate).
+
+A band without a repeated size keeps the model ``residuals`` above (``given`` with per-run errors).
+Why this rule, measured as the share of synthetic studies (5 bands over 1.5 decades, 7 sizes, 2-3
+seeds; 600 draws each) whose N_opt exponent lies within its stated 1 sigma, with pure seed noise
+and with a deviation per size as large as the seed noise: runs as independent points (no seeds
+seen) cover 0.70-0.71 and 0.45-0.56; Birge inflation ``max(1, F)`` of the seed errors in every band
+0.76-0.80 with pure seed noise (the larger of two estimates of one variance runs high); each
+size's own seed variance (1-2 dof) 0.37-0.55; the size means alone (``m - 3`` dof) 0.69-0.74, with
+no estimate below 6 sizes; this rule 0.66-0.74 in all of them (2000 draws with the code here:
+0.71 and 0.65 with 3 seeds, 0.71 and 0.68 with 2; tests/test_seed_fits.py checks both kinds). Its
+cost: a band that lacks fit rests on ``m - 3`` dof, so the exponent scatters 4 % (pure seed noise)
+to 9-13 % (size deviations) more than with the runs as independent points, whose stated errors
+then cover 0.46-0.54 (2000 draws). ``LACK_OF_FIT_P = 0.2`` trades the two failure
+modes: 0.1 under-covers with size deviations (0.63), 0.3 over-covers without (0.73-0.74).
+
 A band is flagged, and left out of the power-law fits unless ``include_flagged=True``, when it has
-fewer than 3 runs (no parabola), too few for an error estimate (see above), a curvature that
+fewer than 3 sizes (no parabola), too few for an error estimate (see above), a curvature that
 is not positive or not ``curvature_sigmas`` standard errors above zero, or a vertex outside the
 sampled range of ``x`` (an extrapolated optimum).
 """
@@ -27,6 +64,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import stats
 
 from motionscale.scaling.powerlaw import (
     LogPowerLawFit,
@@ -43,15 +81,86 @@ NON_POSITIVE_CURVATURE = "non_positive_curvature"
 INSIGNIFICANT_CURVATURE = "insignificant_curvature"
 VERTEX_OUTSIDE_RANGE = "vertex_outside_range"
 
+RESIDUALS = "residuals"
+SEEDS = "seeds"
+SEEDS_LACK_OF_FIT = "seeds_lack_of_fit"
+GIVEN = "given"
+ERROR_MODELS = (RESIDUALS, SEEDS, SEEDS_LACK_OF_FIT, GIVEN)
+"""The band error models (module docstring, Seeds)."""
+
+LACK_OF_FIT_P = 0.2
+"""A band's means lack fit when the F-test of their scatter against the seeds' gives p below this."""
+
+SAME_X_RTOL = 1e-9
+"""Runs whose x differ by less than this (relative) are one size."""
+
+
+@dataclass(frozen=True)
+class SeedSpread:
+    """How a band's runs repeat their sizes (seeds: runs at the same x) and how their y spread."""
+
+    size_of_run: np.ndarray
+    """Index of each run's size, sizes in increasing x."""
+    sum_squares: float
+    """``SS_seed``: squared deviations of the runs from their size's mean."""
+
+    @property
+    def sizes(self) -> int:
+        """Distinct x."""
+        return int(self.size_of_run.max(initial=-1)) + 1
+
+    @property
+    def seeds(self) -> int:
+        """Most runs at one size (1: no size repeated)."""
+        return int(np.bincount(self.size_of_run).max(initial=0))
+
+    @property
+    def dof(self) -> int:
+        """Degrees of freedom of the pooled seed variance: runs - sizes."""
+        return len(self.size_of_run) - self.sizes
+
+    @property
+    def sd(self) -> float | None:
+        """Pooled within-size standard deviation of y (None when no size is repeated)."""
+        return float(np.sqrt(self.sum_squares / self.dof)) if self.dof else None
+
+
+def seed_spread(ln_x: np.ndarray, y: np.ndarray) -> SeedSpread:
+    """The sizes of a band's runs (``ln x`` equal to :data:`SAME_X_RTOL`) and their seeds' spread."""
+    ln_x = np.asarray(ln_x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    order = np.argsort(ln_x, kind="stable")
+    size_of_run = np.zeros(len(ln_x), dtype=np.int64)
+    size_of_run[order[1:]] = np.cumsum(np.diff(ln_x[order]) > SAME_X_RTOL)
+    counts = np.bincount(size_of_run, minlength=1)
+    means = np.bincount(size_of_run, y, minlength=1) / np.maximum(counts, 1)
+    return SeedSpread(size_of_run, float(np.sum((y - means[size_of_run]) ** 2)))
+
+
+def _lack_of_fit_p(rss: float, spread: SeedSpread) -> float | None:
+    """p-value of the F-test of the size means' scatter about the parabola (``rss - SS_seed`` on
+    sizes - 3 dof) against the seeds' (``SS_seed`` on runs - sizes); None with 3 sizes."""
+    lof_dof = spread.sizes - 3
+    if not lof_dof:
+        return None
+    lof = max(rss - spread.sum_squares, 0.0) / lof_dof
+    if lof == 0 or spread.sum_squares == 0:
+        return 1.0 if lof == 0 else 0.0
+    return float(stats.f.sf(lof / (spread.sum_squares / spread.dof), lof_dof, spread.dof))
+
 
 @dataclass(frozen=True)
 class Parabola:
-    """``y = c2 t^2 + c1 t + c0`` with ``t = ln x - shift``; ``cov`` is that of ``(c2, c1, c0)``."""
+    """``y = c2 t^2 + c1 t + c0`` with ``t = ln x - shift``; ``cov`` is that of ``(c2, c1, c0)``,
+    from the error model ``error_model`` (:data:`ERROR_MODELS`) with ``dof`` degrees of freedom;
+    ``lack_of_fit_p`` is the p-value of the means' scatter against the seeds' (None without both)."""
 
     coef: np.ndarray
     cov: np.ndarray
     shift: float
     dof: int
+    error_model: str = RESIDUALS
+    lack_of_fit_p: float | None = None
 
     def vertex(self) -> tuple[float, float]:
         """``(ln x*, y*)`` of the vertex."""
@@ -83,44 +192,56 @@ BAND_ERRORS = ("student", "gaussian")
 def fit_parabola(
     ln_x: np.ndarray, y: np.ndarray, sigma: np.ndarray | None = None, *, errors: str = "student"
 ) -> Parabola:
-    """Least-squares parabola in ``ln x`` (at least 3 points); covariance as the module says.
+    """Least-squares parabola in ``ln x`` (at least 3 distinct x); covariance as the module says:
+    from ``sigma`` when given, else from the residuals, checked against the seeds' spread where a
+    size is repeated.
 
     Without ``sigma`` the covariance is NaN when it cannot be estimated (``errors="student"``: fewer
-    than 3 residual dof; ``"gaussian"``: none).
+    than 3 dof; ``"gaussian"``: none).
     """
     if errors not in BAND_ERRORS:
         raise ValueError(f"errors must be one of {BAND_ERRORS}, not {errors!r}")
     ln_x = np.asarray(ln_x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    if len(ln_x) < 3:
-        raise ValueError("a parabola needs at least 3 points")
+    spread = seed_spread(ln_x, y)
+    if spread.sizes < 3:
+        raise ValueError("a parabola needs at least 3 distinct x")
     shift = float(ln_x.mean())
     t = ln_x - shift
     design = np.stack([t**2, t, np.ones_like(t)], axis=1)
     w = np.ones_like(t) if sigma is None else 1.0 / np.asarray(sigma, dtype=np.float64) ** 2
     normal_inv = np.linalg.inv(design.T @ (w[:, None] * design))
     coef = normal_inv @ (design.T @ (w * y))
-    dof = len(t) - 3
-    min_dof = 3 if errors == "student" else 1
     if sigma is not None:
-        cov = normal_inv
-    elif dof >= min_dof:
-        s2 = float(np.sum((y - design @ coef) ** 2) / dof)
+        return Parabola(coef, normal_inv, shift, len(t) - 3, GIVEN)
+    rss = float(np.sum((y - design @ coef) ** 2))
+    model, dof, p = RESIDUALS, len(t) - 3, None
+    if spread.dof:
+        p = _lack_of_fit_p(rss, spread)
+        model = SEEDS_LACK_OF_FIT if p is not None and p < LACK_OF_FIT_P else SEEDS
+    if model == SEEDS_LACK_OF_FIT:
+        # The seed errors times the Birge ratio: the means' own scatter, on their sizes - 3 dof.
+        dof = spread.sizes - 3
+        rss -= spread.sum_squares
+    min_dof = 3 if errors == "student" else 1
+    if dof >= min_dof:
+        s2 = rss / dof
         cov = normal_inv * s2 * (dof / (dof - 2) if errors == "student" else 1.0)
     else:
         cov = np.full((3, 3), np.nan)
-    return Parabola(coef, cov, shift, dof)
+    return Parabola(coef, cov, shift, dof, model, p)
 
 
 @dataclass(frozen=True)
 class Band:
-    """One iso-FLOP band: its runs, its parabola (None below 3 runs) and the vertex."""
+    """One iso-FLOP band: its runs, their seeds, its parabola (None below 3 sizes) and the vertex."""
 
     label: str
     compute: float
     rows: np.ndarray
     ln_x: np.ndarray
     y: np.ndarray
+    seeds: SeedSpread
     parabola: Parabola | None
     x_opt: float | None
     x_opt_sigma_ln: float | None
@@ -138,12 +259,29 @@ class Band:
             and self.x_opt_sigma_ln > 0
         )
 
+    def size_means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(x, mean y, 1 sigma of the mean from the seeds)`` per size, in increasing x; the sigmas
+        are the pooled seed sd over sqrt(seeds at that size), None when no size is repeated."""
+        counts = np.bincount(self.seeds.size_of_run)
+        x = np.exp(np.bincount(self.seeds.size_of_run, self.ln_x) / counts)
+        means = np.bincount(self.seeds.size_of_run, self.y) / counts
+        sd = self.seeds.sd
+        return x, means, None if sd is None else sd / np.sqrt(counts)
+
     def to_dict(self) -> dict:
         """JSON-ready summary."""
+        p = self.parabola
         return {
             "label": self.label,
             "compute": self.compute,
             "n_runs": len(self.rows),
+            "sizes": self.seeds.sizes,
+            "seeds": self.seeds.seeds,
+            "seed_sd": self.seeds.sd,
+            "seed_dof": self.seeds.dof,
+            "error_model": None if p is None else p.error_model,
+            "error_dof": None if p is None else p.dof,
+            "lack_of_fit_p": None if p is None else p.lack_of_fit_p,
             "x_range": [float(np.exp(self.ln_x.min())), float(np.exp(self.ln_x.max()))],
             "x_opt": self.x_opt,
             "x_opt_sigma_ln": self.x_opt_sigma_ln,
@@ -171,8 +309,9 @@ def fit_band(
     """Fit one band's parabola in ``ln x`` and flag it (see the module docstring)."""
     ln_x = np.log(np.asarray(x, dtype=np.float64))
     y = np.asarray(y, dtype=np.float64)
-    if len(ln_x) < 3 or np.ptp(ln_x) == 0:
-        return Band(label, compute, rows, ln_x, y, None, None, None, None, None, (TOO_FEW_POINTS,))
+    seeds = seed_spread(ln_x, y)
+    if seeds.sizes < 3:
+        return Band(label, compute, rows, ln_x, y, seeds, None, None, None, None, None, (TOO_FEW_POINTS,))
     parabola = fit_parabola(ln_x, y, sigma, errors=band_errors)
     flags = []
     if np.isnan(parabola.cov).any():
@@ -189,7 +328,7 @@ def fit_band(
     if not ln_x.min() <= ln_x_opt <= ln_x.max():
         flags.append(VERTEX_OUTSIDE_RANGE)
     return Band(
-        label, compute, rows, ln_x, y, parabola,
+        label, compute, rows, ln_x, y, seeds, parabola,
         float(np.exp(ln_x_opt)), sig_x, loss_opt, sig_l, tuple(flags),
     )
 

@@ -27,14 +27,22 @@ def _label(name: str) -> str:
 
 
 def plot_bands(result: IsoflopResult, path: str | os.PathLike) -> Path:
-    """Loss against x per iso-FLOP band: runs, parabolas with ±3 sigma bands, vertices."""
+    """Loss against x per iso-FLOP band: runs, parabolas with ±3 sigma bands, vertices; where a
+    size was trained with several seeds, the runs faint and each size's mean with ±3 sigma from
+    the seeds."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 5))
     for band, color in zip(result.bands, colors(len(result.bands))):
         x = np.exp(band.ln_x)
         flagged = " [" + ", ".join(band.flags) + "]" if band.flags else ""
-        ax.scatter(x, band.y, color=color, s=18, zorder=3,
-                   label=f"C = {band.compute:.2e}{flagged}")
+        label = f"C = {band.compute:.2e}{flagged}"
+        size_x, means, sigmas = band.size_means()
+        if sigmas is None:
+            ax.scatter(x, band.y, color=color, s=18, zorder=3, label=label)
+        else:
+            ax.scatter(x, band.y, color=color, s=8, alpha=0.35, zorder=3)
+            ax.errorbar(size_x, means, yerr=3 * sigmas, fmt="o", ms=4, color=color, capsize=2, zorder=4,
+                        label=f"{label}, {band.seeds.seeds} seeds")
         if band.parabola is None:
             continue
         grid = np.linspace(band.ln_x.min(), band.ln_x.max(), 200)

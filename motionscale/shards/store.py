@@ -206,7 +206,10 @@ class ShardSet:
             if records.shape != (expected,) or list(records.dtype.names or ()) != self.names:
                 raise DataError(f"shard holds {records.shape} records of fields {records.dtype.names}, "
                                 f"the manifest says {expected} of {self.names}", path=path)
-            self._open[shard] = records
+            # A plain ndarray view of the mapping: the same pages, without np.memmap's Python
+            # __getitem__ / __array_finalize__ on every field read (a batch reads every field of
+            # every shard it touches).
+            self._open[shard] = records = records.view(np.ndarray)
             if len(self._open) > MAX_OPEN_SHARDS:
                 self._open.popitem(last=False)
         else:

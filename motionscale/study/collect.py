@@ -7,7 +7,9 @@ Appendix A count the trainer spent), ``forward_flops`` per example, ``band`` (th
 ``miles_demonstrated`` / ``miles_observed`` (the modeled targets' miles seen in training, the AV's and
 everyone else's); ``loss`` (final validation loss) and ``loss_<group>`` per agent group; ``train_loss``; open-loop
 ``min_ade``, ``min_fde``, ``wade`` (all agents) and ``min_ade_<group>`` / ``wade_<group>``
-where evaluated; ``wall_time_s`` (training) and ``eval_wall_s``. Cells a run lacks are empty.
+where evaluated, with the ``score_temperature`` their mode probabilities were scored with (1: the
+plain shares; wADE depends on it, minADE and minFDE do not); ``wall_time_s`` (training) and
+``eval_wall_s``. Cells a run lacks are empty.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ OPEN_LOOP = ("min_ade", "min_fde", "wade")
 
 
 def _open_loop(evaluation: dict) -> dict:
-    out = {}
+    out = {"score_temperature": evaluation["settings"].get("score_temperature")}
     groups = evaluation["metrics"]["displacement"]
     for metric in OPEN_LOOP:
         out[metric] = groups["all"].get(metric)

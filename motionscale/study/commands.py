@@ -25,7 +25,7 @@ def _plan(args: argparse.Namespace) -> int:
     from motionscale.study.data import data_ready, shards_path, split_sizes
     from motionscale.study.folder import StudyFolder
     from motionscale.study.plan import (calibrate, choose_precision, estimate_seconds, estimated_unique_examples,
-                                        job_target, plan_study)
+                                        job_target, over_max_epochs, plan_study)
 
     spec = _spec(args)
     folder = StudyFolder(args.out) if args.out else None
@@ -36,6 +36,7 @@ def _plan(args: argparse.Namespace) -> int:
     else:
         sizes = estimated_unique_examples(spec)
         source = "estimated from the synth recipe" if sizes else "unknown until the data is prepared"
+    warnings = over_max_epochs(spec, runs, sizes[0] if sizes else 0)
     threads = spec.execution.threads_per_run or (os.cpu_count() or 1)
     target = job_target(spec)
     timings = {} if args.no_calibration else calibrate(
@@ -44,16 +45,13 @@ def _plan(args: argparse.Namespace) -> int:
     slots = max(1, (os.cpu_count() or 1) // threads)
     validation = sizes[1] if sizes else 0
     factor = folder.measured_factor(runs, timings, validation, spec.recipe.batch) if folder else None
-    warnings, rows = [], []
+    rows = []
     for r in runs:
         precision = choose_precision(spec, r, timings, target)
         est = estimate_seconds(r, timings, precision, validation, spec.recipe.batch)
         if est is not None and factor:
             est *= factor[0]
         epochs = r.examples / sizes[0] if sizes and sizes[0] else None
-        if epochs is not None and epochs > spec.recipe.max_epochs:
-            warnings.append(f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) would see its unique data "
-                            f"{epochs:.1f} times, more than recipe.max_epochs = {spec.recipe.max_epochs:g}")
         rows.append({**{k: v for k, v in r.to_dict().items() if k != "train"}, "epochs": epochs,
                      "precision": precision, "estimate_s": est})
     total = [row["estimate_s"] for row in rows if row["estimate_s"] is not None]
@@ -286,8 +284,10 @@ def register(subparsers) -> None:
 
     def spec_arguments(parser) -> None:
         parser.add_argument("spec", nargs="?", metavar="SPEC", help="study spec TOML file")
-        parser.add_argument("--preset", choices=("cpu-mini", "cpu-mini-transfer", "paper"),
-                            help="a built-in spec instead of a file")
+        # No choices list: the presets are study.spec.PRESETS (refused by name there), which --help
+        # does not import.
+        parser.add_argument("--preset", metavar="NAME",
+                            help="a built-in spec instead of a file (docs/study.md, \"Presets\")")
 
     plan = sub.add_parser("plan", help="the runs of a study, their sizes, steps, epochs and estimated time",
                           description="Print the planned runs: id (hash of the resolved run config), layers, width, "

@@ -7,10 +7,11 @@ A job's success or failure is only ever read from its run directory (``summary.j
 :class:`~motionscale.study.plan.JobTarget`) says where its jobs train, which the plan's
 calibration, precision and memory settings follow.
 
-- :class:`LocalExecutor`: a pool of worker processes on this machine, ``slots`` at a time, each
-  with ``threads`` torch threads (so ``slots x threads`` = the cores: runs never oversubscribe) or
-  one GPU each; longest runs first, which packs a pool best. Workers die with the study
-  (``PR_SET_PDEATHSIG``), so a killed study leaves no orphan training on the cores.
+- :class:`LocalExecutor`: a pool of ``slots`` worker processes on this machine, each with
+  ``threads`` torch threads (so ``slots x threads`` = the cores: runs never oversubscribe) or one
+  GPU, each running one run after another (``worker --serve``: start-up paid once per slot);
+  longest runs first, which packs a pool best. Workers die with the study (``PR_SET_PDEATHSIG``),
+  so a killed study leaves no orphan training on the cores.
 - :class:`SlurmExecutor`: one submitit job array, its resources from the spec's ``[execution]``
   section (:func:`slurm_parameters`). Each job runs :class:`RunJob`: the worker as a child
   process (``python -m torch.distributed.run`` from this interpreter for several GPUs or nodes,
@@ -102,9 +103,59 @@ def worker_env(threads: int, gpu: int | None = None) -> dict[str, str]:
     return env
 
 
+WORKER = "motionscale.study.worker"
+"""The module a job runs on its run directory."""
+
+
+class _ServedWorker:
+    """One ``python -m motionscale.study.worker --serve`` process of the local pool: its threads,
+    its GPU (or none), and the job it is running."""
+
+    def __init__(self, threads: int, gpu: int | None) -> None:
+        self.threads, self.gpu = threads, gpu
+        self.process = subprocess.Popen([sys.executable, "-m", WORKER, "--serve"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, text=True, bufsize=1,
+                                        env=worker_env(threads, gpu), preexec_fn=_die_with_parent)
+        self.job: Job | None = None
+        self.started = 0.0
+
+    def give(self, job: Job) -> None:
+        """Start ``job`` (the worker is idle)."""
+        with open(RunPaths(job.run_dir).worker_pid, "w") as handle:
+            handle.write(f"{self.process.pid}\n")
+        self.job, self.started = job, time.perf_counter()
+        self.process.stdin.write(f"{job.run_dir}\n")
+        self.process.stdin.flush()
+
+    def reply(self) -> str:
+        """The job's ending once the worker answered or died: "" when it finished, else the
+        fallback error of :func:`outcome_of` (the job is then no longer the worker's)."""
+        line = self.process.stdout.readline()
+        if line:
+            return "" if line.split(" ", 1)[0] == "0" else "the worker reported a failure"
+        code = self.process.wait()
+        return f"worker killed by signal {-code}" if code < 0 else f"worker exited with status {code}"
+
+    def alive(self) -> bool:
+        """Whether the process still runs."""
+        return self.process.poll() is None
+
+    def stop(self, kill: bool) -> None:
+        """End the process: close its input (it finishes the job it runs), or kill it."""
+        if kill:
+            self.process.kill()
+        else:
+            try:
+                self.process.stdin.close()
+            except OSError:
+                pass
+        self.process.wait()
+
+
 class LocalExecutor:
-    """Worker processes on this machine, ``slots`` at once (one per GPU when ``gpus``), training
-    on ``target``."""
+    """A pool of ``slots`` served worker processes on this machine (one per GPU when ``gpus``),
+    training on ``target``: each worker runs one job after another (``worker --serve``), so
+    process start-up is paid once per slot; a worker that dies fails its job and is replaced."""
 
     name = "local"
 
@@ -117,46 +168,39 @@ class LocalExecutor:
 
     def execute(self, jobs: list[Job], progress: Progress) -> dict[str, Outcome]:
         """Run ``jobs`` to their end, longest first; returns their outcomes."""
+        import select
+
         pending = sorted(jobs, key=lambda j: -j.estimate_s)
-        free_gpus = list(self.gpus)
-        running: dict[int, tuple[subprocess.Popen, Job, float, int | None, object]] = {}
+        workers: list[_ServedWorker | None] = [None] * self.slots
         outcomes: dict[str, Outcome] = {}
         try:
-            while pending or running:
-                while pending and len(running) < self.slots:
-                    job = pending.pop(0)
-                    gpu = free_gpus.pop(0) if free_gpus else None
-                    log = open(RunPaths(job.run_dir).log, "ab")
-                    proc = subprocess.Popen([sys.executable, "-m", "motionscale.study.worker", str(job.run_dir)],
-                                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                            env=worker_env(job.threads, gpu), preexec_fn=_die_with_parent)
-                    with open(RunPaths(job.run_dir).worker_pid, "w") as handle:
-                        handle.write(f"{proc.pid}\n")
-                    running[proc.pid] = (proc, job, time.perf_counter(), gpu, log)
-                    progress.started(job)
-                time.sleep(self.poll_s)
-                for pid, (proc, job, started, gpu, log) in list(running.items()):
-                    code = proc.poll()
-                    if code is None:
+            while pending or any(w is not None and w.job is not None for w in workers):
+                for slot, worker in enumerate(workers):
+                    if not pending or (worker is not None and worker.job is not None):
                         continue
-                    log.close()
-                    del running[pid]
-                    if gpu is not None:
-                        free_gpus.append(gpu)
-                    fallback = "" if code == 0 else (
-                        f"worker killed by signal {-code}" if code < 0 else f"worker exited with status {code}")
-                    outcomes[job.id] = outcome_of(job.run_dir, fallback, time.perf_counter() - started)
+                    job = pending[0]
+                    if worker is None or not worker.alive() or worker.threads != job.threads:
+                        if worker is not None:
+                            worker.stop(kill=False)
+                        gpu = self.gpus[slot] if slot < len(self.gpus) else None
+                        workers[slot] = worker = _ServedWorker(job.threads, gpu)
+                    worker.give(pending.pop(0))
+                    progress.started(job)
+                busy = {w.process.stdout: w for w in workers if w is not None and w.job is not None}
+                ready, _, _ = select.select(list(busy), [], [], self.poll_s)
+                for stream in ready:
+                    worker = busy[stream]
+                    job, fallback = worker.job, worker.reply()
+                    worker.job = None
+                    outcomes[job.id] = outcome_of(job.run_dir, fallback, time.perf_counter() - worker.started)
                     progress.finished(job, outcomes[job.id])
                 progress.tick()
         finally:
-            for proc, *_ in running.values():
-                proc.kill()
-                proc.wait()
+            for worker in workers:
+                if worker is not None:
+                    worker.stop(kill=worker.job is not None)
         return outcomes
 
-
-WORKER = "motionscale.study.worker"
-"""The module a job runs on its run directory."""
 
 PREEMPTED_STATUSES = (128 + signal.SIGTERM, 128 + signal.SIGUSR2)
 """Exit statuses of a worker whose training stopped on SIGTERM / SIGUSR2 after saving its

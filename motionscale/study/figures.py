@@ -64,8 +64,10 @@ def _qualitative(table: RunsTable, path: Path) -> Path | None:
 
 FIGURE_CAPTIONS = {
     "loss_curves": "Training loss of every run against training compute (no smoothing) — report Fig. 'loss'.",
-    "bands_params": "Final validation loss against N per iso-FLOP band, parabolas ±3σ, vertices (stars).",
-    "bands_examples": "Final validation loss against D per iso-FLOP band, parabolas ±3σ.",
+    "bands_params": "Final validation loss against N per iso-FLOP band, parabolas ±3σ, vertices (stars); with "
+                    "seeds, each size's mean ±3σ from the seeds' spread (runs faint).",
+    "bands_examples": "Final validation loss against D per iso-FLOP band, parabolas ±3σ; with seeds, each size's "
+                      "mean ±3σ from the seeds' spread.",
     "optimal_params": "Compute-optimal N per band (±3σ) with the power law N_opt ∝ C^a.",
     "optimal_examples": "Compute-optimal D per band (±3σ) with the power law D_opt ∝ C^b.",
     "optimal_loss": "Compute-optimal loss: power law (left) and power law + L∞ (right), ±3σ bands.",

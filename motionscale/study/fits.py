@@ -3,7 +3,9 @@ of ``fits.json`` and the fit objects the figures are drawn from.
 
 What is fitted (finished runs only):
 
-- iso-FLOP parabolas per budget in ln N and in ln D, vertices with errors and flags (§4.1);
+- iso-FLOP parabolas per budget in ln N and in ln D, vertices with errors and flags (§4.1); where
+  a size was trained with several seeds, each band's seed count, the pooled seed sd of the loss
+  and the error model its vertex errors come from (:mod:`motionscale.scaling.isoflop`, Seeds);
 - ``N_opt(C)`` and ``D_opt(C)`` power laws with exponent errors; ``L_opt(C)`` as ``a C^b`` and
   ``a C^b + L_inf`` (§4.2);
 - the same ``L_opt(C)`` for each agent group's validation loss (AV, vehicle, pedestrian, cyclist);
@@ -95,8 +97,9 @@ def _bands(result, budgets: dict[str, float]) -> list[dict]:
     for band in result.bands:
         d = band.to_dict()
         out.append({"budget": budgets.get(band.label, band.compute), "label": band.label,
-                    "usable": band.label in result.included, "runs": d["n_runs"], "x_opt": d["x_opt"],
-                    "x_opt_sigma_ln": d["x_opt_sigma_ln"], "loss_opt": d["loss_opt"],
+                    "usable": band.label in result.included, "runs": d["n_runs"], "sizes": d["sizes"],
+                    "seeds": d["seeds"], "seed_sd": d["seed_sd"], "error_model": d["error_model"],
+                    "x_opt": d["x_opt"], "x_opt_sigma_ln": d["x_opt_sigma_ln"], "loss_opt": d["loss_opt"],
                     "loss_opt_sigma": d["loss_opt_sigma"], "x_range": d["x_range"], "flags": d["flags"]})
     return out
 
@@ -105,6 +108,7 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
     """Every fit on a runs table: ``(fits, results)`` — ``fits`` JSON-ready (as ``fits.json``),
     ``results`` the fit objects the figures are drawn from."""
     from motionscale.errors import MotionscaleError
+    from motionscale.scaling.isoflop import SEEDS_LACK_OF_FIT
     from motionscale.scaling.parametric import fit_parametric
 
     done = finished_runs(table)
@@ -124,11 +128,13 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
     by_label_d = {b.label: b for b in iso_d.bands}
     for band, row in zip(iso_n.bands, _bands(iso_n, budgets)):
         bd = by_label_d.get(band.label)
-        fits["bands"].append({**{k: row[k] for k in ("budget", "usable", "runs", "flags")},
+        fits["bands"].append({**{k: row[k] for k in ("budget", "usable", "runs", "flags", "sizes", "seeds",
+                                                     "seed_sd", "error_model")},
                               "n_opt": row["x_opt"], "n_opt_sigma_ln": row["x_opt_sigma_ln"],
                               "d_opt": None if bd is None else bd.x_opt,
                               "d_opt_sigma_ln": None if bd is None else bd.x_opt_sigma_ln,
                               "d_flags": [] if bd is None else list(bd.flags),
+                              "d_error_model": None if bd is None or bd.parabola is None else bd.parabola.error_model,
                               "loss_opt": row["loss_opt"], "loss_opt_sigma": row["loss_opt_sigma"],
                               "params_range": row["x_range"]})
         if band.flags:
@@ -136,6 +142,12 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
                             "and L_opt fits)")
         if bd is not None and bd.flags:
             notes.append(f"band C = {bd.compute:.3g} in D: " + ", ".join(bd.flags) + " (left out of the D_opt fit)")
+        lumpy = [(name, b.parabola.lack_of_fit_p) for name, b in (("N", band), ("D", bd))
+                 if b is not None and b.parabola is not None and b.parabola.error_model == SEEDS_LACK_OF_FIT]
+        if lumpy:
+            notes.append(f"band C = {band.compute:.3g} in {' and '.join(n for n, _ in lumpy)}: the size means scatter "
+                         f"more than their seeds (lack-of-fit p = {lumpy[0][1]:.2g}): vertex errors from the means' "
+                         "scatter")
     notes += iso_n.notes + [f"D: {note}" for note in iso_d.notes]
     families = [("groups", group, f"loss_{group}", "loss_vs_compute",
                  f"agent group {group}: no validation loss in enough runs (absent from the data?)")

@@ -108,11 +108,14 @@ def render_html(fits: dict, figures: list[Path], captions: dict[str, str], table
     parts.append("<h2>Flags and warnings</h2>" + ("<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in flagged)
                                                   + "</ul>" if flagged else "<p>none</p>"))
     parts.append("<h2>Iso-FLOP bands</h2>" + table_html(
-        ["budget C", "runs", "usable", "N_opt", "σ ln N", "D_opt", "σ ln D", "L_opt", "σ L", "N sampled", "flags"],
-        [[b["budget"], b["runs"], "yes" if b["usable"] else "no", b["n_opt"], b["n_opt_sigma_ln"], b["d_opt"],
-          b["d_opt_sigma_ln"], b["loss_opt"], b["loss_opt_sigma"],
+        ["budget C", "runs", "seeds", "seed σ L", "errors", "usable", "N_opt", "σ ln N", "D_opt", "σ ln D", "L_opt",
+         "σ L", "N sampled", "flags"],
+        [[b["budget"], b["runs"], b["seeds"], b["seed_sd"], number(b["error_model"]), "yes" if b["usable"] else "no",
+          b["n_opt"], b["n_opt_sigma_ln"], b["d_opt"], b["d_opt_sigma_ln"], b["loss_opt"], b["loss_opt_sigma"],
           f"{number(b['params_range'][0], '.3g')} – {number(b['params_range'][1], '.3g')}",
-          html.escape(", ".join(b["flags"] + [f"D: {f}" for f in b["d_flags"]]) or "–")] for b in fits["bands"]]))
+          html.escape(", ".join(b["flags"] + [f"D: {f}" for f in b["d_flags"]]) or "–")] for b in fits["bands"]])
+        + "<p>seeds: the most runs of one size; seed σ L: the pooled sd of the loss between a size's seeds; "
+          "errors: the vertex errors' model (docs/scaling.md).</p>")
     rows = []
     for group, g in fits["groups"].items():
         rows.append([group, _exp(g["loss_vs_compute"]["without_constant"]), _exp(g["loss_vs_compute"]["with_constant"]),
@@ -123,7 +126,7 @@ def render_html(fits: dict, figures: list[Path], captions: dict[str, str], table
              _exp(o["n_opt"])] for m, o in fits["open_loop"].items()]
     parts.append("<h2>Open-loop metrics (§5.1)</h2>" + (table_html(
         ["metric", "optimum vs C: b", "with constant: b", "metric-optimal N exponent"], rows)
-        if rows else "<p>no open-loop metrics in the runs table</p>"))
+        if rows else "<p>no open-loop metrics in the runs table</p>") + _mode_scores(table))
     parts.append("<h3>Loss-optimal vs metric-optimal sizes</h3>" + table_html(
         ["budget C", "N_opt (loss)", "σ ln", "N_opt (minADE)", "σ ln", "N_opt (wADE)", "σ ln"],
         [[o["budget"], o["loss"], o["loss_sigma_ln"], o["min_ade"], o["min_ade_sigma_ln"], o["wade"],
@@ -158,6 +161,28 @@ def render_html(fits: dict, figures: list[Path], captions: dict[str, str], table
              "document.body.appendChild(p);});</script>")
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>{''.join(parts)}{check}</body></html>\n")
+
+
+def _mode_scores(table: RunsTable) -> str:
+    """How the evaluated runs' mode probabilities were scored: plain shares (score temperature 1,
+    the report's), or sharpened at the temperature the spec set."""
+    if not table.has("score_temperature"):
+        return ""
+    temperatures = set()
+    for value in table.raw["score_temperature"]:
+        try:
+            temperature = float(value)
+        except (TypeError, ValueError):  # a run without open-loop metrics
+            continue
+        if math.isfinite(temperature):
+            temperatures.add(temperature)
+    temperatures = sorted(temperatures)
+    if not temperatures:
+        return ""
+    if temperatures == [1.0]:
+        return "<p>Mode probabilities: plain shares of the rollouts (score temperature 1, as the report).</p>"
+    return ("<p>Mode probabilities: sharpened, score temperature " + ", ".join(f"{t:g}" for t in temperatures)
+            + " (evaluation.score_temperature); the report uses plain shares.</p>")
 
 
 def _convention(rule: str) -> str:

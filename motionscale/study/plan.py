@@ -88,20 +88,31 @@ def shape_for(target: float, spec: StudySpec, taken: set[tuple[int, int]] = froz
     """``(layers, width)`` nearest ``target`` params at the grid's width/depth ratio, not in ``taken``.
 
     Layers come from the ratio (``N = 28 r^2 L^3``), then the width multiple nearest the target;
-    when that shape is taken (two targets rounding alike), the nearest free width in log N.
+    when that shape is taken (two targets rounding alike), the nearest free width in log N. With
+    ``grid.exact_ratios``, the free shape ``(L, r L)`` nearest the target in log N, over every
+    ratio r and every allowed L.
     """
     g = spec.grid
-    layers = min(g.max_layers, max(g.min_layers, round((target / (28 * g.ratio**2)) ** (1 / 3))))
-    ideal = math.sqrt(target / (28 * layers))
-    widths = sorted({max(g.width_multiple, g.width_multiple * k)
-                     for k in range(1, max(2, int(4 * ideal / g.width_multiple) + 3))},
-                    key=lambda w: abs(math.log(params_of(layers, w) / target)))
-    if g.heads:
-        widths = [w for w in widths if w % g.heads == 0]
-    for width in widths:
-        if (layers, width) not in taken:
+    if g.exact_ratios:
+        shapes = [(layers, r * layers) for r in g.exact_ratios for layers in range(g.min_layers, g.max_layers + 1)]
+    else:
+        layers = min(g.max_layers, max(g.min_layers, round((target / (28 * g.ratio**2)) ** (1 / 3))))
+        ideal = math.sqrt(target / (28 * layers))
+        shapes = [(layers, max(g.width_multiple, g.width_multiple * k))
+                  for k in range(1, max(2, int(4 * ideal / g.width_multiple) + 3))]
+    shapes = sorted(set(shapes), key=lambda s: (abs(math.log(params_of(*s) / target)), s))
+    for layers, width in shapes:
+        if (layers, width) not in taken and not (g.heads and width % g.heads):
             return layers, width
     raise ValueError(f"no free shape near {target:.3g} params")
+
+
+def smallest_params(spec: StudySpec) -> int:
+    """Parameters of the grid's smallest shape (a widening stops below it)."""
+    g = spec.grid
+    if g.exact_ratios:
+        return params_of(g.min_layers, min(g.exact_ratios) * g.min_layers)
+    return params_of(g.min_layers, g.width_multiple)
 
 
 def guessed_optimum(spec: StudySpec, budget: float) -> float:
@@ -214,7 +225,7 @@ def widened_shapes(spec: StudySpec, budget: float, existing: list[tuple[int, int
     out = []
     for k in range(1, spec.window.widen_sizes + 1):
         target = 10 ** (edge + sign * k * log_step(spec))
-        if target < params_of(spec.grid.min_layers, spec.grid.width_multiple):
+        if target < smallest_params(spec):
             break
         shape = shape_for(target, spec, taken)
         taken.add(shape)
@@ -310,11 +321,12 @@ def synthetic_step(cfg, batch: int, *, bf16: bool, device: str = "cpu", compiled
     from motionscale.model.accounting import dummy_batch
     from motionscale.model.loss import token_loss
     from motionscale.model.motionlm import MotionLM
+    from motionscale.train.step import adamw
 
     torch.manual_seed(0)
     model = MotionLM(cfg).to(device)
     net = torch.compile(model) if compiled else model
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    optimizer = adamw(model, lr=1e-4, weight_decay=0.01)  # the optimiser the runs train with
     scene, agents, tokens = dummy_batch(cfg, batch, device=device)
     valid = torch.ones_like(tokens, dtype=torch.bool)
 
@@ -517,3 +529,29 @@ def estimated_unique_examples(spec: StudySpec) -> tuple[int, int] | None:
     total = windows * d.synth_scenarios
     val = round(total * d.val_fraction)
     return total - val, val
+
+
+def over_max_epochs(spec: StudySpec, runs: list[PlannedRun], unique_train_examples: int) -> list[str]:
+    """The runs that would see their ``unique_train_examples`` more than ``recipe.max_epochs``
+    times, one line each, most epochs first; refused by name (:class:`ConfigError`) unless
+    ``recipe.allow_over_max_epochs``, when the lines are returned for the plan to warn with.
+    Empty when the count is unknown (0)."""
+    limit = spec.recipe.max_epochs
+    if unique_train_examples <= 0:
+        return []
+    over = sorted((r for r in runs if r.examples > limit * unique_train_examples), key=lambda r: -r.examples)
+    lines = [f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) sees its {unique_train_examples} unique "
+             f"training examples {r.examples / unique_train_examples:.1f} times" for r in over]
+    if over and not spec.recipe.allow_over_max_epochs:
+        shown = "; ".join(f"{r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}): "
+                          f"{r.examples / unique_train_examples:.1f}" for r in over[:MAX_NAMED_RUNS])
+        more = f"; and {len(over) - MAX_NAMED_RUNS} more" if len(over) > MAX_NAMED_RUNS else ""
+        raise ConfigError(f"recipe.max_epochs: {len(over)} of {len(runs)} planned runs would see their "
+                          f"{unique_train_examples} unique training examples more than {limit:g} times (epochs: "
+                          f"{shown}{more}); give more data or smaller budgets, or set recipe.allow_over_max_epochs "
+                          "= true to train them anyway")
+    return lines
+
+
+MAX_NAMED_RUNS = 8
+"""Runs a refusal names one by one (the most repeated first); the rest it counts."""

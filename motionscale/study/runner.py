@@ -15,7 +15,8 @@ from motionscale.io import read_json, write_json
 from motionscale.study.collect import collect_study
 from motionscale.study.executors import Job, Outcome, make_executor
 from motionscale.study.folder import StudyFolder, read_record
-from motionscale.study.plan import PlannedRun, calibrate, estimate_seconds, job_settings, widened_shapes
+from motionscale.study.plan import (PlannedRun, calibrate, estimate_seconds, job_settings, over_max_epochs, plan_band,
+                                    widened_shapes)
 from motionscale.study.spec import StudySpec
 
 
@@ -89,7 +90,7 @@ def _job(spec: StudySpec, run: PlannedRun, folder: StudyFolder, shards: Path, th
              **settings}
     e = spec.evaluation
     evaluate = ({"rollouts": e.rollouts, "modes": e.modes, "max_examples": e.max_examples,
-                 "plot_examples": e.plot_examples} if run.open_loop else None)
+                 "plot_examples": e.plot_examples, "score_temperature": e.score_temperature} if run.open_loop else None)
     write_json(paths.job, {"id": run.id, "train": train, "evaluate": evaluate, "plan": run.to_dict()})
     return Job(run.id, paths.root, threads, estimate or 0.0)
 
@@ -126,14 +127,17 @@ def execute_runs(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], s
     executor.execute(jobs, progress)
 
 
-def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun]) -> list[str]:
-    """Add sizes to bands whose loss minimum is not inside their sizes; returns notes."""
+def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], unique: int) -> tuple[list[str], bool]:
+    """Add sizes to bands whose loss minimum is not inside their sizes (none whose runs would see
+    the ``unique`` training examples more than ``recipe.max_epochs`` times, unless allowed); returns
+    the notes and whether any size was added."""
     import numpy as np
 
     from motionscale.scaling.isoflop import VERTEX_OUTSIDE_RANGE, fit_band
 
     widenings = folder.widenings()
     notes = []
+    added = False
     for budget in sorted(spec.budgets.flops):
         band = [r for r in runs if r.budget_flops == budget]
         key = repr(float(budget))
@@ -161,14 +165,25 @@ def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun]) -> list
             continue
         shapes = [(r.layers, r.width, r.widening) for r in band]
         new = widened_shapes(spec, budget, list(dict.fromkeys(shapes)), side, done_so_far + 1)
+        if not spec.recipe.allow_over_max_epochs:
+            # A widening the epoch limit would refuse is left out here, not refused after its band trained.
+            planned = plan_band(spec, budget, new, reference=band[0].warmup_reference_steps)
+            repeating = {(r.layers, r.width) for r in planned if r.examples > spec.recipe.max_epochs * unique}
+            if repeating:
+                notes.append(f"budget {budget:.3g}: loss minimum at the {side} edge of the sizes; not adding "
+                             + ", ".join(f"L{l} d{w}" for l, w in sorted(repeating))
+                             + f": their runs would see the {unique} unique training examples more than "
+                               f"recipe.max_epochs {spec.recipe.max_epochs:g} times")
+                new = [shape for shape in new if shape[:2] not in repeating]
         if not new:
             continue
         widenings.setdefault(key, []).extend([list(s) for s in new])
+        added = True
         notes.append(f"budget {budget:.3g}: loss minimum at the {side} edge of the sizes; adding "
                      + ", ".join(f"L{l} d{w}" for l, w, _ in new))
-    if notes:
+    if added:
         write_json(folder.widenings_file, widenings)
-    return notes
+    return notes, added
 
 
 def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None = None, retry_failed: bool = False,
@@ -194,11 +209,7 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None
         while True:
             runs = folder.current_plan(spec)
             folder.write_plan(runs, unique, validation)
-            for r in runs:
-                if r.examples > spec.recipe.max_epochs * unique:
-                    notes.append(f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) sees its "
-                                 f"{unique} unique examples {r.examples / unique:.1f} times (> recipe.max_epochs "
-                                 f"{spec.recipe.max_epochs:g})")
+            notes += over_max_epochs(spec, runs, unique)  # refused here, before any run trains, unless allowed
             states = folder.run_states(runs)
             todo = pending_runs(runs, states, retry_failed)
             if not quiet:
@@ -207,12 +218,12 @@ def run_study(spec: StudySpec, folder: StudyFolder, *, executor_name: str | None
             execute_runs(spec, folder, runs, states, shards, executor, threads=threads, validation=validation,
                          calibration=folder.calibration_file, retry_failed=retry_failed, quiet=quiet)
             rounds += 1
-            widen_notes = _widen(spec, folder, runs)
+            widen_notes, widened = _widen(spec, folder, runs, unique)
             notes += widen_notes
             if not quiet:
                 for note in widen_notes:
                     print(f"widening: {note}", flush=True)
-            if not widen_notes:
+            if not widened:
                 break
         table = collect_study(folder)
         sessions = read_record(folder.timing_file, [])

@@ -10,7 +10,7 @@ Sections (every field optional, defaults below; an unknown section or field is r
   ``N_guess(C) = guess_params (C / guess_compute)^guess_exponent`` and spanning ``±half_width_decades``
   decades, widened by ``widen_sizes`` sizes past an edge when a band's vertex falls outside it;
 - ``[recipe]``: TrainConfig settings every run shares (batch, learning rates, warm-up rule,
-  precision, ...; the ones the study sets per run refused by name) and the epoch warning;
+  precision, ...; the ones the study sets per run refused by name) and the epoch limit;
 - ``[evaluation]``: validation loss (always, per agent group) and the open-loop metrics of chosen runs;
 - ``[seeds]``: every run is repeated once per seed;
 - ``[execution]``: executor, threads per run, slurm settings;
@@ -62,7 +62,8 @@ class DataSpec:
 @dataclass(frozen=True)
 class GridSpec:
     """Model shapes: for a target N, layers ``L ~ (N / (28 r^2))^(1/3)`` (r = ``ratio``, the report's
-    8 or 16), then the width (a multiple of ``width_multiple``) whose ``N = 28 L d^2`` is nearest."""
+    8 or 16), then the width (a multiple of ``width_multiple``) whose ``N = 28 L d^2`` is nearest;
+    or, with ``exact_ratios``, the free shape of that family nearest N."""
 
     ratio: int = 16
     width_multiple: int = 8
@@ -70,6 +71,18 @@ class GridSpec:
     max_layers: int = 48
     sizes_per_budget: int = 5
     heads: int = 0
+    exact_ratios: tuple[int, ...] = ()
+    """Width/depth ratios held exactly: every model is ``L`` layers of width ``r L`` for one r of
+    these (the report's family, 8 and 16), ``ratio`` and ``width_multiple`` unused; empty: the
+    rule above."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``[grid]`` table: :data:`GRID_ENTRIES`, then the other settings where given."""
+        return _table(self, GRID_ENTRIES)
+
+
+GRID_ENTRIES = ("ratio", "width_multiple", "min_layers", "max_layers", "sizes_per_budget", "heads")
+"""The ``[grid]`` entries a resolved spec always writes; the others only where given."""
 
 
 @dataclass(frozen=True)
@@ -97,7 +110,11 @@ RECIPE_ENTRIES = ("batch", "peak_lr", "min_lr", "warmup_steps", "warmup_cap", "w
                   "precision", "max_epochs", "eval_batches", "log_every")
 """The ``[recipe]`` entries a resolved spec always writes, in this order; any other TrainConfig
 setting is written only where it differs from TrainConfig's default, so a setting added to
-TrainConfig leaves every spec's text and digest as they were."""
+TrainConfig leaves every spec's text and digest as they were; ``allow_over_max_epochs`` only
+where true."""
+
+RECIPE_OWN = ("max_epochs", "allow_over_max_epochs")
+"""The ``[recipe]`` entries that are the plan's, not TrainConfig settings."""
 
 NOT_RECIPE = {
     "data": "the study gives every run its data",
@@ -122,14 +139,16 @@ NOT_RECIPE = {
 
 @dataclass(frozen=True)
 class RecipeSpec:
-    """The TrainConfig settings every run shares (TrainConfig's defaults, the report's: batch 512,
-    AdamW, cosine, 3000 warm-up steps capped at 10 % of the band's shortest run, unless given) and
-    the plan's epoch warning. Checked by TrainConfig itself."""
+    """The TrainConfig settings every run shares (TrainConfig's defaults: batch 512, AdamW, cosine,
+    3000 warm-up steps capped at 10 % of the band's shortest run, unless given) and the plan's
+    epoch limit. Checked by TrainConfig itself."""
 
     train: tuple[tuple[str, Any], ...] = ()
     """``(name, value)`` of the TrainConfig settings that differ from TrainConfig's defaults, by name."""
     max_epochs: float = 4.0
-    """Plan warns when a run would see its unique training data more often than this."""
+    """The plan refuses runs that would see their unique training data more often than this."""
+    allow_over_max_epochs: bool = False
+    """Plan such runs anyway (the report's numbers come from runs under one epoch)."""
 
     def settings(self) -> dict[str, Any]:
         """The TrainConfig settings of every run: the recorded ones (:data:`RECIPE_ENTRIES`) and
@@ -151,7 +170,8 @@ class RecipeSpec:
     def to_dict(self) -> dict[str, Any]:
         """The ``[recipe]`` table: :data:`RECIPE_ENTRIES`, then the other settings given."""
         values = {**self.settings(), "max_epochs": self.max_epochs}
-        return {**{name: values[name] for name in RECIPE_ENTRIES}, **dict(self.train)}
+        return {**{name: values[name] for name in RECIPE_ENTRIES}, **dict(self.train),
+                **({"allow_over_max_epochs": True} if self.allow_over_max_epochs else {})}
 
 
 @dataclass(frozen=True)
@@ -166,6 +186,17 @@ class EvaluationSpec:
     modes: int = 6
     max_examples: int = 64
     plot_examples: int = 1
+    score_temperature: float = 1.0
+    """Mode probabilities ``mass^(1/T)``, renormalised; 1: the plain shares of rollouts (the
+    report's), which every study number uses unless this is set."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``[evaluation]`` table: :data:`EVALUATION_ENTRIES`, then the other settings where given."""
+        return _table(self, EVALUATION_ENTRIES)
+
+
+EVALUATION_ENTRIES = ("open_loop", "rollouts", "modes", "max_examples", "plot_examples")
+"""The ``[evaluation]`` entries a resolved spec always writes; the others only where given."""
 
 
 @dataclass(frozen=True)
@@ -214,12 +245,8 @@ class ExecutionSpec:
     """Memory of one GPU in GB (0: the slurm_gpu type's)."""
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``[execution]`` table: :data:`EXECUTION_ENTRIES`, then the other settings where
-        they differ from their defaults (so a spec's text and digest stay as they were)."""
-        values = dataclasses.asdict(self)
-        return {**{name: values[name] for name in EXECUTION_ENTRIES},
-                **{f.name: values[f.name] for f in dataclasses.fields(self)
-                   if f.name not in EXECUTION_ENTRIES and values[f.name] != f.default}}
+        """The ``[execution]`` table: :data:`EXECUTION_ENTRIES`, then the other settings where given."""
+        return _table(self, EXECUTION_ENTRIES)
 
 
 EXECUTION_ENTRIES = ("executor", "threads_per_run", "slurm_partition", "slurm_account", "slurm_timeout_min",
@@ -228,6 +255,16 @@ EXECUTION_ENTRIES = ("executor", "threads_per_run", "slurm_partition", "slurm_ac
 
 MEM_GB_PER_CPU = 4
 """Host memory per CPU a slurm job asks for when ``execution.slurm_mem_gb`` is 0."""
+
+
+def _table(section: Any, always: tuple[str, ...]) -> dict[str, Any]:
+    """A section's table: the ``always`` entries, then every other field where it differs from its
+    default, so a field added to a section leaves the text and digest of specs without it as
+    they were."""
+    values = dataclasses.asdict(section)
+    return {**{name: values[name] for name in always},
+            **{f.name: values[f.name] for f in dataclasses.fields(section)
+               if f.name not in always and values[f.name] != f.default}}
 
 
 @dataclass(frozen=True)
@@ -268,8 +305,8 @@ class StudySpec:
     def to_dict(self) -> dict[str, Any]:
         """Every field, sections as tables (JSON-ready)."""
         values = dataclasses.asdict(self)
-        values["recipe"] = self.recipe.to_dict()
-        values["execution"] = self.execution.to_dict()
+        for section in ("grid", "recipe", "evaluation", "execution"):
+            values[section] = getattr(self, section).to_dict()
         return json.loads(json.dumps(values))
 
     def to_toml(self) -> str:
@@ -303,8 +340,8 @@ def _recipe(values: dict[str, Any], source: str) -> RecipeSpec:
     """The ``[recipe]`` table as a :class:`RecipeSpec`: each setting checked against its
     TrainConfig type, then the whole by TrainConfig (its messages name ``recipe.FIELD``)."""
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    known = ["max_epochs", *(name for name in fields if name not in NOT_RECIPE)]
-    unknown = sorted(set(values) - set(fields) - {"max_epochs"})
+    known = [*RECIPE_OWN, *(name for name in fields if name not in NOT_RECIPE)]
+    unknown = sorted(set(values) - set(fields) - set(RECIPE_OWN))
     if unknown:
         raise ConfigError(f"{source}: unknown field(s) {', '.join(f'recipe.{u}' for u in unknown)}; "
                           f"[recipe] has {', '.join(known)}")
@@ -312,7 +349,7 @@ def _recipe(values: dict[str, Any], source: str) -> RecipeSpec:
     if refused:
         raise ConfigError(f"{source}: recipe.{refused[0]} is not the recipe's to set: {NOT_RECIPE[refused[0]]}")
     given = {name: _scalar(f"{source}: recipe.{name}", fields[name].type, value)
-             for name, value in values.items() if name != "max_epochs"}
+             for name, value in values.items() if name not in RECIPE_OWN}
     try:
         config = TrainConfig(**given)
     except ConfigError as exc:
@@ -321,8 +358,10 @@ def _recipe(values: dict[str, Any], source: str) -> RecipeSpec:
     max_epochs = _scalar(f"{source}: recipe.max_epochs", "float", values.get("max_epochs", RecipeSpec.max_epochs))
     if not max_epochs > 0:
         raise ConfigError(f"{source}: recipe.max_epochs must be > 0, got {max_epochs}")
+    allow = _scalar(f"{source}: recipe.allow_over_max_epochs", "bool",
+                    values.get("allow_over_max_epochs", RecipeSpec.allow_over_max_epochs))
     train = tuple((name, getattr(config, name)) for name in sorted(given) if getattr(config, name) != fields[name].default)
-    return RecipeSpec(train=train, max_epochs=max_epochs)
+    return RecipeSpec(train=train, max_epochs=max_epochs, allow_over_max_epochs=allow)
 
 
 def _coerce(section: str, cls: type, values: dict[str, Any], source: str) -> Any:
@@ -400,6 +439,8 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
         raise bad("grid.sizes_per_budget", f"must be >= 3 (a parabola needs 3 sizes), got {g.sizes_per_budget}")
     if g.heads < 0:
         raise bad("grid.heads", f"must be >= 0, got {g.heads}")
+    if any(r < 1 for r in g.exact_ratios) or len(set(g.exact_ratios)) != len(g.exact_ratios):
+        raise bad("grid.exact_ratios", f"must be distinct integers >= 1, got {list(g.exact_ratios)}")
     if not b.flops:
         raise bad("budgets.flops", "must list at least one budget")
     if any(not c > 0 for c in b.flops) or len(set(b.flops)) != len(b.flops):
@@ -415,6 +456,8 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
         raise bad("evaluation.rollouts/modes/max_examples", "must be >= 1 (plot_examples >= 0)")
     if e.modes > e.rollouts:
         raise bad("evaluation.modes", f"({e.modes}) must not exceed evaluation.rollouts ({e.rollouts})")
+    if not e.score_temperature > 0:
+        raise bad("evaluation.score_temperature", f"must be > 0 (1: the plain shares), got {e.score_temperature}")
     if not spec.seeds.seeds or len(set(spec.seeds.seeds)) != len(spec.seeds.seeds) or min(spec.seeds.seeds) < 0:
         raise bad("seeds.seeds", f"must be distinct integers >= 0, got {list(spec.seeds.seeds)}")
     if x.executor not in EXECUTORS:
@@ -483,20 +526,44 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "execution": {"threads_per_run": 1},
         "transfer": {"enabled": True, "levels": 5},
     },
-    # The report's grid (§4): 7 budgets over two decades, 12 sizes each (84 models, 900k-118M
-    # params, ratio 16), batch 512, 3000 warm-up steps, peak 2e-4 -> 2e-5, the paper examples.
-    # The report lists neither its budgets nor its windows: these span its sizes with its exponent.
+    # The report's grid and recipe (§4): 7 budgets over two decades, 12 sizes each (84 models,
+    # 0.90M-115M params), every model L layers of width 8 L or 16 L in both stacks (its two
+    # width/depth ratios, together dense enough for 12 sizes a band), batch 512, 3000 warm-up steps
+    # in every run (no cap), peak 2e-4 -> 2e-5, the paper examples (5 s history, 11 s future, 1.5 s
+    # stride). The report lists neither its budgets nor its windows: these span its sizes with its
+    # exponent. Its data, 541M training examples: a 30 s scenario gives 10 windows at the 1.5 s
+    # stride, one example each (its 8 modeled agents are in it, not examples of their own), and 90 %
+    # of the scenarios train, so 541M / (10 x 0.9) = 60.1M scenarios (docs/study.md, "The paper
+    # preset's data", says what that costs). With fewer, the runs see their data more than
+    # max_epochs times and the plan is refused unless recipe.allow_over_max_epochs.
     "paper": {
         "data": {"example_preset": "paper", "window_stride_s": 1.5, "max_agents": 0, "max_roadgraph_segments": 0,
-                 "max_traffic_lights": 0, "synth_scenarios": 100000, "synth_segment_seconds": 30.0},
-        "grid": {"ratio": 16, "width_multiple": 16, "sizes_per_budget": 12, "max_layers": 48},
+                 "max_traffic_lights": 0, "synth_scenarios": 60_111_112, "synth_segment_seconds": 30.0},
+        "grid": {"exact_ratios": [8, 16], "sizes_per_budget": 12, "max_layers": 48},
         "budgets": {"flops": [1e17, 2.3e17, 5.4e17, 1.26e18, 2.9e18, 6.9e18, 1.6e19]},
-        "window": {"guess_params": 2.1e6, "guess_compute": 1e17, "guess_exponent": 0.63, "half_width_decades": 0.37,
+        "window": {"guess_params": 2.1e6, "guess_compute": 1e17, "guess_exponent": 0.63, "half_width_decades": 0.36,
                    "widen_sizes": 2, "max_widenings": 2},
-        "recipe": {"batch": 512, "peak_lr": 2e-4, "min_lr": 2e-5, "warmup_steps": 3000, "max_epochs": 4.0,
-                   "precision": "bf16"},
+        "recipe": {"batch": 512, "peak_lr": 2e-4, "min_lr": 2e-5, "warmup_steps": 3000, "warmup_cap": 0.0,
+                   "max_epochs": 4.0, "precision": "bf16"},
         "evaluation": {"open_loop": "all", "rollouts": 64, "modes": 12, "max_examples": 2000, "plot_examples": 2},
         "execution": {"executor": "slurm", "threads_per_run": 0, "slurm_gpus_per_run": 1},
+    },
+    # One GPU, its data built beforehand on a CPU and carried (docs/study.md, "gpu-quick"): the
+    # 360 SUMO scenarios of cpu-mini with smaller scene inputs (E = 85 tokens, so the packed shards
+    # stay under 64 MiB), three budgets an octave apart x 5 sizes, each band's window narrow enough
+    # that its smallest model sees its data at most 5 times, no widening (a widened size past the
+    # small edge would exceed that), validation loss only (the open-loop metrics re-read the raw
+    # scenarios, which are not carried), one run at a time with every core.
+    "gpu-quick": {
+        "data": {"synth_scenarios": 360, "synth_segment_seconds": 30.0, "max_agents": 16, "max_roadgraph_segments": 64,
+                 "max_traffic_lights": 4},
+        "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 5, "max_layers": 4},
+        "budgets": {"flops": [8.75e10, 1.75e11, 3.5e11]},
+        "window": {"guess_params": 5e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.4,
+                   "widen_sizes": 0, "max_widenings": 0},
+        "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "max_epochs": 5.0, "precision": "auto"},
+        "evaluation": {"open_loop": "none"},
+        "execution": {"executor": "local", "threads_per_run": 0},
     },
 }
 

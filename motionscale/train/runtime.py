@@ -96,6 +96,18 @@ def native_bf16(device: torch.device) -> bool:
     return torch.cuda.is_bf16_supported() and torch.cuda.get_device_capability(device) >= (8, 0)
 
 
+def cpu_bf16_hardware() -> bool:
+    """Whether this CPU computes bf16 in hardware (AVX-512-BF16 or AMX, as oneDNN reports it);
+    elsewhere bf16 autocast on the CPU is emulated."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+EMULATED_BF16 = ("precision bf16 on a CPU without bf16 hardware (no AVX-512-BF16 or AMX): autocast is emulated "
+                 "there, and a training step measured 4x to 24x slower than fp32 on such CPUs (bench/model_step.py "
+                 "--bf16, docs/training.md); fp32, or auto, which is fp32 on the CPU, trains faster")
+"""The warning of a bf16 run on a CPU without bf16 hardware."""
+
+
 def resolve_precision(precision: str, device: torch.device) -> str:
     """``fp32`` or ``bf16``: ``auto`` becomes bf16 where :func:`native_bf16`, fp32 elsewhere; bf16
     on a CUDA GPU without native bf16 is refused (on the CPU it runs as autocast)."""

@@ -89,9 +89,17 @@ def train_step(net: torch.nn.Module, pieces: Sequence[ModelBatch], optimizer: to
     if grads:
         torch._foreach_mul_(grads, scale)
     if grad_clip:
-        stats.grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
+        stats.grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), grad_clip, foreach=True)
     optimizer.step()
     return stats
+
+
+def adamw(model: torch.nn.Module, *, lr: float, weight_decay: float,
+          betas: tuple[float, float] = (0.9, 0.95)) -> torch.optim.AdamW:
+    """AdamW over ``model.parameter_groups(weight_decay)``, fused: one kernel updates every
+    parameter (torch's default on the CPU loops over the tensors in Python, which at the study's
+    widths costs as much as a tenth of the step; bench/step_levers.py measures it)."""
+    return torch.optim.AdamW(model.parameter_groups(weight_decay), lr=lr, betas=betas, fused=True)
 
 
 def checkpoint_activations(model: torch.nn.Module) -> None:

@@ -48,11 +48,12 @@ from motionscale.model.motionlm import MotionLM
 from motionscale.shards.store import METRES_PER_MILE, target_metres
 from motionscale.train.checkpoint import MetricsLog, RunDirectory, check_data, data_record, run_settings
 from motionscale.train.config import WARMUP_RULE, TrainConfig, micro_batch_size, warmup_for
-from motionscale.train.runtime import (Distributed, loader_workers, resolve_precision, rng_state, set_rng_state,
-                                       setup_distributed, stop_on_signals, to_device)
+from motionscale.train.runtime import (EMULATED_BF16, Distributed, cpu_bf16_hardware, loader_workers,
+                                       resolve_precision, rng_state, set_rng_state, setup_distributed,
+                                       stop_on_signals, to_device)
 from motionscale.train.schedule import learning_rate
-from motionscale.train.step import (Divergence, Every, LossWindow, checkpoint_activations, micro_batches, train_step,
-                                    validation_loss)
+from motionscale.train.step import (Divergence, Every, LossWindow, adamw, checkpoint_activations, micro_batches,
+                                    train_step, validation_loss)
 
 MAX_PLANNED_STEPS = 100_000_000
 """A budget that plans more optimiser steps than this is refused as a typo (1e8 steps of the
@@ -164,8 +165,8 @@ class _Run:
         self.model = MotionLM(self.model_config).to(dist_info.device)
         if config.activation_checkpointing:
             checkpoint_activations(self.model)
-        self.optimizer = torch.optim.AdamW(self.model.parameter_groups(config.weight_decay), lr=config.peak_lr,
-                                           betas=(config.beta1, config.beta2))
+        self.optimizer = adamw(self.model, lr=config.peak_lr, weight_decay=config.weight_decay,
+                               betas=(config.beta1, config.beta2))
         # On CUDA the batches are gathered by worker processes into pinned memory while the GPU trains.
         workers, pinned = loader_workers(config.num_workers, dist_info.device), dist_info.device.type == "cuda"
         self.train_loader = ShardLoader(self.shards, split="train", batch_size=local_batch, seed=config.seed,
@@ -198,11 +199,14 @@ class _Run:
         """Set ``self.precision`` (fp32 or bf16) and return ``config`` with it as the run keeps
         it: a new run saves the resolved precision in config.json; a resumed run keeps the one it
         started with (``auto`` given on resume means that one), saying so where ``auto`` would
-        choose another here, and refusing bf16 where the GPU lacks it (:func:`resolve_precision`)."""
+        choose another here, refusing bf16 where the GPU lacks it (:func:`resolve_precision`) and
+        warning of it on a CPU without bf16 hardware (:data:`EMULATED_BF16`)."""
         device = self.dist.device
         if resume and config.precision == "auto" and self.run.config.exists():
             config = config.replace(precision=self.run.saved_config()["train"].get("precision", "auto"))
         self.precision = resolve_precision(config.precision, device)
+        if self.precision == "bf16" and device.type == "cpu" and not cpu_bf16_hardware() and self.dist.is_main:
+            print(f"motionscale: warning: {EMULATED_BF16}", file=sys.stderr)
         if not resume:
             return config.replace(precision=self.precision)
         here = resolve_precision("auto", device)

@@ -115,9 +115,9 @@ class InferenceResult:
 
 
 def _evaluate(run: ChosenRun, settings: InferenceSettings, rollouts: tuple[int, ...], max_examples: int,
-              out: Path, *, plots: Path | None = None, progress: bool = True) -> Path:
+              out: Path, *, score_temperature: float, plots: Path | None = None, progress: bool = True) -> Path:
     """The evaluation of ``run`` into ``out`` (its terminal table beside it), unless ``out``
-    exists."""
+    exists; mode probabilities scored at ``score_temperature`` (the study spec's)."""
     from motionscale.evaluate.report import format_report
     from motionscale.evaluate.run import evaluate
     from motionscale.evaluate.settings import EvaluationSettings
@@ -128,7 +128,7 @@ def _evaluate(run: ChosenRun, settings: InferenceSettings, rollouts: tuple[int, 
         checkpoint=run.run_dir, data=(run.data,), rollouts=rollouts, modes=settings.modes, womd_modes=settings.modes,
         max_examples=max_examples, seed=settings.seed, batch=settings.batch, memory_mb=settings.memory_mb,
         threads=settings.threads, device=settings.device, out=str(out), plots=None if plots is None else str(plots),
-        plot_examples=1), progress=progress)
+        plot_examples=1, score_temperature=score_temperature), progress=progress)
     with atomic_write(out.with_suffix(".txt"), "w") as handle:
         handle.write(format_report(report) + "\n")
     return out
@@ -222,7 +222,9 @@ def run(folder: StudyFolder, settings: InferenceSettings = InferenceSettings(), 
     (module docstring)."""
     chosen = select_runs(folder, settings.selection)
     root = folder.inference
-    key = settings.key()
+    temperature = folder.spec().evaluation.score_temperature
+    # In the evaluations' names: one made at another score temperature is never taken for this one's.
+    key = f"{settings.key()}-T{temperature:g}"
     started = time.perf_counter()
     evaluated, skipped, rows = [], [], []
     for n, chosen_run in enumerate(chosen, 1):
@@ -233,7 +235,8 @@ def run(folder: StudyFolder, settings: InferenceSettings = InferenceSettings(), 
             if progress:
                 print(f"[{n}/{len(chosen)}] {chosen_run.label} (run {chosen_run.id}, N = {chosen_run.params:,}): R = "
                       f"{','.join(map(str, settings.rollouts))} on {settings.max_examples} examples", file=sys.stderr)
-            _evaluate(chosen_run, settings, settings.rollouts, settings.max_examples, out, progress=progress)
+            _evaluate(chosen_run, settings, settings.rollouts, settings.max_examples, out,
+                      score_temperature=temperature, progress=progress)
             evaluated.append(chosen_run.id)
         rows += table_rows(chosen_run, out)
     qualitative = None
@@ -246,8 +249,8 @@ def run(folder: StudyFolder, settings: InferenceSettings = InferenceSettings(), 
         for r in (few, many):
             if progress and not (pictures / f"R{r}.json").exists():
                 print(f"qualitative figure: {smallest.label}, first validation example, R = {r}", file=sys.stderr)
-            _evaluate(smallest, settings, (r,), 1, pictures / f"R{r}.json", plots=pictures / f"R{r}",
-                      progress=progress)
+            _evaluate(smallest, settings, (r,), 1, pictures / f"R{r}.json", score_temperature=temperature,
+                      plots=pictures / f"R{r}", progress=progress)
             images[str(r)] = str(sorted((pictures / f"R{r}").glob("*.png"))[0])
         qualitative = {"run": smallest.id, "label": smallest.label, "params": smallest.params,
                        "modes": settings.modes, "images": images}
