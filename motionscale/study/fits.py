@@ -11,7 +11,13 @@ What is fitted (finished runs only):
 - the same ``L_opt(C)`` for each agent group's validation loss (AV, vehicle, pedestrian, cyclist);
 - the iso-FLOP procedure repeated for minADE and wADE where runs have open-loop metrics (§5.1),
   and their optimal sizes against the loss-optimal ones;
-- the approach-3 parametric fit ``L = E + A/N^alpha + B/D^beta`` with a bootstrap.
+- the approach-3 parametric fit ``L = E + A/N^alpha + B/D^beta`` with a bootstrap;
+- what the FLOPs per example say of the exponents: ``C = f(N) D`` with ``f`` the training FLOPs
+  per example, so with ``f ∝ N^gamma`` over the runs ``N_opt ∝ C^a`` and ``D_opt ∝ C^b`` obey
+  ``gamma a + b = 1``, and ``a + b = 1 + a (1 - gamma)`` is 1 only where ``C ∝ N D`` (the
+  report's ``6 N D``: gamma = 1). With ``f`` an exact power law of N and both fits on the same
+  bands this holds identically; a departure says the N and D fits used different bands, or that
+  ``f`` is not a power law of N over the sizes (it depends on depth and width apart).
 
 A band's budget is the ``budget_flops`` of its runs (the planned budget, a float from the plan
 through the runs table); a table without that column (one not made by ``study collect``) gives
@@ -104,6 +110,33 @@ def _bands(result, budgets: dict[str, float]) -> list[dict]:
     return out
 
 
+def exponent_check(table: RunsTable, n_opt: dict | None, d_opt: dict | None) -> dict | None:
+    """``gamma a + b`` against 1, and ``a + b`` (module docstring): ``gamma`` the least-squares
+    slope of ln(FLOPs per example) on ln N over the finished runs, ``a``, ``b`` the N_opt and D_opt
+    exponents; errors propagated as if the three were independent. None without both exponents."""
+    rows = _finite_rows(table, ("params", "examples", "compute"))
+    if n_opt is None or d_opt is None or rows.sum() < 3:
+        return None
+    runs = subset(table, rows)
+    ln_n = np.log(runs.numeric("params"))
+    ln_f = np.log(runs.numeric("compute") / runs.numeric("examples"))
+    design = np.stack([ln_n, np.ones_like(ln_n)], axis=1)
+    (gamma, _), residuals, rank, _ = np.linalg.lstsq(design, ln_f, rcond=None)
+    if rank < 2:
+        return None
+    dof = len(ln_n) - 2
+    variance = float(residuals[0]) / dof if dof > 0 and residuals.size else 0.0
+    gamma_error = math.sqrt(variance * np.linalg.inv(design.T @ design)[0, 0])
+    a, b = n_opt["exponent"], d_opt["exponent"]
+    total = gamma * a + b
+    error = math.sqrt((gamma * n_opt["error"]) ** 2 + (a * gamma_error) ** 2 + d_opt["error"] ** 2)
+    return {"flops_per_example_exponent": float(gamma), "flops_per_example_exponent_error": gamma_error,
+            "sum": float(total), "error": error, "expected": 1.0,
+            "deviation_sigmas": (total - 1.0) / error if error > 0 else None,
+            "a_plus_b": a + b, "a_plus_b_error": math.hypot(n_opt["error"], d_opt["error"]),
+            "a_plus_b_implied": float(1.0 + a * (1.0 - gamma))}
+
+
 def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[dict, dict]:
     """Every fit on a runs table: ``(fits, results)`` — ``fits`` JSON-ready (as ``fits.json``),
     ``results`` the fit objects the figures are drawn from."""
@@ -120,11 +153,12 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
     iso_n, iso_d = results["loss_params"], results["loss_examples"]
     fits: dict = {
         "runs_total": len(table), "runs_finished": len(done), "compute_convention": iso_n.compute_convention,
-        "n_opt": _power(iso_n.power_law), "d_opt": _power(iso_d.power_law),
+        "n_opt": _power(iso_n.power_law), "d_opt": _power(iso_d.power_law), "exponent_check": None,
         "loss_vs_compute": _loss_fits(iso_n),
         "bands": [], "groups": {}, "open_loop": {}, "optimal_sizes": [], "parametric": None,
         "isoflop_params": iso_n.to_dict(), "isoflop_examples": iso_d.to_dict(),
     }
+    fits["exponent_check"] = exponent_check(done, fits["n_opt"], fits["d_opt"])
     by_label_d = {b.label: b for b in iso_d.bands}
     for band, row in zip(iso_n.bands, _bands(iso_n, budgets)):
         bd = by_label_d.get(band.label)

@@ -86,6 +86,22 @@ def _exp(fit: dict | None) -> str:
     return "not fitted" if not fit else f"{fit['exponent']:.3f} ± {fit['error']:.3f}"
 
 
+def _check(check: dict | None) -> str:
+    if not check:
+        return "not fitted"
+    off = check["deviation_sigmas"]
+    return f"{check['sum']:.3f} ± {check['error']:.3f}" + ("" if off is None else f" ({off:+.1f}σ from 1)")
+
+
+def _check_note(check: dict | None) -> str:
+    if not check:
+        return ""
+    return (f"γ = {check['flops_per_example_exponent']:.3f} ± {check['flops_per_example_exponent_error']:.3f} "
+            f"(FLOPs per example against N over the runs); a + b = {check['a_plus_b']:.3f} ± "
+            f"{check['a_plus_b_error']:.3f}, 1 + a (1 − γ) = {check['a_plus_b_implied']:.3f}: a + b = 1 only where "
+            "C ∝ N D (docs/scaling.md)")
+
+
 def render_html(fits: dict, figures: list[Path], captions: dict[str, str], table: RunsTable, spec_text: str,
                 title: str, sections: list[ReportSection] = ()) -> str:
     """The self-contained page: headline exponents, warnings, band tables, figures (PNG embedded
@@ -99,6 +115,7 @@ def render_html(fits: dict, figures: list[Path], captions: dict[str, str], table
     parts.append("<h2>Headline</h2>" + table_html(["quantity", "exponent ± 1σ", "notes"], [
         ["N_opt ∝ C^a", _exp(fits["n_opt"]), "iso-FLOP vertices in ln N, power law in log space"],
         ["D_opt ∝ C^b", _exp(fits["d_opt"]), "iso-FLOP vertices in ln D (b is not assumed to be 1 - a)"],
+        ["γ a + b = 1 (C = f(N) D, f ∝ N^γ)", _check(fits.get("exponent_check")), _check_note(fits.get("exponent_check"))],
         ["L_opt = a C^b", _exp(loss["without_constant"]), ""],
         ["L_opt = a C^b + L∞", _exp(loss["with_constant"]),
          "" if not loss["with_constant"] else f"L∞ = {number(loss['with_constant']['constant'])} ± "
