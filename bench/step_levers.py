@@ -19,6 +19,8 @@ Levers (``levers`` in the JSON, each with ``baseline_ms``, ``lever_ms`` and ``sp
   could do) vs the study's batch: how much of the step is per-call overhead;
 - ``math_attention``: ``scaled_dot_product_attention``'s math kernel vs the flash kernel;
 - ``two_threads``: the step on 2 threads vs 1 (``speedup`` per core is ``speedup / 2``);
+- ``fewer_scene_tokens``: the step with gpu-quick's scene inputs (E = 85) vs cpu-mini's (E = 169),
+  with its FLOP/s: not a trainer lever but the spec's choice of inputs;
 - ``compile`` (with ``--compile``): ``torch.compile`` of the model, with its compile seconds.
 """
 
@@ -44,12 +46,12 @@ STUDY_SCENE = {"max_agents": 32, "max_roadgraph_segments": 128, "max_traffic_lig
 """The cpu-mini preset's scene inputs (E = 169 tokens)."""
 
 
-def study_model(width: int) -> ModelConfig:
-    """A one-layer model of ``width`` with the cpu-mini preset's scene inputs."""
+def study_model(width: int, preset: str = "cpu-mini") -> ModelConfig:
+    """A one-layer model of ``width`` with the scene inputs of the study preset ``preset``."""
     from motionscale.study.plan import model_config, study_example_config
     from motionscale.study.spec import preset_spec
 
-    return model_config(study_example_config(preset_spec("cpu-mini")), 1, width, 0)
+    return model_config(study_example_config(preset_spec(preset)), 1, width, 0)
 
 
 def alternate(fns: dict[str, callable], rounds: int, reps: int) -> dict[str, float]:
@@ -126,6 +128,12 @@ def step_levers(width: int, batch: int, rounds: int, compile_too: bool) -> dict:
     t = alternate({"one": threaded(1), "two": threaded(2)}, rounds, 10)
     torch.set_num_threads(1)
     levers["two_threads"] = _lever(t["one"], t["two"], per_core_speedup=t["one"] / t["two"] / 2)
+    small = study_model(width, "gpu-quick")
+    t = alternate({"study": after, "fewer_tokens": training_step(small, batch)}, rounds, 10)
+    small_flops = 3 * forward_flops_formula(1, 1, width, small.scene_tokens, small.decoder_tokens) * batch
+    levers["fewer_scene_tokens"] = _lever(t["study"], t["fewer_tokens"], scene_tokens=small.scene_tokens,
+                                          gflops=small_flops / t["fewer_tokens"] / 1e6,
+                                          note="gpu-quick's scene inputs: the step per example, a spec choice")
     if compile_too:
         started = time.perf_counter()
         compiled = training_step(cfg, batch, compiled=True)
