@@ -1,6 +1,6 @@
 """Where a CPU study run's step time goes, lever by lever, at the study's own shapes. Prints one JSON object.
 
-    python bench/step_levers.py [--widths 6,16,28] [--batch 16] [--rounds 3] [--compile] [--json-only]
+    python bench/step_levers.py [--widths 6,16,28] [--batch 16] [--rounds 3] [--shards DIR] [--compile]
 
 Every lever is timed against its baseline in the same process, alternately (A B A B ...), and
 each figure is the minimum over ``--rounds`` rounds, so a ratio holds while a shared machine's
@@ -190,8 +190,8 @@ def main() -> None:
     """Measure every lever and print the JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--widths", default="6,16,28", help="model widths, comma separated (one layer each)")
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=16, help="examples per step (the cpu-mini preset's 16)")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds; each figure is their minimum")
     parser.add_argument("--shards", type=Path, help="a prepared shards folder for the gather lever")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (minutes per width)")
     args = parser.parse_args()
