@@ -69,9 +69,12 @@ def test_one_row_per_run_and_r_with_the_evaluate_numbers(study, swept):
         assert float(row["params"]) == float(runs[row["run"]]["params"])
         assert float(row["compute"]) == pytest.approx(float(runs[row["run"]]["compute"]))
     manifest = json.loads((swept / MANIFEST_JSON).read_text())
+    assert manifest["settings"]["score_temperature"] == 1.0  # the spec sets none: plain shares
     for run in manifest["runs"]:
         report = json.loads(Path(run["evaluation"]).read_text())
         assert report["settings"]["rollout_counts"] == list(ROLLOUTS)
+        assert report["settings"]["score_temperature"] == manifest["settings"]["score_temperature"]
+        assert Path(run["evaluation"]).stem.endswith(manifest["settings"]["key"])
         mine = {int(row["rollouts"]): row for row in rows if row["run"] == run["id"]}
         # The largest R is the evaluation's top-level result, the others its nested prefixes.
         assert float(mine[16]["min_ade"]) == report["metrics"]["displacement"]["all"]["min_ade"]

@@ -260,7 +260,7 @@ def run(folder: StudyFolder, settings: InferenceSettings = InferenceSettings(), 
                                         "metrics": crossovers})
     figures = write_figures(results, rows, qualitative, root / FIGURES_DIR, settings.formats)
     write_json(root / MANIFEST_JSON, {
-        "settings": settings.recorded(),
+        "settings": {**settings.recorded(), "key": key, "score_temperature": temperature},
         "runs": [{**asdict(r), "evaluation": str(root / EVALUATIONS_DIR / f"{r.id}-{key}.json")} for r in chosen],
         "qualitative": qualitative, "figures": [str(p) for p in figures]})
     return InferenceResult(table=root / TABLE_CSV, crossovers_json=root / CROSSOVERS_JSON, crossovers=crossovers,
