@@ -27,6 +27,7 @@ Levers (``levers`` in the JSON, each with ``baseline_ms``, ``lever_ms`` and ``sp
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import subprocess
 import sys
@@ -148,24 +149,21 @@ def step_levers(width: int, batch: int, rounds: int, compile_too: bool) -> dict:
 def gather_lever(shards: Path, batch: int, rounds: int) -> dict:
     """A shuffled batch's gather from the mapped shards: ndarray views (now) vs np.memmap views."""
     from motionscale.shards import open_shards
+    from motionscale.shards.store import MAX_OPEN_SHARDS
 
     views = open_shards(shards)
     mapped = open_shards(shards)
-    for i in range(len(mapped.shard_files)):
-        records = mapped._shard(i)
-        mapped._open[i] = np.load(mapped.shard_files[i], mmap_mode="r")
-        assert records.shape == mapped._open[i].shape
+    if len(mapped.shard_files) > MAX_OPEN_SHARDS:  # a shard evicted and reopened would be a view again
+        raise SystemExit(f"{shards}: more than {MAX_OPEN_SHARDS} shard files; give a smaller folder")
+    for i, path in enumerate(mapped.shard_files):
+        mapped._open[i] = np.load(path, mmap_mode="r")  # the store before ndarray views
     rng = np.random.default_rng(0)
     train = views.split("train")
     batches = [np.sort(rng.choice(train, batch, replace=False)) for _ in range(64)]
-    # Beyond MAX_OPEN_SHARDS a store reopens shards, as a np.memmap again: keep to those opened here.
-    state = {"i": 0}
 
     def gather(store):
-        def run():
-            store.gather(batches[state["i"] % len(batches)])
-            state["i"] += 1
-        return run
+        order = itertools.cycle(batches)
+        return lambda: store.gather(next(order))
     t = alternate({"memmap": gather(mapped), "ndarray": gather(views)}, rounds, 50)
     return _lever(t["memmap"], t["ndarray"], shards=str(shards), shard_files=len(views.shard_files))
 

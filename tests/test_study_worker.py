@@ -47,8 +47,8 @@ def _evaluation(run: Path) -> dict:
 
 
 def test_served_runs_equal_fresh_process_runs_and_a_failure_stays_its_own(shards, tmp_path):
-    served = [_job(tmp_path / "served" / f"r{i}", shards, width, seed) for i, (width, seed) in
-              enumerate([(8, 0), (12, 1)])]
+    shapes = [(8, 0), (12, 1)]  # (width, seed) of each run
+    served = [_job(tmp_path / "served" / f"r{i}", shards, width, seed) for i, (width, seed) in enumerate(shapes)]
     broken = _job(tmp_path / "served" / "broken", shards, 8, 0)
     (broken / "job.json").write_text(json.dumps({**json.loads((broken / "job.json").read_text()),
                                                  "train": {"data": str(shards), "widht": 8}}))
@@ -60,9 +60,8 @@ def test_served_runs_equal_fresh_process_runs_and_a_failure_stays_its_own(shards
     logs = [RunPaths(run).log.read_text() for run in order]
     assert "minADE" in logs[0] and "minADE" in logs[2] and "widht" in logs[1]  # each run's output in its own log
     assert "widht" not in logs[0] + logs[2]
-    for run in served:
-        fresh = _job(tmp_path / "fresh" / run.name, shards, *[json.loads((run / "job.json").read_text())["train"][k]
-                                                               for k in ("width", "seed")])
+    for run, (width, seed) in zip(served, shapes):
+        fresh = _job(tmp_path / "fresh" / run.name, shards, width, seed)
         subprocess.run([sys.executable, "-m", "motionscale.study.worker", str(fresh)], check=True, timeout=600,
                        capture_output=True)
         assert _metrics(run) == _metrics(fresh), run.name

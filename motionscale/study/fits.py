@@ -37,7 +37,9 @@ from motionscale.scaling.table import RunsTable
 OPEN_LOOP_METRICS = ("min_ade", "wade")
 
 
-def _finite_rows(table: RunsTable, columns: tuple[str, ...]) -> np.ndarray:
+def finite_rows(table: RunsTable, columns: tuple[str, ...]) -> np.ndarray:
+    """The rows (a boolean mask) whose ``columns`` all hold finite numbers > 0 (none when a column
+    is missing)."""
     keep = np.ones(len(table), dtype=bool)
     for name in columns:
         if not table.has(name):
@@ -65,7 +67,7 @@ def finished_runs(table: RunsTable) -> RunsTable:
 def _isoflop(table: RunsTable, x: str, y: str):
     from motionscale.scaling.isoflop import isoflop_from_table
 
-    rows = _finite_rows(table, ("params", "examples", "compute", y))
+    rows = finite_rows(table, ("params", "examples", "compute", y))
     if rows.sum() < 3:
         return None
     return isoflop_from_table(subset(table, rows), x=x, y=y)
@@ -114,7 +116,7 @@ def exponent_check(table: RunsTable, n_opt: dict | None, d_opt: dict | None) -> 
     """``gamma a + b`` against 1, and ``a + b`` (module docstring): ``gamma`` the least-squares
     slope of ln(FLOPs per example) on ln N over the finished runs, ``a``, ``b`` the N_opt and D_opt
     exponents; errors propagated as if the three were independent. None without both exponents."""
-    rows = _finite_rows(table, ("params", "examples", "compute"))
+    rows = finite_rows(table, ("params", "examples", "compute"))
     if n_opt is None or d_opt is None or rows.sum() < 3:
         return None
     runs = subset(table, rows)
@@ -151,14 +153,14 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
         raise MotionscaleError(f"{table.path}: fewer than 3 finished runs with a loss: nothing to fit")
     budgets = band_budgets(done)
     iso_n, iso_d = results["loss_params"], results["loss_examples"]
+    n_opt, d_opt = _power(iso_n.power_law), _power(iso_d.power_law)
     fits: dict = {
         "runs_total": len(table), "runs_finished": len(done), "compute_convention": iso_n.compute_convention,
-        "n_opt": _power(iso_n.power_law), "d_opt": _power(iso_d.power_law), "exponent_check": None,
+        "n_opt": n_opt, "d_opt": d_opt, "exponent_check": exponent_check(done, n_opt, d_opt),
         "loss_vs_compute": _loss_fits(iso_n),
         "bands": [], "groups": {}, "open_loop": {}, "optimal_sizes": [], "parametric": None,
         "isoflop_params": iso_n.to_dict(), "isoflop_examples": iso_d.to_dict(),
     }
-    fits["exponent_check"] = exponent_check(done, fits["n_opt"], fits["d_opt"])
     by_label_d = {b.label: b for b in iso_d.bands}
     for band, row in zip(iso_n.bands, _bands(iso_n, budgets)):
         bd = by_label_d.get(band.label)
@@ -206,7 +208,7 @@ def analyse(table: RunsTable, *, bootstrap: int = 200, seed: int = 0) -> tuple[d
             entry[f"{metric}_sigma_ln"] = match[0].x_opt_sigma_ln if match else None
             entry[f"{metric}_flags"] = list(match[0].flags) if match else []
         fits["optimal_sizes"].append(entry)
-    rows = _finite_rows(done, ("params", "examples", "loss"))
+    rows = finite_rows(done, ("params", "examples", "loss"))
     try:
         sub = subset(done, rows)
         fit = fit_parametric(sub.numeric("params"), sub.numeric("examples"), sub.numeric("loss"),

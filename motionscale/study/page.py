@@ -12,6 +12,7 @@ from pathlib import Path
 
 from motionscale.errors import ConfigError
 from motionscale.scaling.table import COMPUTE_FROM_COLUMN, RunsTable
+from motionscale.study.fits import finite_rows, subset
 
 
 @dataclass(frozen=True)
@@ -185,15 +186,9 @@ def _mode_scores(table: RunsTable) -> str:
     the report's), or sharpened at the temperature the spec set."""
     if not table.has("score_temperature"):
         return ""
-    temperatures = set()
-    for value in table.raw["score_temperature"]:
-        try:
-            temperature = float(value)
-        except (TypeError, ValueError):  # a run without open-loop metrics
-            continue
-        if math.isfinite(temperature):
-            temperatures.add(temperature)
-    temperatures = sorted(temperatures)
+    # A run without open-loop metrics has an empty cell.
+    rows = finite_rows(table, ("score_temperature",))
+    temperatures = sorted(set(subset(table, rows).numeric("score_temperature").tolist()))
     if not temperatures:
         return ""
     if temperatures == [1.0]:

@@ -531,6 +531,11 @@ def estimated_unique_examples(spec: StudySpec) -> tuple[int, int] | None:
     return total - val, val
 
 
+def exceeds_max_epochs(spec: StudySpec, run: PlannedRun, unique_train_examples: int) -> bool:
+    """Whether ``run`` sees the ``unique_train_examples`` more than ``recipe.max_epochs`` times."""
+    return run.examples > spec.recipe.max_epochs * unique_train_examples
+
+
 def over_max_epochs(spec: StudySpec, runs: list[PlannedRun], unique_train_examples: int) -> list[str]:
     """The runs that would see their ``unique_train_examples`` more than ``recipe.max_epochs``
     times, one line each, most epochs first; refused by name (:class:`ConfigError`) unless
@@ -539,7 +544,7 @@ def over_max_epochs(spec: StudySpec, runs: list[PlannedRun], unique_train_exampl
     limit = spec.recipe.max_epochs
     if unique_train_examples <= 0:
         return []
-    over = sorted((r for r in runs if r.examples > limit * unique_train_examples), key=lambda r: -r.examples)
+    over = sorted((r for r in runs if exceeds_max_epochs(spec, r, unique_train_examples)), key=lambda r: -r.examples)
     lines = [f"run {r.id} (L{r.layers} d{r.width}, C {r.budget_flops:.3g}) sees its {unique_train_examples} unique "
              f"training examples {r.examples / unique_train_examples:.1f} times" for r in over]
     if over and not spec.recipe.allow_over_max_epochs:

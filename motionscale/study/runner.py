@@ -15,8 +15,8 @@ from motionscale.io import read_json, write_json
 from motionscale.study.collect import collect_study
 from motionscale.study.executors import Job, Outcome, make_executor
 from motionscale.study.folder import StudyFolder, read_record
-from motionscale.study.plan import (PlannedRun, calibrate, estimate_seconds, job_settings, over_max_epochs, plan_band,
-                                    widened_shapes)
+from motionscale.study.plan import (PlannedRun, calibrate, estimate_seconds, exceeds_max_epochs, job_settings,
+                                    over_max_epochs, plan_band, widened_shapes)
 from motionscale.study.spec import StudySpec
 
 
@@ -168,7 +168,7 @@ def _widen(spec: StudySpec, folder: StudyFolder, runs: list[PlannedRun], unique:
         if not spec.recipe.allow_over_max_epochs:
             # A widening the epoch limit would refuse is left out here, not refused after its band trained.
             planned = plan_band(spec, budget, new, reference=band[0].warmup_reference_steps)
-            repeating = {(r.layers, r.width) for r in planned if r.examples > spec.recipe.max_epochs * unique}
+            repeating = {(r.layers, r.width) for r in planned if exceeds_max_epochs(spec, r, unique)}
             if repeating:
                 notes.append(f"budget {budget:.3g}: loss minimum at the {side} edge of the sizes; not adding "
                              + ", ".join(f"L{l} d{w}" for l, w in sorted(repeating))
