@@ -7,7 +7,7 @@ agents (``tokens``, ``token_valid``, ``valid``, ``object_type``, ``is_av`` ...).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 import torch
@@ -113,6 +113,26 @@ def to_model_batch(batch: Mapping[str, Tensor], modalities: list[str], device: t
     groups = agent_group(raw("modeled/is_av"), raw("modeled/object_type")).to(device, non_blocking=True)
     return ModelBatch(scene=scene, agents=agents, tokens=get("modeled/tokens").long(),
                       mask=get("modeled/token_valid").bool() & agent_valid[:, :, None], groups=groups)
+
+
+def drop_av_history(batch: ModelBatch, drop: Tensor, agent_modality: str = "agents") -> ModelBatch:
+    """``batch`` with the AV's past hidden in the examples where ``drop [B]`` (bool) is True: in
+    the agent modality, the AV's row (row ``m`` is modeled slot ``m``, and the AV is the slot with
+    ``is_av``) is zero — its ``valid`` feature column included — and invalid at every history step
+    before the current (last) one. Kept: the current step (the AV's pose and velocity now), every
+    other row, the other inputs and the modeled agents' states (with the reference delta that the
+    Verlet targets are offsets from), so the targets stay predictable. An example whose modeled
+    agents hold no AV is kept whole. A new batch: the tensors of ``batch`` are not written to."""
+    features, valid = batch.scene[agent_modality]
+    steps, slots = valid.shape[2], batch.agents.is_av.shape[1]
+    av_slot = batch.agents.is_av & drop.to(valid.device)[:, None]
+    hidden = av_slot[:, :, None] & (torch.arange(steps, device=valid.device) < steps - 1)  # [B, M, T]
+    # Only the modeled slots' rows can be the AV's: masking just those, in a copy, costs under
+    # half of a mask over every row (batch 512, one CPU thread).
+    features, valid = features.clone(), valid.clone()
+    features[:, :slots].masked_fill_(hidden[..., None], 0.0)
+    valid[:, :slots] &= ~hidden
+    return replace(batch, scene={**batch.scene, agent_modality: (features, valid)})
 
 
 def batch_loss_sums(logits: Tensor, batch: ModelBatch) -> dict[str, Tensor]:

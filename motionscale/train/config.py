@@ -24,6 +24,7 @@ SECTIONS = {
     "model": "the model's shape and input convention",
     "optim": "AdamW and gradient clipping",
     "schedule": "the learning-rate warm-up (then a cosine to min_lr)",
+    "inputs": "what training examples hide from the model (validation and evaluation see every input)",
     "cadence": "how often to validate, checkpoint and log",
     "runtime": "where and how it runs: device, threads, workers, compile, the numeric precision and memory "
                "(micro-batches, activation checkpointing)",
@@ -74,6 +75,11 @@ class TrainConfig:
     warmup_cap: float = setting(0.1, "cap the warm-up at this fraction of the reference steps (0: no cap)", "schedule")
     warmup_reference_steps: int = setting(0, "steps the cap refers to: the shortest run of the study band (0: this run's own)", "schedule")
 
+    av_history_dropout: float = setting(0.0, "probability that a training example hides the AV's own history before "
+                                             "the current step (zero and invalid in the agents input; ChauffeurNet's "
+                                             "remedy for planners that copy their past motion, "
+                                             "docs/training.md#dropout-of-the-avs-past-motion)", "inputs")
+
     eval_every: int = setting(0, "steps between validation passes (0: 5 per run)", "cadence")
     eval_batches: int = setting(0, "validation batches per pass (0: the whole split)", "cadence")
     checkpoint_every: int = setting(0, "steps between checkpoints (0: 10 per run)", "cadence")
@@ -103,7 +109,7 @@ class TrainConfig:
             if value < (1 if name in positive else 0):
                 raise ConfigError(f"train.{name} must be {'>= 1' if name in positive else '>= 0'}, got {value}")
         for name in ("budget_flops", "peak_lr", "min_lr", "weight_decay", "grad_clip", "beta1", "beta2", "warmup_cap",
-                     "checkpoint_every_s"):
+                     "checkpoint_every_s", "av_history_dropout"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"train.{name} must be a finite number, got {value!r}")
@@ -113,6 +119,8 @@ class TrainConfig:
             raise ConfigError(f"train.min_lr ({self.min_lr}) must be in (0, peak_lr = {self.peak_lr}]")
         if not 0 <= self.warmup_cap < 1:
             raise ConfigError(f"train.warmup_cap must be in [0, 1) (0: no cap), got {self.warmup_cap}")
+        if not 0 <= self.av_history_dropout <= 1:
+            raise ConfigError(f"train.av_history_dropout must be a probability in [0, 1], got {self.av_history_dropout}")
         if self.checkpoint_every_s < 0:
             raise ConfigError(f"train.checkpoint_every_s must be >= 0 (0: by steps only), got {self.checkpoint_every_s}")
         if self.weight_decay < 0 or self.grad_clip < 0:

@@ -14,6 +14,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+import numpy as np
 import torch
 
 from motionscale.data.scene import AGENT_GROUPS
@@ -56,6 +57,21 @@ def micro_batches(raw: dict[str, torch.Tensor], size: int) -> list[dict[str, tor
     (views: no copy, and pinned memory stays pinned)."""
     total = next(iter(raw.values())).shape[0]
     return [{name: value[start:start + size] for name, value in raw.items()} for start in range(0, total, size)]
+
+
+HISTORY_DROPOUT_STREAM = 0x48495354
+"""The first word of the key of :func:`history_drops`' generator, so its draws are a stream of
+their own, never those of another generator seeded with the run's seed."""
+
+
+def history_drops(seed: int, step: int, batch: int, probability: float) -> np.ndarray:
+    """Which examples of the global batch of optimiser step ``step`` hide the AV's history
+    (:func:`motionscale.model.inputs.drop_av_history`): ``batch`` independent draws, each True
+    with ``probability``. The generator is keyed by the run's seed and the step, which names the
+    global batch in the run's data order, so a resumed run and a run on any number of ranks (rank
+    ``r`` taking its part of the global batch) hide the history of the same examples, and no
+    other random stream of the run moves."""
+    return np.random.default_rng([HISTORY_DROPOUT_STREAM, seed, step]).random(batch) < probability
 
 
 def train_step(net: torch.nn.Module, pieces: Sequence[ModelBatch], optimizer: torch.optim.Optimizer, *, lr: float,

@@ -43,7 +43,7 @@ from motionscale.io import exclusive_lock, read_json, write_json
 from motionscale.model.accounting import (TRAIN_FLOPS_MULTIPLIER, check_memory, count_parameters, forward_flops_formula,
                                           params_formula)
 from motionscale.model.config import ModelConfig
-from motionscale.model.inputs import model_config_for, modality_names, to_model_batch
+from motionscale.model.inputs import ModelBatch, drop_av_history, model_config_for, modality_names, to_model_batch
 from motionscale.model.motionlm import MotionLM
 from motionscale.shards.store import METRES_PER_MILE, target_metres
 from motionscale.train.checkpoint import MetricsLog, RunDirectory, check_data, data_record, run_settings
@@ -52,8 +52,8 @@ from motionscale.train.runtime import (EMULATED_BF16, Distributed, cpu_bf16_hard
                                        resolve_precision, rng_state, set_rng_state, setup_distributed,
                                        stop_on_signals, to_device)
 from motionscale.train.schedule import learning_rate
-from motionscale.train.step import (Divergence, Every, LossWindow, adamw, checkpoint_activations, micro_batches,
-                                    train_step, validation_loss)
+from motionscale.train.step import (Divergence, Every, LossWindow, adamw, checkpoint_activations, history_drops,
+                                    micro_batches, train_step, validation_loss)
 
 MAX_PLANNED_STEPS = 100_000_000
 """A budget that plans more optimiser steps than this is refused as a typo (1e8 steps of the
@@ -142,6 +142,9 @@ class _Run:
             from motionscale.train.finetune import check_planner_examples
 
             check_planner_examples(self.shards.config, config.data)
+        if config.av_history_dropout and not self.shards.config.include_av:
+            raise ConfigError(f"train.av_history_dropout {config.av_history_dropout}: the examples in {config.data} "
+                              "do not model the AV (examples.include_av false), so there is no AV history to drop")
         self.unique = int(self.shards.split("train").size)
         if self.unique == 0:
             raise MotionscaleError(f"{config.data}: the training split has no examples")
@@ -292,6 +295,16 @@ class _Run:
             metres = metres[np.asarray(raw["example_index"]) >= 0]
         return [float(metres[:, 0].sum()), float(metres[:, 1].sum())]
 
+    def _drop_av_history(self, pieces: list[ModelBatch]) -> list[ModelBatch]:
+        """This rank's micro-batches of the step with the AV's history hidden in the examples
+        :func:`history_drops` picks from the global batch (validation never comes here)."""
+        config, rank = self.config, self.dist.rank
+        local = config.batch // self.dist.world_size
+        drops = history_drops(config.seed, self.step, config.batch, config.av_history_dropout)
+        mine = to_device(drops[rank * local:(rank + 1) * local].astype(float).tolist(), self.dist.device) > 0
+        return [drop_av_history(piece, part, self.model_config.agent_modality)
+                for piece, part in zip(pieces, mine.split(self.micro))]
+
     def _wall(self) -> float:
         return self.wall_before + time.perf_counter() - self.started
 
@@ -336,6 +349,8 @@ class _Run:
                                       *self._metres(raw)], self.dist.device)
                     pieces = [to_model_batch(piece, self.modalities, self.dist.device)
                               for piece in micro_batches(raw, self.micro)]
+                    if config.av_history_dropout:
+                        pieces = self._drop_av_history(pieces)
                     stats = train_step(net, pieces, self.optimizer, lr=lr, grad_clip=config.grad_clip,
                                        precision=self.precision, dist_info=self.dist, host=host)
                     self.step += 1
