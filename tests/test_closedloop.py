@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from motionscale.closedloop.calibration import CalibrationPoint, calibrate_alpha, choose_alpha
+from motionscale.closedloop.calibration import AlphaSearch, CalibrationPoint, calibrate_alpha, choose_alpha
 from motionscale.closedloop.outcomes import (FailureRule, collision_kind, eta_summary, first_collision,
                                              kinematic_infeasible, offroad_steps, scenario_outcome, wilson_interval)
 from motionscale.closedloop.route import extend_route, point_at
@@ -440,7 +440,7 @@ def test_calibrate_alpha_gives_the_alphas_of_sim_calibrate(tmp_path, capsys, mon
     printed = json.loads(capsys.readouterr().out)
     result = calibrate_alpha([planner], [str(womd_scenario_path)], tmp_path / "function",
                              SimSettings(seconds=1.0, rollouts=4, replan_every=5), load_model=lambda name: tiny,
-                             alphas=(0.0, 2.0), progress=False)
+                             search=AlphaSearch(alphas=(0.0, 2.0)), progress=False)
     assert result.to_dict() == printed == json.loads((tmp_path / "cli" / "calibration.json").read_text())
     chosen = result.planners[planner]
     assert chosen.alpha == printed["planners"][planner]["alpha"] and [p.alpha for p in chosen.points] == [0.0, 2.0]

@@ -113,9 +113,20 @@ def test_every_model_is_fine_tuned_calibrated_and_simulated(chain):
         assert finetune["finetune_budget_flops"] == 2e8
         assert float(row["compute"]) == pytest.approx(float(runs[row["run"]]["compute"]))
         assert float(row["alpha"]) in (0.0, 1.0)
+        # The row carries the more / less counts and ratio the calibration reached at its alpha.
+        calibration = json.loads((root / "calibrate" / row["run"] / "calibration.json").read_text())
+        (entry,) = calibration["planners"].values()
+        assert float(row["alpha"]) == entry["alpha"]
+        assert (int(row["calibration_more"]), int(row["calibration_less"])) == (entry["more"], entry["less"])
+        assert float(row["calibration_ratio"]) == pytest.approx((entry["more"] + 0.5) / (entry["less"] + 0.5))
         summary = json.loads((root / "eval" / row["run"] / "summary.json").read_text())
         assert summary["settings"]["alpha"] == float(row["alpha"])
-        assert summary["settings"]["offset"] == 1 and int(row["scenarios"]) == 2
+        # Evaluated on the scenes recorded for it, disjoint from the mined calibration scenes.
+        saved = json.loads((root / SETTINGS_JSON).read_text())
+        assert summary["settings"]["scenario_ids"] == saved["evaluation_ids"] and int(row["scenarios"]) == 2
+        assert len(saved["calibration_ids"]) == 1 and not set(saved["calibration_ids"]) & set(saved["evaluation_ids"])
+        point = json.loads((root / "calibrate" / row["run"] / row["run"] / "alpha_0" / "summary.json").read_text())
+        assert point["settings"]["scenario_ids"] == saved["calibration_ids"]
         assert float(row["eta"]) == pytest.approx(int(row["failed"]) / 2)
     # One band: every model has the same pretraining budget, so there is no law to fit, and it says so.
     fits = json.loads((root / FITS_JSON).read_text())
@@ -144,6 +155,7 @@ def test_a_rerun_redoes_nothing_and_other_settings_are_refused(chain, capsys):
 def test_the_report_has_the_closed_loop_section(chain, tmp_path):
     section = report_section(StudyFolder(chain), tmp_path, ("png",))
     assert section.key == "closedloop" and "not fitted" in section.body_html
+    assert "calibration more / less (ratio)" in section.body_html and "a grid of alphas 0,1" in section.body_html
     assert (tmp_path / "closedloop_eta.png").stat().st_size > 0
     assert main(["study", "report", str(chain), "--bootstrap", "5", "--formats", "png"]) == 0
     page = (chain / "report" / "report.html").read_text()

@@ -8,10 +8,13 @@ import argparse
 HELP = {
     "planner": "the ego policy: a run directory of `motionscale train` (a model; multi-agent models plan with the "
                "AV's slot), or a baseline: log (expert replay), constant-velocity (the start speed along the route), "
-               "sumo (SUMO's own driver, reactive expert; only with --agents sumo)",
+               "sumo (SUMO's own driver, reactive expert; only with --agents sumo), log-tokens[:RUN] (the oracle: "
+               "the logged future tokenized with RUN's tokenizer, default the womd planner examples, executed "
+               "through the learned planner's path)",
     "data": "scenario files / folders of any source (a `data synth` folder for --agents sumo)",
     "out": "output folder: settings.json, scenarios.csv (one row per scenario), summary.json",
-    "json": "print the summary as JSON ({scenarios, failed, eta, eta_ci, failures, metrics, ...})",
+    "json": "print the summary as JSON ({scenarios, failed, eta, eta_ci, failures, metrics, by_kind, open_loop, "
+            "...})",
     "alpha": "progress bonus of the plan selection (metres of consensus ADE per metre of progress)",
     "offset": "skip this many scenes first (with --limit: disjoint slices of one folder)",
     "limit": "simulate at most this many scenes",
@@ -46,6 +49,12 @@ def _print_summary(summary: dict) -> None:
           f"{'-' if eta is None else f'{eta:.3f}'} (95% Wilson interval {low:.3f}-{high:.3f})")
     print("  failures: " + ", ".join(f"{k} {v}" for k, v in summary["failures"].items()))
     print("  metrics:  " + ", ".join(f"{k} {v}" for k, v in summary["metrics"].items()))
+    print(f"  {'kind':<15} {'scenarios':>9} {'failed':>6} {'eta':>5} {'collision':>9} {'more':>4} {'less':>4}")
+    for kind, row in summary["by_kind"].items():
+        if row["scenarios"]:
+            print(f"  {kind:<15} {row['scenarios']:>9} {row['failed']:>6} {row['eta']:>5.2f} {row['collision']:>9} "
+                  f"{row['more_progress']:>4} {row['less_progress']:>4}")
+    print("  open loop (start step, 8 s): " + ", ".join(f"{k} {v}" for k, v in summary["open_loop"].items()))
     print(f"  {summary['note']}")
     if summary["skipped"]:
         print(f"  skipped {len(summary['skipped'])} scene(s): " + "; ".join(
@@ -65,8 +74,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                       progress=not args.no_progress)
     summary = result.summary
     if args.json:
-        print(dumps({k: summary[k] for k in ("scenarios", "failed", "eta", "eta_ci", "failures", "metrics", "note",
-                                             "skipped")}))
+        print(dumps({k: summary[k] for k in ("scenarios", "failed", "eta", "eta_ci", "failures", "metrics", "by_kind",
+                                             "open_loop", "note", "skipped")}))
     else:
         for gif in result.pictures:
             print(f"wrote {gif} and its key frames {gif.with_suffix('.png')}")
@@ -79,28 +88,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     """``sim calibrate``: per planner, the alpha whose more/less-progress ratio is nearest the target."""
     from pathlib import Path
 
-    from motionscale.closedloop.calibration import CALIBRATION_NAME, calibrate_alpha
+    from motionscale.closedloop.calibration import CALIBRATION_NAME, AlphaSearch, calibrate_alpha
     from motionscale.io import dumps
+    from motionscale.settings import overrides
     from motionscale.train.checkpoint import load_trained_model
 
     result = calibrate_alpha(args.planner, args.data, args.out, _settings(args), load_model=load_trained_model,
-                             alphas=args.alphas, target=args.target, offset=args.offset, limit=args.limit,
-                             exclude=args.exclude or (), progress=not args.no_progress)
+                             search=AlphaSearch(**overrides(AlphaSearch, vars(args))), offset=args.offset,
+                             limit=args.limit, exclude=args.exclude or (), progress=not args.no_progress)
     if args.json:
         print(dumps(result.to_dict()))
         return 0
     for name, calibration in result.planners.items():
         for point, summary in zip(calibration.points, calibration.summaries):
-            print(f"{name} alpha {point.alpha:g}: more {point.more}, less {point.less}, eta {summary['eta']}")
-        print(f"{name}: alpha = {calibration.alpha:g}")
+            print(f"{name} alpha {point.alpha:g}: more {point.more}, less {point.less}, ratio {point.ratio:.3g}, "
+                  f"eta {summary['eta']}")
+        chosen = calibration.chosen
+        print(f"{name}: alpha = {chosen.alpha:g} (more {chosen.more}, less {chosen.less}, ratio {chosen.ratio:.3g}; "
+              f"target {result.search.target:g})")
     print(f"wrote {Path(args.out) / CALIBRATION_NAME}")
     return 0
 
 
 def register(subparsers) -> None:
     """Add the ``sim`` command group."""
-    from motionscale.cliargs import comma_list
-    from motionscale.closedloop.settings import DEFAULT_ALPHAS
+    from motionscale.cliargs import add_settings_arguments
+    from motionscale.closedloop import calibration
 
     sim = subparsers.add_parser("sim", help="closed-loop simulation of a planner, eta, alpha calibration",
                                 description="Closed-loop planning evaluation (the report §5.2): 10 Hz simulation of "
@@ -121,15 +134,15 @@ def register(subparsers) -> None:
     run.set_defaults(func=cmd_run)
     cal = group.add_parser(
         "calibrate", help="choose alpha per planner so the more/less-progress failure ratio meets a target",
-        description="For each --planner, simulate the calibration scenes at every --alphas value and choose the "
-                    "alpha whose ratio of more-progress to less-progress failures is nearest --target (in log "
-                    "space, counts +0.5), so that all planners are equally assertive. The calibration scenes must "
-                    "be disjoint from the evaluation scenes (--exclude checks it). Writes OUT/calibration.json "
-                    "and one `sim run` folder per planner and alpha.")
+        description="For each --planner, find the alpha whose ratio of more-progress to less-progress failures "
+                    "on the calibration scenes is nearest --target (in log space, counts +0.5), so that all "
+                    "planners are equally assertive: by bisection on [0, --alpha-max] in --alpha-evaluations "
+                    "simulations of the scenes (the ratio grows with alpha), or at every --alphas value when "
+                    "given. The calibration scenes must be disjoint from the evaluation scenes (--exclude checks "
+                    "it). Writes OUT/calibration.json (per planner the alpha, the more / less counts and ratio "
+                    "reached there, every point) and one `sim run` folder per planner and alpha (resumable).")
     cal.add_argument("--planner", nargs="+", required=True, help="run directories of the planners to calibrate")
-    cal.add_argument("--alphas", type=comma_list(float), default=DEFAULT_ALPHAS,
-                     help="comma-separated alphas to try (default " + ",".join(f"{a:g}" for a in DEFAULT_ALPHAS) + ")")
-    cal.add_argument("--target", type=float, default=1.0, help="more/less failure ratio to meet (default 1)")
+    add_settings_arguments(cal, calibration.AlphaSearch, sections=calibration.SECTIONS)
     cal.add_argument("--exclude", nargs="+", metavar="PATH",
                      help="the evaluation scenes: refuse a calibration set that shares a scenario with them")
     cal.add_argument("--json", action="store_true", help="print calibration.json")

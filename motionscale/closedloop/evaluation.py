@@ -31,8 +31,10 @@ from motionscale.model.threads import torch_threads
 ModelLoader = Callable[[str], tuple]
 """How a run directory becomes ``(model, example config)`` (``train.checkpoint.load_trained_model``)."""
 
-BASELINES = ("log", "constant-velocity", "sumo")
-"""The planners that are no run directory (docs/closedloop.md#baselines)."""
+BASELINES = ("log", "constant-velocity", "sumo", "log-tokens")
+"""The planners that are no run directory (docs/closedloop.md#baselines); ``log-tokens:RUN`` is the
+oracle with the tokenizer and examples of a run."""
+ORACLE = "log-tokens"
 
 CSV_NAME = "scenarios.csv"
 SETTINGS_NAME = "settings.json"
@@ -44,7 +46,12 @@ def _read_rows(path: Path) -> list[ScenarioOutcome]:
     casts = {"int": int, "float": float, "bool": lambda v: v == "True", "str": str}
     rows = []
     with open(path, newline="") as handle:
-        for record in csv.DictReader(handle):
+        reader = csv.DictReader(handle)
+        missing = [name for name in fields if name not in (reader.fieldnames or ())]
+        if missing:
+            raise DataError(f"the per-scenario table lacks the column(s) {', '.join(missing)} (an older format); "
+                            "remove the file to start over", path=path)
+        for record in reader:
             try:
                 rows.append(ScenarioOutcome(**{k: casts[fields[k]](v) for k, v in record.items()}))
             except (KeyError, TypeError, ValueError) as exc:
@@ -128,14 +135,21 @@ def simulated_length_note(outcomes: Sequence[ScenarioOutcome], seconds: float) -
 
 def make_planner(name: str, settings: SimSettings, alpha: float, load_model: ModelLoader,
                  timer: Timer | None = None) -> tuple[Planner, int]:
-    """The planner ``name`` (a :data:`BASELINES` name or a run directory, loaded by
-    ``load_model``) and the padding its examples need."""
+    """The planner ``name`` (a :data:`BASELINES` name, ``log-tokens:RUN`` or a run directory, loaded
+    by ``load_model``) and the padding its examples need."""
     from motionscale.closedloop import simulator
 
     baselines = {"log": simulator.LogPlanner, "constant-velocity": simulator.ConstantVelocityPlanner,
                  "sumo": simulator.SumoPlanner}
     if name in baselines:
         return baselines[name](), 1
+    if name == ORACLE or name.startswith(ORACLE + ":"):
+        from motionscale.examples.config import preset
+
+        run = name.removeprefix(ORACLE).removeprefix(":")
+        examples = load_model(run)[1] if run else preset("womd").planner()
+        oracle = simulator.LogTokensPlanner(examples, replan_every=settings.replan_every, name=name, timer=timer)
+        return oracle, examples.future_span + 1
     model, examples = load_model(name)
     planner = simulator.ModelPlanner(model, examples, rollouts=settings.rollouts, alpha=alpha,
                                      replan_every=settings.replan_every, name=str(name), timer=timer)
@@ -163,21 +177,40 @@ def make_agents(spec: str, data: Sequence[str], load_model: ModelLoader) -> tupl
     raise ConfigError(f"--agents must be log, sumo or model:RUN, got {spec!r}")
 
 
-def read_slice(data: Sequence[str], offset: int = 0, limit: int | None = None) -> Iterator[Scene]:
-    """The scenes of ``data`` from the ``offset``-th on (at most ``limit`` of them)."""
+def _chosen(scenes: Iterable[Scene], scenario_ids: Sequence[str], data: Sequence[str]) -> Iterator[Scene]:
+    """The scenes whose id is one of ``scenario_ids``, in their order in ``data``; a
+    :class:`DataError` when some id is not there."""
+    wanted = set(scenario_ids)
+    for scene in scenes:
+        if scene.scenario_id in wanted:
+            wanted.discard(scene.scenario_id)
+            yield scene
+            if not wanted:
+                return
+    if wanted:
+        raise DataError(f"{len(wanted)} chosen scenario(s) are not in the data (first {sorted(wanted)[0]})",
+                        path=", ".join(map(str, data)))
+
+
+def read_slice(data: Sequence[str], offset: int = 0, limit: int | None = None,
+               scenario_ids: Sequence[str] | None = None) -> Iterator[Scene]:
+    """The scenes of ``data`` (only those of ``scenario_ids`` when given, in the data's order)
+    from the ``offset``-th on (at most ``limit`` of them)."""
     import itertools
 
     from motionscale.data.sources import read_scenes
 
-    return itertools.islice(read_scenes(data), offset, None if limit is None else offset + limit)
+    scenes = read_scenes(data) if scenario_ids is None else _chosen(read_scenes(data), scenario_ids, data)
+    return itertools.islice(scenes, offset, None if limit is None else offset + limit)
 
 
 def recorded_settings(planner: str, data: Sequence[str], settings: SimSettings, alpha: float, offset: int,
-                      limit: int | None) -> dict:
+                      limit: int | None, scenario_ids: Sequence[str] | None = None) -> dict:
     """What a ``sim run`` folder's settings.json records: what its results depend on."""
     sim = settings.recorded()
     return {"planner": planner, "agents": sim["agents"], "data": [str(p) for p in data], "offset": offset,
-            "limit": limit, "rollouts": sim["rollouts"], "replan_every": sim["replan_every"],
+            "limit": limit, "scenario_ids": None if scenario_ids is None else list(scenario_ids),
+            "rollouts": sim["rollouts"], "replan_every": sim["replan_every"],
             "seconds": sim["seconds"], "alpha": alpha, "seed": sim["seed"], "relative": sim["relative"],
             "margin": sim["margin"], "collisions": sim["collisions"]}
 
@@ -192,13 +225,13 @@ class SimulationResult:
 
 
 def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSettings = SimSettings(), *,
-             load_model: ModelLoader, alpha: float = 0.0, offset: int = 0, limit: int | None = None, gif: int = 0,
-             progress: bool = True) -> SimulationResult:
-    """``sim run``: simulate the scenes of ``data`` (from the ``offset``-th, at most ``limit``)
-    with ``planner`` (a :data:`BASELINES` name or a run directory) at progress bonus ``alpha``
-    among ``settings.agents``, into the folder ``out`` (module doc; resumes); the first ``gif``
-    newly simulated scenarios are drawn in ``out/render/``, each named by its scenario id
-    (:func:`motionscale.io.safe_name`)."""
+             load_model: ModelLoader, alpha: float = 0.0, offset: int = 0, limit: int | None = None,
+             scenario_ids: Sequence[str] | None = None, gif: int = 0, progress: bool = True) -> SimulationResult:
+    """``sim run``: simulate the scenes of ``data`` (those of ``scenario_ids`` when given; from the
+    ``offset``-th, at most ``limit``: :func:`read_slice`) with ``planner`` (a :data:`BASELINES`
+    name or a run directory) at progress bonus ``alpha`` among ``settings.agents``, into the
+    folder ``out`` (module doc; resumes); the first ``gif`` newly simulated scenarios are drawn in
+    ``out/render/``, each named by its scenario id (:func:`motionscale.io.safe_name`)."""
     from motionscale.errors import check_output_dir
 
     out = check_output_dir(out, "--out")
@@ -219,8 +252,9 @@ def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSe
         save_strip(world, folder / f"{name}.png")
 
     try:
-        summary = evaluate_closed_loop(read_slice(data, offset), ego, agents, settings, out,
-                                       recorded_settings(planner, data, settings, alpha, offset, limit), alpha=alpha,
+        summary = evaluate_closed_loop(read_slice(data, offset, scenario_ids=scenario_ids), ego, agents, settings,
+                                       out, recorded_settings(planner, data, settings, alpha, offset, limit,
+                                                              scenario_ids), alpha=alpha,
                                        pad=max(pad_planner, pad_agents), limit=limit, progress=progress,
                                        on_scenario=draw if gif else None, record_plans=bool(gif))
     finally:

@@ -34,6 +34,10 @@ Per scenario (:func:`scenario_outcome`), from the executed ego states and the ot
 
 A scenario **fails** when the ego collides or makes more or less progress than the logged
 driver; eta is the number of failed scenarios (:func:`eta_summary`, with a Wilson interval).
+
+Beside them each row holds the scenario's **kind** (:func:`motionscale.closedloop.taxonomy.scenario_kind`,
+from the log) and the planner's **open-loop** measures at the start step against constant
+velocity (:mod:`motionscale.closedloop.openloop`); :func:`eta_summary` breaks eta down by kind.
 """
 
 from __future__ import annotations
@@ -44,6 +48,9 @@ from statistics import NormalDist
 
 import numpy as np
 
+from motionscale.closedloop.openloop import FIELDS as OPEN_LOOP_FIELDS
+from motionscale.closedloop.openloop import OpenLoop
+from motionscale.closedloop.taxonomy import KINDS
 from motionscale.data.route import arc_length
 from motionscale.data.scene import MapFeatures, MapFeatureType, State
 from motionscale.errors import ConfigError
@@ -109,6 +116,7 @@ class ScenarioOutcome:
     """One scenario's result (a row of the per-scenario CSV)."""
 
     scenario_id: str
+    kind: str
     planner: str
     agents: str
     alpha: float
@@ -132,10 +140,27 @@ class ScenarioOutcome:
     max_abs_lat_accel: float
     max_abs_jerk: float
     max_abs_yaw_rate: float
+    open_loop_ade: float
+    open_loop_min_ade: float
+    open_loop_miss: float
+    cv_ade: float
+    cv_miss: float
 
     def row(self) -> dict:
         """The outcome as a flat dict (CSV row / JSON)."""
         return asdict(self)
+
+    def __eq__(self, other: object) -> bool:
+        """Field by field, an undefined (NaN) measure equal to an undefined one: two runs of one
+        scenario that agree give equal outcomes."""
+        if not isinstance(other, ScenarioOutcome):
+            return NotImplemented
+
+        def same(a, b) -> bool:
+            return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+        mine, theirs = self.row(), other.row()
+        return all(same(mine[k], theirs[k]) for k in mine)
 
 
 def overlaps(ego: np.ndarray, others: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -327,14 +352,15 @@ def comfort_metrics(ego: np.ndarray, dt: float = STEP_SECONDS) -> dict[str, floa
 def scenario_outcome(*, scenario_id: str, planner: str, agents: str, alpha: float, ego: np.ndarray,
                      others: np.ndarray, others_valid: np.ndarray, others_ids: np.ndarray, logged_ego: np.ndarray,
                      excused: np.ndarray, route: np.ndarray, features: MapFeatures, rule: FailureRule,
-                     end: str) -> ScenarioOutcome:
+                     end: str, kind: str = "other", open_loop: OpenLoop = OpenLoop()) -> ScenarioOutcome:
     """The :class:`ScenarioOutcome` of executed ego states ``ego [N, 9]`` (step 0 = the start), the other
     agents' ``others [A, N, 9]`` / ``others_valid [A, N]`` (track ids ``others_ids``), the
     logged AV's states over the same steps ``logged_ego [N, 9]`` and the logged overlaps
     ``excused [A, N]`` (:func:`first_collision`); contacts are judged by ``rule``
-    (:func:`resolve_contacts`)."""
+    (:func:`resolve_contacts`). ``kind`` (a :data:`~motionscale.closedloop.taxonomy.KINDS` label)
+    and ``open_loop`` are recorded as given."""
     steps = ego.shape[0] - 1
-    step, row, kind, contacts = resolve_contacts(ego, others, others_valid, np.array(excused, bool), rule)
+    step, row, hit_kind, contacts = resolve_contacts(ego, others, others_valid, np.array(excused, bool), rule)
     start_s = float(arc_length(route, ego[0, State.XY]))
     progress = float(arc_length(route, ego[-1, State.XY])) - start_s
     logged = float(arc_length(route, logged_ego[-1, State.XY])) - start_s
@@ -345,15 +371,16 @@ def scenario_outcome(*, scenario_id: str, planner: str, agents: str, alpha: floa
     infeasible = kinematic_infeasible(ego)
     comfort = comfort_metrics(ego)
     return ScenarioOutcome(
-        scenario_id=scenario_id, planner=planner, agents=agents, alpha=float(alpha), steps=steps,
+        scenario_id=scenario_id, kind=kind, planner=planner, agents=agents, alpha=float(alpha), steps=steps,
         seconds=round(steps * STEP_SECONDS, 3), end=end, failed=bool(failure), failure=failure,
         collision=collided, collision_step=step, collision_track=int(others_ids[row]) if collided else -1,
-        collision_kind=kind, contacts_not_at_fault=len(contacts),
+        collision_kind=hit_kind, contacts_not_at_fault=len(contacts),
         progress=round(progress, 3), logged_progress=round(logged, 3), offroad=bool(off.any()),
         offroad_fraction=round(float(off.mean()), 4),
         kinematic_infeasible_fraction=round(float(infeasible.mean()) if infeasible.size else 0.0, 4),
         comfortable=comfort["comfortable"],
-        **{k: round(v, 3) for k, v in comfort.items() if k != "comfortable"})
+        **{k: round(v, 3) for k, v in comfort.items() if k != "comfortable"},
+        **{k: round(v, 4) for k, v in asdict(open_loop).items()})
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -370,13 +397,40 @@ def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tu
     return low, high
 
 
+def _failures(outcomes: list[ScenarioOutcome]) -> dict:
+    """``{scenarios, failed, eta, collision, more_progress, less_progress}`` of ``outcomes``."""
+    n, failed = len(outcomes), sum(o.failed for o in outcomes)
+    return {"scenarios": n, "failed": failed, "eta": round(failed / n, 4) if n else None,
+            **{kind: sum(o.failure == kind for o in outcomes) for kind in FAILURE_KINDS}}
+
+
+def open_loop_summary(outcomes: list[ScenarioOutcome]) -> dict:
+    """Means of the open-loop measures over the scenarios where each is defined (None where none
+    is), ``scenarios`` with a plan measured, and ``ade_ratio``: the planner's mean ADE over
+    constant velocity's on the scenarios where both are defined."""
+    values = {name: np.array([getattr(o, name) for o in outcomes], np.float64) for name in OPEN_LOOP_FIELDS}
+
+    def mean(x: np.ndarray) -> float | None:
+        x = x[np.isfinite(x)]
+        return round(float(x.mean()), 4) if x.size else None
+
+    both = np.isfinite(values["open_loop_ade"]) & np.isfinite(values["cv_ade"])
+    cv = mean(values["cv_ade"][both])
+    return {"scenarios": int(np.isfinite(values["open_loop_ade"]).sum()),
+            **{name: mean(x) for name, x in values.items()},
+            "ade_ratio": round(mean(values["open_loop_ade"][both]) / cv, 4) if cv else None}
+
+
 def eta_summary(outcomes: list[ScenarioOutcome], confidence: float = 0.95) -> dict:
     """``{scenarios, failed, eta, eta_ci, failures: {collision, more_progress, less_progress},
-    metrics: {...}}``: eta is the share of failed scenarios, ``eta_ci`` its Wilson interval;
-    metrics are means over scenarios (rates for the booleans)."""
+    metrics: {...}, by_kind: {kind: {scenarios, failed, eta, collision, more_progress,
+    less_progress}}, open_loop: {...}}``: eta is the share of failed scenarios, ``eta_ci`` its
+    Wilson interval; metrics are means over scenarios (rates for the booleans); ``by_kind`` has
+    every :data:`~motionscale.closedloop.taxonomy.KINDS` label; ``open_loop`` is
+    :func:`open_loop_summary`."""
     n = len(outcomes)
-    failed = sum(o.failed for o in outcomes)
-    low, high = wilson_interval(failed, n, confidence)
+    total = _failures(outcomes)
+    low, high = wilson_interval(total["failed"], n, confidence)
 
     def mean(name: str) -> float | None:
         return round(float(np.mean([float(getattr(o, name)) for o in outcomes])), 4) if n else None
@@ -385,7 +439,8 @@ def eta_summary(outcomes: list[ScenarioOutcome], confidence: float = 0.95) -> di
         "collision", "contacts_not_at_fault", "offroad", "offroad_fraction", "kinematic_infeasible_fraction",
         "comfortable", "progress",
         "logged_progress", "seconds", "max_abs_lon_accel", "max_abs_lat_accel", "max_abs_jerk", "max_abs_yaw_rate")}
-    return {"scenarios": n, "failed": failed, "eta": round(failed / n, 4) if n else None,
+    return {"scenarios": n, "failed": total["failed"], "eta": total["eta"],
             "eta_ci": [round(low, 4), round(high, 4)], "confidence": confidence,
-            "failures": {kind: sum(o.failure == kind for o in outcomes) for kind in FAILURE_KINDS},
-            "metrics": metrics}
+            "failures": {kind: total[kind] for kind in FAILURE_KINDS}, "metrics": metrics,
+            "by_kind": {kind: _failures([o for o in outcomes if o.kind == kind]) for kind in KINDS},
+            "open_loop": open_loop_summary(outcomes)}

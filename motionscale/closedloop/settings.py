@@ -17,8 +17,6 @@ from motionscale.settings import setting
 SECTION = "simulation"
 SECTIONS = {SECTION: "how every scene is simulated and judged (docs/closedloop.md)"}
 """The flag group of :class:`SimSettings` in ``--help``."""
-DEFAULT_ALPHAS = (0.0, 0.25, 0.5, 1.0, 2.0)
-"""The progress bonuses ``sim calibrate`` tries unless told (:mod:`~motionscale.closedloop.calibration`)."""
 
 
 @dataclass(frozen=True)

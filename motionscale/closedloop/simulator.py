@@ -19,6 +19,7 @@ spline through the plan's origin state and its points (:func:`spline_states`).
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import hashlib
 import time
@@ -28,10 +29,12 @@ from typing import Protocol
 
 import numpy as np
 
+from motionscale.closedloop.openloop import open_loop_measures
 from motionscale.closedloop.outcomes import FailureRule, ScenarioOutcome, overlaps, resolve_contacts, scenario_outcome
 from motionscale.closedloop.route import point_at, scene_route
 from motionscale.closedloop.selection import select_plan
 from motionscale.closedloop.settings import SimSettings
+from motionscale.closedloop.taxonomy import scenario_kind
 from motionscale.data.route import arc_length
 from motionscale.data.scene import Scene, State, Tracks
 from motionscale.errors import ConfigError, DataError
@@ -41,9 +44,11 @@ PLAN_SECONDS = 0.5
 """Seconds between the points of a plan (the tokenizer's 2 Hz action rate)."""
 EXCUSE_STEPS = 10
 """Steps (1 s) around a logged overlap within which an overlap with the same agent is excused."""
-MIN_HEADING_SPEED = 0.5
-"""m/s: below this the heading of an executed state is kept, not taken from its velocity (the
-direction of a near-zero velocity is noise)."""
+MAX_CURVATURE = 0.5
+"""1/m: an executed heading turns toward the velocity's direction by at most this much per metre
+travelled. A 2 m turning radius is tighter than any car's (about 5 m), so it holds back no turn a
+car can make; it keeps a slow box from rotating with its velocity's direction, which the
+tokenizer's grid (0.28 m per 0.5 s: velocity steps of 0.56 m/s) makes jump at walking pace."""
 
 
 def spline_states(origin_xy: np.ndarray, origin_v: np.ndarray, points: np.ndarray, times: np.ndarray,
@@ -75,13 +80,19 @@ def spline_states(origin_xy: np.ndarray, origin_v: np.ndarray, points: np.ndarra
 
 
 def state_from(previous: np.ndarray, xy: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-    """A state ``[9]`` at ``xy`` moving at ``velocity``, with the box (and z) of ``previous`` and its
-    heading along the velocity (kept below :data:`MIN_HEADING_SPEED`)."""
+    """A state ``[9]`` at ``xy`` moving at ``velocity``, with the box (and z) of ``previous``; its
+    heading turns from the previous one toward the velocity's direction (the opposite one when the
+    velocity points backwards: reversing) by at most :data:`MAX_CURVATURE` times the distance
+    travelled."""
     state = previous.copy()
     state[State.XY] = xy
     state[State.VELOCITY] = velocity
-    if np.hypot(*velocity) >= MIN_HEADING_SPEED:
-        state[State.HEADING] = np.arctan2(velocity[1], velocity[0])
+    heading = float(previous[State.HEADING])
+    turn = np.angle(np.exp(1j * (np.arctan2(velocity[1], velocity[0]) - heading)))
+    if abs(turn) > np.pi / 2:
+        turn = np.angle(np.exp(1j * (turn + np.pi)))
+    limit = MAX_CURVATURE * float(np.hypot(*(np.asarray(xy) - previous[State.XY])))
+    state[State.HEADING] = heading + float(np.clip(turn, -limit, limit))
     return state
 
 
@@ -149,6 +160,8 @@ class World:
         self.cache: dict = {}
         self.plans: list[PlanRecord] = []
         self.record_plans = False
+        self.first_plan: PlanRecord | None = None
+        """The ego's first replan, at the start step (token planners), for open-loop measures."""
 
     @property
     def state(self) -> np.ndarray:
@@ -277,18 +290,18 @@ class SumoPlanner(Stateless):
         return None
 
 
-class ModelPlanner:
-    """A trained model as the ego policy: every ``replan_every`` steps it samples ``rollouts`` plans
-    for the AV's slot from the example of the current simulated scene, picks one by
-    :func:`~motionscale.closedloop.selection.select_plan` and executes it along its spline."""
+class TokenPlanner(abc.ABC):
+    """The execution path of every token planner: every ``replan_every`` steps it featurises the
+    simulated scene at the current step, gets ``[1, R, M, T]`` motion tokens for it
+    (:meth:`tokens`), decodes the AV's slot to world plans
+    (:func:`~motionscale.predict.frames.decode_rollouts`), picks one by
+    :func:`~motionscale.closedloop.selection.select_plan` and executes it along its spline.
+    The first replan of a scenario is kept in ``world.first_plan`` (open-loop measures)."""
 
-    def __init__(self, model, config, *, rollouts: int, alpha: float, replan_every: int, name: str = "model",
+    def __init__(self, config, tokenizer, *, alpha: float, replan_every: int, name: str,
                  timer: Timer | None = None) -> None:
-        from motionscale.predict import ModelPredictor
-
-        # Seeded per scenario by prepare.
-        self.predictor = ModelPredictor(model, config, rollouts=rollouts)
         self.config = config
+        self.tokenizer = tokenizer
         self.alpha = alpha
         self.replan_every = replan_every
         self.name = name
@@ -296,43 +309,101 @@ class ModelPlanner:
         self._plan: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def prepare(self, world: World, seed: int) -> None:
-        """Forget the previous scenario's plan; seed sampling from ``seed`` and the scenario (so
-        scenarios do not depend on their order)."""
-        self.predictor.seed = scenario_seed(seed, world.log.scenario_id)
-        self.predictor.examples_drawn = 0
+        """Forget the previous scenario's plan."""
         self._plan = None
 
     def close(self) -> None:
         """Nothing to release."""
 
+    def input_scene(self, world: World) -> Scene:
+        """The scene the planner's example is built from: the simulated one."""
+        return world.scene
+
+    @abc.abstractmethod
+    def tokens(self, arrays: dict, example) -> np.ndarray:
+        """Motion tokens ``[1, R, M, T]`` for the example ``arrays`` (of ``example``)."""
+
     def act(self, world: World) -> np.ndarray:
         """Replan when due, then the state 0.1 s further along the current plan."""
-        from motionscale.examples import stack_arrays
-        from motionscale.examples import SceneExample, Skipped, build_example
+        from motionscale.examples import SceneExample, Skipped, build_example, stack_arrays
+        from motionscale.predict.frames import decode_rollouts
 
         k = world.step
         if self._plan is None or (k - self._plan[0]) >= self.replan_every:
             with self.timer.part("featurise"):
-                example = build_example(world.scene, k, self.config, cache=world.cache)
+                example = build_example(self.input_scene(world), k, self.config, cache=world.cache)
                 if isinstance(example, Skipped):
                     raise DataError(f"no planner input at step {k}: {example.detail}", path=world.log.scenario_id)
                 arrays = stack_arrays([SceneExample(world.scene, example)])
             with self.timer.part("sample"):
-                tokens = self.predictor.sample_tokens(arrays)
+                tokens = self.tokens(arrays, example)
             with self.timer.part("decode"):
-                from motionscale.predict.frames import decode_rollouts
-
                 slot = int(np.flatnonzero(example.modeled.is_av)[0])
-                rollouts = decode_rollouts(tokens, arrays, self.predictor.tokenizer)[0, :, slot]
+                rollouts = decode_rollouts(tokens, arrays, self.tokenizer)[0, :, slot]
             with self.timer.part("select"):
                 here = world.state[world.ego, k]
                 choice = select_plan(rollouts, world.route, self.alpha, start=here[State.XY])
             self._plan = (k, here[State.XY].copy(), here[State.VELOCITY].copy(), rollouts[choice.index])
+            record = PlanRecord(k, rollouts.astype(np.float32), choice.index)
+            if k == world.start:
+                world.first_plan = record
             if world.record_plans:
-                world.plans.append(PlanRecord(k, rollouts.astype(np.float32), choice.index))
+                world.plans.append(record)
         plan_step, origin, velocity, points = self._plan
         xy, v = spline_states(origin, velocity, points, np.array([(k + 1 - plan_step) * STEP_SECONDS]))
         return state_from(world.state[world.ego, k], xy[0], v[0])
+
+
+class ModelPlanner(TokenPlanner):
+    """A trained model as the ego policy: it samples ``rollouts`` token plans for the AV's slot per
+    replan (:meth:`~motionscale.predict.ModelPredictor.sample_tokens`, seeded per scenario)."""
+
+    def __init__(self, model, config, *, rollouts: int, alpha: float, replan_every: int, name: str = "model",
+                 timer: Timer | None = None) -> None:
+        from motionscale.predict import ModelPredictor
+
+        # Seeded per scenario by prepare.
+        self.predictor = ModelPredictor(model, config, rollouts=rollouts)
+        super().__init__(config, self.predictor.tokenizer, alpha=alpha, replan_every=replan_every, name=name,
+                         timer=timer)
+
+    def prepare(self, world: World, seed: int) -> None:
+        """Forget the previous scenario's plan; seed sampling from ``seed`` and the scenario (so
+        scenarios do not depend on their order)."""
+        super().prepare(world, seed)
+        self.predictor.seed = scenario_seed(seed, world.log.scenario_id)
+        self.predictor.examples_drawn = 0
+
+    def tokens(self, arrays: dict, example) -> np.ndarray:
+        """``rollouts`` sampled token plans."""
+        return self.predictor.sample_tokens(arrays)
+
+
+class LogTokensPlanner(TokenPlanner):
+    """The execution-path oracle (``--planner log-tokens``): the logged AV future, tokenized from the
+    simulated ego's current state with the planner's tokenizer, executed through the learned
+    planner's path (:class:`TokenPlanner`). Where it fails and log replay does not, the fault is
+    the plumbing (tokens, frames, replanning, execution), not a model."""
+
+    def __init__(self, config, *, replan_every: int, name: str = "log-tokens", timer: Timer | None = None) -> None:
+        from motionscale.tokens.tokenizer import VerletTokenizer
+
+        super().__init__(config, VerletTokenizer(config.tokens), alpha=0.0, replan_every=replan_every, name=name,
+                         timer=timer)
+
+    def input_scene(self, world: World) -> Scene:
+        """The simulated scene with the ego's logged future after the current step (the targets)."""
+        k, ego = world.step, world.ego
+        state, valid = world.state.copy(), world.valid.copy()
+        logged = slice(k + 1, min(world.log.num_steps, state.shape[1]))
+        state[ego, logged] = world.log.tracks.state[ego, logged]
+        valid[ego, logged] = world.log.tracks.valid[ego, logged]
+        tracks = dataclasses.replace(world.scene.tracks, state=state, valid=valid)
+        return dataclasses.replace(world.scene, tracks=tracks)
+
+    def tokens(self, arrays: dict, example) -> np.ndarray:
+        """The example's target tokens: the log's future as the one plan."""
+        return example.modeled.tokens[None, None].astype(np.int64)
 
 
 class LogAgents(Stateless):
@@ -388,7 +459,9 @@ def run_scenario(log: Scene, planner: Planner, agents: Agents, settings: SimSett
         scenario_id=log.scenario_id, planner=planner.name, agents=agents.name, alpha=alpha,
         ego=world.state[world.ego, steps], others=world.state[others, steps], others_valid=world.valid[others, steps],
         others_ids=log.tracks.ids[others], logged_ego=logged, excused=world.excused[:, :world.step - world.start + 1],
-        route=world.route, features=log.map_features, rule=rule, end=end)
+        route=world.route, features=log.map_features, rule=rule, end=end,
+        kind=scenario_kind(world.log, world.route, world.end - world.start),
+        open_loop=open_loop_measures(world.log, world.first_plan))
     return outcome, world
 
 

@@ -177,6 +177,17 @@ def speed_scale(speed: np.ndarray, config: MotionMetricsConfig) -> np.ndarray:
     return scale_lower + (scale_upper - scale_lower) * fraction
 
 
+def misses(delta: np.ndarray, heading: np.ndarray, scale: np.ndarray, step: StepConfig) -> np.ndarray:
+    """The op's miss rule at ``step``: whether displacements ``delta [..., 2]`` (prediction minus
+    truth), split along and across the truth's ``heading [...]`` and divided by the
+    :func:`speed_scale` ``scale [...]``, exceed the step's longitudinal or lateral threshold."""
+    dx, dy = delta[..., 0], delta[..., 1]
+    # As the op: displacement divided by the speed scale against the float32 threshold.
+    longitudinal = np.abs(np.cos(heading) * dx + np.sin(heading) * dy) / scale
+    lateral = np.abs(-np.sin(heading) * dx + np.cos(heading) * dy) / scale
+    return (lateral > _f32(step.lateral_miss_threshold)) | (longitudinal > _f32(step.longitudinal_miss_threshold))
+
+
 def average_precision(scores: np.ndarray, true_positive: np.ndarray, num_ground_truth: int) -> float:
     """AP of samples ``(score, is true positive)`` against ``num_ground_truth`` positives.
 
@@ -378,13 +389,7 @@ class MotionMetricsAccumulator:
             self._fde.add(type_slot, s, joint_fde.min(axis=1), measured)
 
             heading = truth[..., ms, GT_HEADING][:, None]  # [P, 1, N]
-            dx, dy = delta[..., ms, 0], delta[..., ms, 1]
-            # As the op: displacement divided by the speed scale against the float32 threshold.
-            longitudinal = np.abs(np.cos(heading) * dx + np.sin(heading) * dy) / scale[:, None]
-            lateral = np.abs(-np.sin(heading) * dx + np.cos(heading) * dy) / scale[:, None]
-            object_miss = (lateral > _f32(step_cfg.lateral_miss_threshold)) | (
-                longitudinal > _f32(step_cfg.longitudinal_miss_threshold)
-            )
+            object_miss = misses(delta[..., ms, :], heading, scale[:, None], step_cfg)
             trajectory_miss = np.any(object_miss & object_mask[:, None], axis=-1)  # [P, K]
             self._miss.add(type_slot, s, trajectory_miss.all(axis=1).astype(np.float64), measured)
 

@@ -11,10 +11,12 @@ compute-optimal run of each budget), every step a call of the stage that does it
    (:func:`~motionscale.train.trainer.train` from the run's weights, as ``train --init``; the
    default budget is :func:`~motionscale.train.finetune.finetune_budget`'s study rule),
    ``finetune/<run id>/``;
-3. **calibrate** alpha per model on the first ``calibration`` closed-loop scenes
-   (:func:`~motionscale.closedloop.calibration.calibrate_alpha`, as ``sim calibrate``: the alpha
-   whose more/less-progress failure ratio is nearest a common target), ``calibrate/<run id>/``;
-4. **simulate** the next ``evaluation`` scenes with that alpha
+3. **calibrate** alpha per model on ``calibration`` closed-loop scenes mined for interest
+   (:func:`scene_sets`: standing starts, junction turns and lead vehicles first;
+   :func:`~motionscale.closedloop.calibration.calibrate_alpha`, as ``sim calibrate``: the alpha
+   whose more/less-progress failure ratio is nearest a common target, by bisection unless
+   ``alphas`` gives a grid), ``calibrate/<run id>/``;
+4. **simulate** the first ``evaluation`` of the other scenes with that alpha
    (:func:`~motionscale.closedloop.evaluation.simulate`, as ``sim run``), ``eval/<run id>/``;
 5. **fit** eta against pretraining compute C with a power law plus a constant, ``eta = a C^b +
    eta_inf`` (:func:`fit_eta`), each eta weighted by its Wilson interval.
@@ -23,9 +25,11 @@ The closed-loop scenes are ``--scenes`` (any source), or SUMO scenarios of the s
 preset made for the loop (:func:`~motionscale.synth.engine.generate_dataset`, ``scenes/``: 35 s
 segments, 30 s after the history, four per shard so ``--agents sumo`` can replay them, a seed
 apart from the study's training scenarios). What it writes in the folder's ``closedloop/``:
-``settings.json`` (the settings; other settings are refused in the same folder), ``table.csv``
-(one row per model: N, pretraining C, fine-tune FLOPs, alpha, scenarios, failed, eta and its
-interval, failures per kind, mean outcome metrics) and ``fits.json``. Every step resumes: a finished fine-tune, calibration or simulation is read, not
+``settings.json`` (the settings and the two scene sets by scenario id, ``calibration_ids`` and
+``evaluation_ids``; other settings are refused in the same folder), ``table.csv``
+(one row per model: N, pretraining C, fine-tune FLOPs, alpha with the calibration's more/less
+counts and ratio reached there, scenarios, failed, eta and its interval, failures per kind, mean
+outcome metrics) and ``fits.json``. Every step resumes: a finished fine-tune, calibration or simulation is read, not
 redone. ``study report`` reads them (:func:`report_section`).
 """
 
@@ -41,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from motionscale.closedloop.calibration import AlphaSearch
 from motionscale.closedloop.settings import SimSettings
 from motionscale.data.sources import SYNTH_MANIFEST_NAME
 from motionscale.errors import ConfigError
@@ -64,8 +69,18 @@ SCENE_SEED_OFFSET = 7919
 """Added to the study's synth seed for the closed-loop scenes, so they are not its training scenes."""
 FAILURE_COLUMNS = ("collision", "more_progress", "less_progress")
 METRIC_COLUMNS = ("progress", "logged_progress", "offroad", "kinematic_infeasible_fraction", "comfortable", "seconds")
-SECTIONS = {"closedloop": "which scenes calibrate and evaluate, the alphas and the fine-tune budget"}
+CALIBRATION_COLUMNS = ("calibration_more", "calibration_less", "calibration_ratio")
+"""The more/less-progress failures on the calibration scenes at the chosen alpha, and their ratio
+((more + 0.5) / (less + 0.5), the one calibrated to the target)."""
+SECTIONS = {"closedloop": "which scenes calibrate and evaluate, the alpha search and the fine-tune budget"}
 """The flag group of :class:`ClosedLoopSettings` in ``--help`` (its ``sim`` field has its own)."""
+
+
+def _search_setting(name: str):
+    """The field ``name`` of :class:`~motionscale.closedloop.calibration.AlphaSearch` (its
+    default and help: ``sim calibrate``'s flag) as a field of :class:`ClosedLoopSettings`."""
+    f = AlphaSearch.__dataclass_fields__[name]
+    return setting(f.default, f.metadata["help"], "closedloop")
 
 
 @dataclass(frozen=True)
@@ -80,11 +95,13 @@ class ClosedLoopSettings:
                                           "preset made for the loop in DIR/closedloop/scenes, 35 s each)",
                                       "closedloop", flag=False)
     synth_scenarios: int = setting(32, "scenes to make without --scenes", "closedloop")
-    calibration: int = setting(8, "the first scenes, for alpha", "closedloop")
-    evaluation: int = setting(24, "the scenes after them, for eta", "closedloop")
-    alphas: tuple[float, ...] = setting((0.0, 0.5, 1.0, 2.0), "alphas to calibrate over", "closedloop")
-    target: float = setting(1.0, "more/less-progress failure ratio every model's alpha is calibrated to",
-                            "closedloop")
+    calibration: int = setting(8, "scenes for alpha, mined for interest (standing starts, junction turns, lead "
+                                  "vehicles first)", "closedloop")
+    evaluation: int = setting(24, "scenes for eta: the first of the others, in order", "closedloop")
+    alphas: tuple[float, ...] = _search_setting("alphas")
+    alpha_max: float = _search_setting("alpha_max")
+    alpha_evaluations: int = _search_setting("alpha_evaluations")
+    target: float = _search_setting("target")
     sim: SimSettings = setting(SimSettings(), "the simulation settings", flag=False)
     selection: RunSelection = setting(RunSelection(), "which finished runs", flag=False)
 
@@ -94,11 +111,15 @@ class ClosedLoopSettings:
         for name in ("synth_scenarios", "calibration", "evaluation"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.alphas:
-            raise ConfigError("--alphas: give at least one alpha")
+        self.search  # refuses a search it cannot run, before any fine-tune
         if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
             raise ConfigError(f"--synth-scenarios {self.synth_scenarios} is fewer than --calibration "
                               f"{self.calibration} + --evaluation {self.evaluation}")
+
+    @property
+    def search(self) -> AlphaSearch:
+        """How each model's alpha is calibrated (the fields it shares with ``sim calibrate``)."""
+        return AlphaSearch(self.alphas, self.alpha_max, self.alpha_evaluations, self.target)
 
     def recorded(self, finetune_flops: float, scenes: list[str]) -> dict:
         """The settings as saved in ``settings.json``, flat (the budget and scenes resolved; the
@@ -127,6 +148,21 @@ def _scenes(spec, settings: ClosedLoopSettings, root: Path, quiet: bool) -> list
     return [str(scenes)]
 
 
+def scene_sets(scenes: list[str], settings: ClosedLoopSettings) -> tuple[list[str], list[str]]:
+    """The scenario ids of the calibration and evaluation scenes: ``settings.calibration`` mined
+    from the scenes of ``scenes`` by their kind over the simulated length
+    (:func:`~motionscale.closedloop.taxonomy.mine_scenes`), then the first
+    ``settings.evaluation`` of the others in order (fewer where the scenes run out) — disjoint."""
+    from motionscale.closedloop.taxonomy import classify_scenes, mine_scenes
+    from motionscale.data.sources import read_scenes
+
+    labelled = classify_scenes(read_scenes(scenes), settings.sim.steps)
+    mined = set(mine_scenes([kind for _, kind in labelled], settings.calibration))
+    calibration = [scenario for i, (scenario, _) in enumerate(labelled) if i in mined]
+    evaluation = [scenario for i, (scenario, _) in enumerate(labelled) if i not in mined][:settings.evaluation]
+    return calibration, evaluation
+
+
 def _finetune(chosen_run: ChosenRun, shards: Path, budget: float, planner: RunPaths, seed: int, threads: int,
               quiet: bool) -> RunPaths:
     """The run fine-tuned into a planner in the run folder ``planner`` (resumed if killed, kept if
@@ -147,29 +183,31 @@ def _finetune(chosen_run: ChosenRun, shards: Path, budget: float, planner: RunPa
     return planner
 
 
-def _calibrate(planner: Path, settings: ClosedLoopSettings, scenes: list[str], directory: Path, quiet: bool) -> dict:
-    """The alpha calibration of one planner on the calibration scenes: its calibration.json entry."""
+def _calibrate(planner: Path, settings: ClosedLoopSettings, scenes: list[str], scenario_ids: list[str],
+               directory: Path, quiet: bool) -> dict:
+    """The alpha calibration of one planner on the calibration scenes (``scenario_ids`` of
+    ``scenes``): its calibration.json entry."""
     from motionscale.closedloop.calibration import CALIBRATION_NAME, calibrate_alpha
     from motionscale.train.checkpoint import load_trained_model
 
     path = directory / CALIBRATION_NAME
     if not path.exists():
         calibrate_alpha([str(planner)], scenes, directory, settings.sim, load_model=load_trained_model,
-                        alphas=settings.alphas, target=settings.target, limit=settings.calibration,
-                        progress=not quiet)
+                        search=settings.search, scenario_ids=scenario_ids, progress=not quiet)
     return read_json(path, "the alpha calibration")["planners"][str(planner)]
 
 
-def _simulate(planner: Path, alpha: float, settings: ClosedLoopSettings, scenes: list[str], directory: Path,
-              quiet: bool) -> dict:
-    """The closed loop of one planner on the evaluation scenes at ``alpha``: its summary.json."""
+def _simulate(planner: Path, alpha: float, settings: ClosedLoopSettings, scenes: list[str], scenario_ids: list[str],
+              directory: Path, quiet: bool) -> dict:
+    """The closed loop of one planner on the evaluation scenes (``scenario_ids`` of ``scenes``) at
+    ``alpha``: its summary.json."""
     from motionscale.closedloop.evaluation import SUMMARY_NAME, simulate
     from motionscale.train.checkpoint import load_trained_model
 
     path = directory / SUMMARY_NAME
     if not path.exists():
         simulate(str(planner), scenes, directory, settings.sim, load_model=load_trained_model, alpha=alpha,
-                 offset=settings.calibration, limit=settings.evaluation, progress=not quiet)
+                 scenario_ids=scenario_ids, progress=not quiet)
     return read_json(path, "the closed-loop summary")
 
 
@@ -182,6 +220,7 @@ def table_row(chosen_run: ChosenRun, planner: RunPaths, calibration: dict, summa
             "params": chosen_run.params, "compute": chosen_run.compute, "budget": chosen_run.budget,
             "finetune_flops": trained.get("finetune_flops"),
             "finetune_loss_av": trained.get("val_loss_av"), "alpha": calibration["alpha"],
+            **{k: calibration[k.removeprefix("calibration_")] for k in CALIBRATION_COLUMNS},
             "scenarios": summary["scenarios"], "failed": summary["failed"], "eta": summary["eta"],
             "eta_low": low, "eta_high": high, **{k: summary["failures"][k] for k in FAILURE_COLUMNS},
             **{k: summary["metrics"].get(k) for k in METRIC_COLUMNS}, "finetune": str(planner.root)}
@@ -256,7 +295,9 @@ def run(folder: StudyFolder, settings: ClosedLoopSettings = ClosedLoopSettings()
     budget = settings.finetune_flops or finetune_budget(
         float(r.budget) for r in select_runs(folder, RunSelection(runs=("all",))))
     scenes = _scenes(spec, settings, root, quiet)
-    keep_settings(root / SETTINGS_JSON, settings.recorded(budget, scenes), "a closed-loop study",
+    calibration_ids, evaluation_ids = scene_sets(scenes, settings)
+    keep_settings(root / SETTINGS_JSON, {**settings.recorded(budget, scenes), "calibration_ids": calibration_ids,
+                                         "evaluation_ids": evaluation_ids}, "a closed-loop study",
                   f"give the same ones to resume, or remove {root} to start over")
     data = {r.data for r in chosen}
     if len(data) != 1:
@@ -271,9 +312,10 @@ def run(folder: StudyFolder, settings: ClosedLoopSettings = ClosedLoopSettings()
                   file=sys.stderr)
         planner = _finetune(chosen_run, shards, budget, RunPaths(root / FINETUNE_DIR / chosen_run.id),
                             settings.sim.seed, settings.sim.threads, quiet)
-        calibration = _calibrate(planner.root, settings, scenes, root / CALIBRATE_DIR / chosen_run.id, quiet)
-        summary = _simulate(planner.root, calibration["alpha"], settings, scenes, root / EVAL_DIR / chosen_run.id,
-                            quiet)
+        calibration = _calibrate(planner.root, settings, scenes, calibration_ids, root / CALIBRATE_DIR / chosen_run.id,
+                                 quiet)
+        summary = _simulate(planner.root, calibration["alpha"], settings, scenes, evaluation_ids,
+                            root / EVAL_DIR / chosen_run.id, quiet)
         rows.append(table_row(chosen_run, planner, calibration, summary))
     write_rows(root / TABLE_CSV, rows)
     fits = _fit_from_rows(rows)
@@ -334,17 +376,24 @@ def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, .
     figures_dir = Path(figures_dir)
     figures_dir.mkdir(parents=True, exist_ok=True)
     figures = tuple(_figure(rows, fits, figures_dir / f"closedloop_eta.{fmt}") for fmt in formats)
-    header = ["model", "run", "N", "pretraining C", "fine-tune FLOPs", "alpha", "scenarios", "failed", "eta (95%)",
-              "collision / more / less", "progress [m]", "logged progress [m]"]
+    header = ["model", "run", "N", "pretraining C", "fine-tune FLOPs", "alpha", "calibration more / less (ratio)",
+              "scenarios", "failed", "eta (95%)", "collision / more / less", "progress [m]", "logged progress [m]"]
+    # A table written before the calibration columns existed shows dashes there.
     body = [[html.escape(r["label"]), html.escape(r["run"]), cell(r["params"]), cell(r["compute"]),
-             cell(r["finetune_flops"]), cell(r["alpha"]), cell(r["scenarios"]), cell(r["failed"]),
+             cell(r["finetune_flops"]), cell(r["alpha"]),
+             f"{cell(r.get('calibration_more'))} / {cell(r.get('calibration_less'))} "
+             f"({cell(r.get('calibration_ratio'))})", cell(r["scenarios"]), cell(r["failed"]),
              f"{float(r['eta']):.2f} [{float(r['eta_low']):.2f}, {float(r['eta_high']):.2f}]",
              " / ".join(str(r[k]) for k in FAILURE_COLUMNS), cell(r["progress"]), cell(r["logged_progress"])]
             for r in rows]
+    search = ("a grid of alphas " + ",".join(f"{a:g}" for a in settings["alphas"]) if settings["alphas"] else
+              f"bisection on [0, {settings['alpha_max']:g}] in {settings['alpha_evaluations']} simulations")
     text = (f"<p>Each model fine-tuned into a route-conditioned planner on {float(settings['finetune_flops']):.3g} FLOPs "
             f"(the same for every size), alpha calibrated to a more/less-progress failure ratio of "
-            f"{settings['target']:g} on {settings['calibration']} scenes, then simulated on the next "
-            f"{settings['evaluation']} ({settings['seconds']:g} s, R = {settings['rollouts']}, a replan every "
+            f"{settings['target']:g} on {settings['calibration']} scenes mined for interest (standing starts, junction "
+            f"turns, lead vehicles first; {search}; the more / less counts and their ratio (more + 0.5) / (less + "
+            f"0.5) reached there in the table), then simulated on {settings['evaluation']} others ("
+            f"{settings['seconds']:g} s, R = {settings['rollouts']}, a replan every "
             f"{settings['replan_every']} steps, {html.escape(settings['agents'])} agents). eta is the share of failed "
             f"scenarios ({'an at-fault' if settings.get('collisions') == 'at-fault' else 'a'} collision, or progress "
             f"significantly off the logged driver's). "
