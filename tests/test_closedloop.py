@@ -496,3 +496,28 @@ def test_sumo_agents_replay_the_log_and_react(tmp_path):
     expert, _ = run_scenario(scene, SumoPlanner(), agents, cfg)
     assert expert.progress == pytest.approx(log.logged_progress, abs=0.5)
     agents.close()
+
+
+def test_auto_agents_are_sumo_for_a_synth_folder_and_log_for_logged_scenes(tmp_path, womd_scenario_path):
+    from motionscale.closedloop.evaluation import recorded_settings, resolve_agents
+
+    (tmp_path / "manifest.json").write_text(json.dumps({"settings": {"format": "not-synth"}}))
+    assert SimSettings().agents == "auto"
+    assert resolve_agents("auto", [womd_scenario_path]) == "log"
+    assert resolve_agents("auto", [str(tmp_path)]) == "log"  # a manifest of another kind
+    assert resolve_agents("model:RUN", [womd_scenario_path]) == "model:RUN"
+    assert recorded_settings("log", [womd_scenario_path], SimSettings(), 0.0, 0, None)["agents"] == "log"
+
+
+def test_auto_agents_replay_sumo_on_synth_scenes(tmp_path):
+    pytest.importorskip("libsumo")
+    from motionscale.closedloop.evaluation import make_agents, resolve_agents
+    from motionscale.closedloop.sumo import SumoAgents
+    from motionscale.synth.engine import SynthConfig, generate_dataset
+
+    generate_dataset(SynthConfig(scenarios=1, seed=3, segment_seconds=4.0, shard_size=1, preset="city"), tmp_path,
+                     show_progress=False)
+    assert resolve_agents("auto", [str(tmp_path)]) == "sumo"
+    agents, _ = make_agents("auto", [str(tmp_path)], load_model=None)
+    assert isinstance(agents, SumoAgents)
+    agents.close()

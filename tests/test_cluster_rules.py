@@ -262,7 +262,8 @@ def test_forward_and_decode_steps_copy_no_host_tensor():
         with torch.no_grad(), _HostTensors() as seen:
             model(scene, agents, tokens)
         assert seen.ops == [], encoding
-        # start_decode reads one flag to the host per sampling call (meta has no values: say all valid)
+        # start_decode reads two flags to the host per sampling call: every agent valid, every scene key valid
+        # (meta has no values: say all valid)
         with torch.no_grad(), mock.patch.object(torch.Tensor, "__bool__", lambda self: True):
             state = model.start_decode(model.encode(scene), agents, 3)
         # torch.tensor(values, device=...) copies from the host without passing the dispatcher

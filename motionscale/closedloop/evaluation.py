@@ -39,6 +39,8 @@ ORACLE = "log-tokens"
 CSV_NAME = "scenarios.csv"
 SETTINGS_NAME = "settings.json"
 SUMMARY_NAME = "summary.json"
+AUTO_AGENTS = "auto"
+"""The default ``--agents``: reactive SUMO traffic for `data synth` scenes, log playback elsewhere."""
 
 
 def _read_rows(path: Path) -> list[ScenarioOutcome]:
@@ -156,10 +158,24 @@ def make_planner(name: str, settings: SimSettings, alpha: float, load_model: Mod
     return planner, examples.future_span + 1
 
 
+def resolve_agents(spec: str, data: Sequence[str]) -> str:
+    """The agents ``spec`` names for the scenes ``data``: ``auto`` (the default) is ``sumo``
+    (reactive SUMO traffic) where ``data`` is one `data synth` folder, whose runs can be replayed,
+    and ``log`` (playback) elsewhere; any other spec is itself."""
+    if spec != AUTO_AGENTS:
+        return spec
+    from motionscale.data.sources import synth_manifest
+
+    return "sumo" if len(data) == 1 and synth_manifest(data[0]) is not None else "log"
+
+
 def make_agents(spec: str, data: Sequence[str], load_model: ModelLoader) -> tuple[Agents, int]:
-    """The agents of ``spec`` (``log``, ``sumo`` replaying the `data synth` folder ``data``, or
-    ``model:RUN`` loaded by ``load_model``) and the padding their examples need."""
+    """The agents of ``spec`` (``auto`` as :func:`resolve_agents` reads it, ``log``, ``sumo``
+    replaying the `data synth` folder ``data``, or ``model:RUN`` loaded by ``load_model``) and the
+    padding their examples need."""
     from motionscale.closedloop.simulator import LogAgents
+
+    spec = resolve_agents(spec, data)
 
     if spec == "log":
         return LogAgents(), 1
@@ -174,7 +190,7 @@ def make_agents(spec: str, data: Sequence[str], load_model: ModelLoader) -> tupl
 
         model, examples = load_model(spec.removeprefix("model:"))
         return ModelAgents(model, examples, name=spec), examples.future_span + 1
-    raise ConfigError(f"--agents must be log, sumo or model:RUN, got {spec!r}")
+    raise ConfigError(f"--agents must be auto, log, sumo or model:RUN, got {spec!r}")
 
 
 def _chosen(scenes: Iterable[Scene], scenario_ids: Sequence[str], data: Sequence[str]) -> Iterator[Scene]:
@@ -208,7 +224,7 @@ def recorded_settings(planner: str, data: Sequence[str], settings: SimSettings, 
                       limit: int | None, scenario_ids: Sequence[str] | None = None) -> dict:
     """What a ``sim run`` folder's settings.json records: what its results depend on."""
     sim = settings.recorded()
-    return {"planner": planner, "agents": sim["agents"], "data": [str(p) for p in data], "offset": offset,
+    return {"planner": planner, "agents": resolve_agents(sim["agents"], data), "data": [str(p) for p in data], "offset": offset,
             "limit": limit, "scenario_ids": None if scenario_ids is None else list(scenario_ids),
             "rollouts": sim["rollouts"], "replan_every": sim["replan_every"],
             "seconds": sim["seconds"], "alpha": alpha, "seed": sim["seed"], "relative": sim["relative"],
@@ -236,7 +252,7 @@ def simulate(planner: str, data: Sequence[str], out: str | Path, settings: SimSe
 
     out = check_output_dir(out, "--out")
     ego, pad_planner = make_planner(planner, settings, alpha, load_model)
-    if planner == "sumo" and settings.agents != "sumo":
+    if planner == "sumo" and resolve_agents(settings.agents, data) != "sumo":
         raise ConfigError("--planner sumo needs --agents sumo (SUMO drives that ego)")
     agents, pad_agents = make_agents(settings.agents, data, load_model)
     pictures: list[Path] = []

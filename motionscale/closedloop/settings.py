@@ -2,7 +2,8 @@
 
 :class:`SimSettings` holds what every closed-loop simulation is run with: the other agents, the
 ego model's sampling and replanning, the simulated length, the seed, the failure rule and the
-threads. Its defaults are the report's setting (R = 128 rollouts, a replan every 0.1 s, 30 s);
+threads. Its defaults are the report's setting (R = 128 rollouts, a replan every 0.1 s, 30 s, reactive
+agents where the scenes' simulator is at hand: SUMO for `data synth` scenes, log playback elsewhere);
 its fields make the flags of each command (:func:`motionscale.cliargs.add_settings_arguments`).
 """
 
@@ -23,10 +24,12 @@ SECTIONS = {SECTION: "how every scene is simulated and judged (docs/closedloop.m
 class SimSettings:
     """How scenes are simulated: agents, ego sampling and replanning, length, seed, failure rule."""
 
-    agents: str = setting("log", "the other agents: log (playback), sumo (reactive SUMO traffic: the scenes must be "
-                                 "a `data synth` folder; synthesise it with --segment-seconds 35 or more and "
-                                 "--shard-size 4, docs/closedloop.md), model:RUN (learned sim agents from a "
-                                 "multi-agent run, replanning at 2 Hz)", SECTION)
+    agents: str = setting("auto", "the other agents: auto (the default: sumo for the scenes of one `data synth` "
+                                  "folder, log elsewhere), log (playback), sumo (reactive SUMO traffic: the scenes "
+                                  "must be a `data synth` folder; synthesise it with --segment-seconds 35 or more "
+                                  "and --shard-size 4, docs/closedloop.md), model:RUN (learned sim agents from a "
+                                  "multi-agent run, replanning at 2 Hz; the agents it does not model play their log)",
+                          SECTION)
     rollouts: int = setting(128, "ego rollouts R sampled per replan", SECTION)
     replan_every: int = setting(1, "simulated 0.1 s steps between ego replans (1: every step, as the report)",
                                 SECTION)

@@ -101,15 +101,27 @@ class DecoderBlock(nn.Module):
         self.norm_ffn = nn.LayerNorm(cfg.width)
         self.ffn = FeedForward(cfg.width, cfg.dropout)
 
-    def forward(self, x: Tensor, self_k: Tensor, self_v: Tensor, self_mask: Tensor,
-                cross_k: Tensor, cross_v: Tensor, cross_mask: Tensor, rollouts: int = 1) -> Tensor:
-        """One block given the self-attention keys/values (all positions visible to ``x``).
+    def forward(self, x: Tensor, self_mask: Tensor | None, cross_k: Tensor, cross_v: Tensor,
+                cross_mask: Tensor | None, rollouts: int = 1,
+                cache: tuple[Tensor, Tensor, int] | None = None) -> Tensor:
+        """One block; ``x`` attends to itself, or with ``cache = (keys, values, start)`` of an
+        incremental decode, its keys/values are written into the buffers at positions ``start``
+        onwards and ``x`` attends to every position before their end. Masks: True = may attend,
+        ``None`` = every key.
 
         With ``rollouts = R > 1``, ``x`` holds ``B * R`` sequences (R rollouts per example, in
         order) and the cross-attention keys/values hold B: the R rollouts' queries attend to
         their example's scene together, so the scene keys are stored and read once per example.
         """
-        x = x + self.self_attn.attend(self.norm_self(x), self_k, self_v, self_mask)
+        h = self.norm_self(x)
+        k, v = self.self_attn.project_key_value(h)
+        if cache is not None:
+            keys, values, start = cache
+            end = start + x.shape[1]
+            keys[:, :, start:end] = k
+            values[:, :, start:end] = v
+            k, v = keys[:, :, :end], values[:, :, :end]
+        x = x + self.self_attn.attend(h, k, v, self_mask)
         queries = self.norm_cross(x)
         if rollouts > 1:
             b_r, length, d = queries.shape
@@ -167,13 +179,15 @@ class DecodeState:
     K/V ``[B, ...]`` shared by the R rollouts of each example, and the per-agent part of the
     decoder inputs ``[B * R, M, d]`` (bound agent, type, AV flag), fixed over the steps.
     ``agents_all_valid``: every slot of the batch holds an agent, so the staircase mask of a
-    decode step (which then allows every cached position) is skipped."""
+    decode step (which then allows every cached position) is skipped; likewise ``cross_mask``
+    is ``None`` when every scene token of the batch is valid (an all-true mask only adds zeros
+    to the scores: the same logits without it, for less work per step)."""
 
     self_k: list[Tensor]
     self_v: list[Tensor]
     cross_k: list[Tensor]
     cross_v: list[Tensor]
-    cross_mask: Tensor
+    cross_mask: Tensor | None
     agent_inputs: Tensor
     agent_valid: Tensor
     agents_all_valid: bool
@@ -361,9 +375,8 @@ class MotionLM(nn.Module):
         self_mask = staircase_mask(agents.valid.bool(), steps, t)
         cross_mask = enc.valid[:, None, None, :]
         for block in self.decoder:
-            k, v = block.self_attn.project_key_value(block.norm_self(x))
             ck, cv = block.cross_attn.project_key_value(enc.tokens)
-            x = block(x, k, v, self_mask, ck, cv, cross_mask)
+            x = block(x, self_mask, ck, cv, cross_mask)
         logits = self.head(self.decoder_norm(x))
         return logits.view(b, t, m, -1).transpose(1, 2)
 
@@ -390,7 +403,7 @@ class MotionLM(nn.Module):
             self_k=[enc.tokens.new_empty(shape, dtype=dtype) for _ in self.decoder],
             self_v=[enc.tokens.new_empty(shape, dtype=dtype) for _ in self.decoder],
             cross_k=cross_k, cross_v=cross_v,
-            cross_mask=enc.valid[:, None, None, :],
+            cross_mask=None if bool(enc.valid.all()) else enc.valid[:, None, None, :],
             agent_inputs=self.agent_inputs(enc, agents).repeat_interleave(rollouts, dim=0),
             agent_valid=agent_valid.repeat_interleave(rollouts, dim=0),
             agents_all_valid=bool(agent_valid.all()),
@@ -410,13 +423,9 @@ class MotionLM(nn.Module):
             prev_tokens = torch.full((b, m), self.start_token, dtype=torch.long, device=state.agent_inputs.device)
         steps = self.step_index[t:t + 1]
         x = self.embed_inputs(prev_tokens[:, :, None], steps, state.agent_inputs)
-        end = (t + 1) * m
         self_mask = None if state.agents_all_valid else staircase_mask(state.agent_valid, steps, t + 1)
         for i, block in enumerate(self.decoder):
-            k, v = block.self_attn.project_key_value(block.norm_self(x))
-            state.self_k[i][:, :, t * m:end] = k
-            state.self_v[i][:, :, t * m:end] = v
-            x = block(x, state.self_k[i][:, :, :end], state.self_v[i][:, :, :end], self_mask,
-                      state.cross_k[i], state.cross_v[i], state.cross_mask, state.rollouts)
+            x = block(x, self_mask, state.cross_k[i], state.cross_v[i], state.cross_mask, state.rollouts,
+                      cache=(state.self_k[i], state.self_v[i], t * m))
         state.step += 1
         return self.head(self.decoder_norm(x))

@@ -9,6 +9,8 @@ rounding of a boundary of the distribution.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,19 +71,28 @@ def _nucleus_token_cpu(probs: np.ndarray, top_p: float, uniform: np.ndarray) -> 
     ``torch.sort`` always computes the permutation, and at V = 169 that costs ~18x numpy's
     values-only sort; so the probabilities are sorted alone, the CDF is inverted on them, and the
     token is the one holding the sampled probability (the lowest index among exact ties, where a
-    sort's order is arbitrary anyway)."""
+    sort's order is arbitrary anyway). One cumulative sum serves both the nucleus and its CDF:
+    summed in order over descending probabilities, the mass before each token never decreases
+    (rounding is monotone), so the nucleus is the first ``size`` tokens, and its CDF is the
+    cumulative mass up to its last token: the very float32 sums that a second cumulative sum over
+    the kept tokens gives."""
     ranked = np.sort(probs, axis=-1)[:, ::-1]
-    kept = np.where(np.cumsum(ranked, axis=-1) - ranked < top_p, ranked, 0.0).astype(probs.dtype)
-    cdf = np.cumsum(kept, axis=-1)
-    index = np.minimum((cdf <= uniform[:, None] * cdf[:, -1:]).sum(axis=-1), probs.shape[-1] - 1)
-    value = ranked[np.arange(probs.shape[0]), index]
+    mass = np.cumsum(ranked, axis=-1)
+    size = (mass - ranked < top_p).sum(axis=-1)
+    rows = np.arange(probs.shape[0])
+    total = mass[rows, size - 1]
+    # uniform < 1 puts the index inside the nucleus; the clamp only guards uniform = 1
+    index = np.minimum((mass <= (uniform * total)[:, None]).sum(axis=-1), size - 1)
+    value = ranked[rows, index]
     return np.argmax(probs == value[:, None], axis=-1)
 
 
 def _nucleus_token_torch(probs: Tensor, top_p: float, uniform: Tensor) -> Tensor:
-    """:func:`_nucleus_token_cpu` in torch, step for step, on any device (no host sync): sorted
-    probabilities, the nucleus (a token stays when the mass before it is below ``top_p``), the
-    inverted CDF of the kept ones, and the lowest token index holding the sampled probability."""
+    """The rule of :func:`_nucleus_token_cpu` in torch, on any device (no host sync), as defined:
+    sorted probabilities, the nucleus (a token stays when the mass before it is below ``top_p``),
+    the inverted CDF of the kept ones by a second cumulative sum (torch's sums are not ordered
+    float32 sums, which the CPU path's one-sum shortcut relies on), and the lowest token index
+    holding the sampled probability."""
     ranked = probs.sort(dim=-1, descending=True).values
     kept = torch.where(ranked.cumsum(dim=-1) - ranked < top_p, ranked, 0.0)
     cdf = kept.cumsum(dim=-1)
@@ -125,26 +136,33 @@ def sample_rollouts(
     """
     if rollouts < 1:
         raise ConfigError(f"rollouts must be >= 1, got {rollouts}")
-    was_training = model.training
-    model.eval()  # no dropout while sampling; the caller's mode is restored below
-    try:
+    with _evaluating(model):
         tokens, total = _sample(model, encoding if encoding is not None else model.encode(scene), agents, rollouts, cfg, generator,
                                 log_likelihood)
-        return (tokens, total) if log_likelihood else tokens
-    finally:
-        model.train(was_training)
+    return (tokens, total) if log_likelihood else tokens
 
 
 @torch.no_grad()
 def encode_scene(model: MotionLM, scene: SceneInputs) -> SceneEncoding:
     """The scene's encoding as :func:`sample_rollouts` makes it (eval mode, no autograd; the
     model's mode restored), to pass to several calls on the same scenes."""
-    was_training = model.training
-    model.eval()
-    try:
+    with _evaluating(model):
         return model.encode(scene)
+
+
+@contextmanager
+def _evaluating(model: MotionLM) -> Iterator[None]:
+    """``model`` without dropout inside: its modules in training mode switched to eval, and back
+    after. A model already in eval mode (a planner, every replan) is left as it is: a scan of its
+    modules costs ~8x less than ``eval()`` and ``train()``, which set every module's mode."""
+    training = [module for module in model.modules() if module.training]
+    for module in training:
+        module.training = False
+    try:
+        yield
     finally:
-        model.train(was_training)
+        for module in training:
+            module.training = True
 
 
 def _sample(model: MotionLM, encoding: SceneEncoding, agents: ModeledInputs, rollouts: int, cfg: SamplingConfig,
