@@ -112,6 +112,11 @@ def _run(args: argparse.Namespace) -> int:
                                    progress=not args.quiet)
         _print_transfer(transferred)
         failed += transferred.failed
+    if spec.closedloop.enabled and not failed:
+        from motionscale.study.analyses import closedloop
+
+        _print_closedloop(closedloop.run(folder, closedloop.ClosedLoopSettings.from_spec(spec.closedloop),
+                                         progress=not args.quiet))
     if args.report:
         from motionscale.study.report import write_report
 
@@ -144,15 +149,16 @@ def _selects_runs(cls: type) -> bool:
     return any(f.name == "selection" for f in dataclasses.fields(cls))
 
 
-def _settings(cls: type, args: argparse.Namespace, **nested):
+def _settings(cls: type, args: argparse.Namespace, make=None, **nested):
     """The settings ``cls`` of an analysis from its flags, its run selection (when it has one) from
-    ``--runs`` / ``--sizes``, and its other nested settings given in ``nested``."""
+    ``--runs`` / ``--sizes``, and its other nested settings given in ``nested``; built by ``make``
+    (default ``cls``) from them."""
     from motionscale.settings import overrides
     from motionscale.study.analyses.selection import RunSelection
 
     if _selects_runs(cls):
         nested["selection"] = RunSelection(**overrides(RunSelection, vars(args)))
-    return cls(**{**overrides(cls, vars(args)), **nested})
+    return (make or cls)(**{**overrides(cls, vars(args)), **nested})
 
 
 def _transfer(args: argparse.Namespace) -> int:
@@ -225,19 +231,30 @@ def _ablations(args: argparse.Namespace) -> int:
 
 
 def _closedloop(args: argparse.Namespace) -> int:
+    import functools
+
     from motionscale.closedloop.settings import SimSettings
     from motionscale.settings import overrides
     from motionscale.study.analyses import closedloop
 
-    settings = _settings(closedloop.ClosedLoopSettings, args, scenes=tuple(args.scenes or ()),
-                         sim=SimSettings(**overrides(SimSettings, vars(args))))
-    result = closedloop.run(_study_folder(args), settings, progress=not args.quiet)
+    folder = _study_folder(args)
+    # The study's [closedloop] section gives the defaults, the flags override them.
+    from_spec = functools.partial(closedloop.ClosedLoopSettings.from_spec, folder.spec().closedloop)
+    given = {**overrides(SimSettings, vars(args)), **({"scenes": tuple(args.scenes)} if args.scenes else {})}
+    _print_closedloop(closedloop.run(folder, _settings(closedloop.ClosedLoopSettings, args, make=from_spec, **given),
+                                     progress=not args.quiet))
+    return 0
+
+
+def _print_closedloop(result) -> None:
+    """Each model's alpha and eta, the fit's headline and the outputs (a ``ClosedLoopResult``)."""
+    from motionscale.study.analyses.closedloop import headline
+
     for row in result.rows:
         print(f"{row['label']} (C = {float(row['compute']):.3g}): alpha {row['alpha']:g}, {row['failed']} of "
               f"{row['scenarios']} failed, eta {row['eta']:.3f} [{row['eta_low']:.3f}, {row['eta_high']:.3f}]")
-    print(closedloop.headline(result.fits))
+    print(headline(result.fits))
     print(f"table {result.table}; fits {result.fits_json}")
-    return 0
 
 
 def add_analysis_arguments(parser: argparse.ArgumentParser, cls: type, sections: dict[str, str] | None = None) -> None:
@@ -361,10 +378,11 @@ def register(subparsers) -> None:
         ("closedloop", "closed-loop planning of chosen runs: fine-tune, calibrate alpha, eta vs pretraining compute",
          "Fine-tune chosen finished runs of a study into route-conditioned planners on one FLOP budget "
          "(train --init on the study's scenarios prepared with --planner), calibrate each one's alpha on "
-         "the first closed-loop scenes (sim calibrate), simulate the next ones (sim run) and fit eta "
+         "closed-loop scenes mined for interest (sim calibrate), simulate others (sim run) and fit eta "
          "against pretraining compute with a power law plus a constant. Writes DIR/closedloop/ "
          "(table.csv, fits.json) for the report section; resumable. Runs: the compute-optimal one of each "
-         "budget unless --runs or --sizes. See docs/closedloop.md.",
+         "budget unless --runs or --sizes. Defaults: the study spec's [closedloop] section where it has one "
+         "(`study run` does it too when the section has enabled = true). See docs/closedloop.md.",
          add_closedloop_arguments, _closedloop),
     )
     for name, help_text, description, add_arguments, func in commands:

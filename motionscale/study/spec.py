@@ -14,7 +14,9 @@ Sections (every field optional, defaults below; an unknown section or field is r
 - ``[evaluation]``: validation loss (always, per agent group) and the open-loop metrics of chosen runs;
 - ``[seeds]``: every run is repeated once per seed;
 - ``[execution]``: executor, threads per run, slurm settings;
-- ``[transfer]``: the cross-agent transfer analysis (``study transfer``; report §8).
+- ``[transfer]``: the cross-agent transfer analysis (``study transfer``; report §8);
+- ``[closedloop]``: the closed-loop scaling analysis (``study closedloop``; report §5.2), written
+  only where given.
 
 A section's values may also be given as ``preset = "cpu-mini"`` at the top, the file's tables then
 overriding the preset field by field.
@@ -30,8 +32,11 @@ import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
+from motionscale.closedloop.calibration import AlphaSearch
+from motionscale.closedloop.settings import SimSettings
 from motionscale.errors import ConfigError
 from motionscale.train.config import TrainConfig
 
@@ -280,9 +285,70 @@ class TransferSpec:
     """Iso-loss levels, evenly spaced over the AV-loss range both variants reach."""
 
 
+@dataclass(frozen=True)
+class ClosedLoopSpec:
+    """Closed-loop scaling (report §5.2, docs/closedloop.md): the chosen runs fine-tuned into
+    planners, alpha calibrated on ``calibration`` scenes mined for interest, eta measured on
+    ``evaluation`` others and fitted against pretraining compute. The study's own settings are
+    defined here (``study closedloop``'s flags take their defaults from them); the alpha search's
+    defaults are :class:`~motionscale.closedloop.calibration.AlphaSearch`'s and the simulation's
+    :class:`~motionscale.closedloop.settings.SimSettings`' (the report's setting)."""
+
+    enabled: bool = False
+    """``study run`` also runs the analysis (``study closedloop DIR`` runs it either way)."""
+    scenes: tuple[str, ...] = ()
+    """Closed-loop scenes, any source; empty: SUMO scenes of the study's synth preset made for the loop."""
+    synth_scenarios: int = 80
+    """Scenes made when ``scenes`` is empty: enough for both sets."""
+    calibration: int = 32
+    """Scenes for alpha, mined for interest (standing starts, junction turns, lead vehicles first)."""
+    evaluation: int = 48
+    """Scenes for eta: the first of the others, in order."""
+    finetune_flops: float = 0.0
+    """Fine-tune budget of every model (0: a tenth of the study's smallest budget)."""
+    alphas: tuple[float, ...] = AlphaSearch.alphas
+    alpha_max: float = AlphaSearch.alpha_max
+    alpha_evaluations: int = AlphaSearch.alpha_evaluations
+    target: float = AlphaSearch.target
+    agents: str = SimSettings.agents
+    rollouts: int = SimSettings.rollouts
+    replan_every: int = SimSettings.replan_every
+    seconds: float = SimSettings.seconds
+    seed: int = SimSettings.seed
+    relative: float = SimSettings.relative
+    margin: float = SimSettings.margin
+    collisions: str = SimSettings.collisions
+
+    def check(self, name: Callable[[str], str]) -> None:
+        """Refuse a value out of range, naming its field as ``name(field)`` (the spec's
+        ``closedloop.FIELD``, ``study closedloop``'s ``--flag``): the scene counts and budget here,
+        each search and simulation field by its own class, the others at their defaults, so the
+        error is that field's."""
+        for count in ("synth_scenarios", "calibration", "evaluation"):
+            if getattr(self, count) < 1:
+                raise ConfigError(f"{name(count)} must be >= 1, got {getattr(self, count)}")
+        if self.finetune_flops < 0:
+            raise ConfigError(f"{name('finetune_flops')} must be >= 0 (0: a tenth of the study's smallest budget), "
+                              f"got {self.finetune_flops}")
+        if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
+            raise ConfigError(f"{name('synth_scenarios')} {self.synth_scenarios} is fewer than {name('calibration')} "
+                              f"{self.calibration} + {name('evaluation')} {self.evaluation}")
+        for cls in (AlphaSearch, SimSettings):
+            for f in dataclasses.fields(cls):
+                if f.name not in self.__dataclass_fields__:
+                    continue
+                try:
+                    cls(**{f.name: getattr(self, f.name)})
+                except ConfigError as exc:
+                    flag, text = "--" + f.name.replace("_", "-"), str(exc)
+                    raise ConfigError(text.replace(flag, name(f.name)) if flag in text else
+                                      f"{name(f.name)}: {text}") from None
+
+
 SECTIONS: dict[str, type] = {
     "data": DataSpec, "grid": GridSpec, "budgets": BudgetsSpec, "window": WindowSpec, "recipe": RecipeSpec,
     "evaluation": EvaluationSpec, "seeds": SeedsSpec, "execution": ExecutionSpec, "transfer": TransferSpec,
+    "closedloop": ClosedLoopSpec,
 }
 
 
@@ -301,12 +367,18 @@ class StudySpec:
     seeds: SeedsSpec = field(default_factory=SeedsSpec)
     execution: ExecutionSpec = field(default_factory=ExecutionSpec)
     transfer: TransferSpec = field(default_factory=TransferSpec)
+    closedloop: ClosedLoopSpec = field(default_factory=ClosedLoopSpec)
 
     def to_dict(self) -> dict[str, Any]:
-        """Every field, sections as tables (JSON-ready)."""
+        """Every field, sections as tables (JSON-ready); ``[closedloop]`` only with the fields that
+        differ from their defaults, and only where one does, so a spec without it keeps its text
+        and digest."""
         values = dataclasses.asdict(self)
         for section in ("grid", "recipe", "evaluation", "execution"):
             values[section] = getattr(self, section).to_dict()
+        values["closedloop"] = _table(self.closedloop, ())
+        if not values["closedloop"]:
+            del values["closedloop"]
         return json.loads(json.dumps(values))
 
     def to_toml(self) -> str:
@@ -487,6 +559,13 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
     if spec.transfer.enabled and len(b.flops) < MIN_TRANSFER_BUDGETS:
         raise bad("transfer.enabled", f"needs at least {MIN_TRANSFER_BUDGETS} budgets (a power law with a constant "
                                       f"through each variant's compute-optimal runs), budgets.flops has {len(b.flops)}")
+    try:
+        spec.closedloop.check(lambda name: f"closedloop.{name}")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    if spec.closedloop.enabled and (d.shards or d.sources) and not spec.closedloop.scenes:
+        raise bad("closedloop.scenes", "must be given with closedloop.enabled: this study's data are not synthesised "
+                                       "(scenario files or folders of any source)")
     return spec
 
 

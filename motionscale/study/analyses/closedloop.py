@@ -55,6 +55,7 @@ from motionscale.study.analyses.rows import read_rows, write_rows
 from motionscale.study.analyses.selection import ChosenRun, RunSelection, select_runs
 from motionscale.study.folder import StudyFolder
 from motionscale.study.page import ReportSection, cell, table_html
+from motionscale.study.spec import ClosedLoopSpec
 from motionscale.train.run_paths import RunPaths
 
 TABLE_CSV = "table.csv"
@@ -89,15 +90,17 @@ class ClosedLoopSettings:
     in ``sim``, the settings every closed-loop simulation shares (their defaults are the report's
     setting: R = 128 rollouts, a replan every 0.1 s, 30 s)."""
 
-    finetune_flops: float | None = setting(None, "fine-tune budget of every model (default: a tenth of the "
-                                                 "study's smallest budget)", "closedloop")
-    scenes: tuple[str, ...] = setting((), "closed-loop scenes, any source (default: SUMO scenes of the study's "
-                                          "preset made for the loop in DIR/closedloop/scenes, 35 s each)",
+    finetune_flops: float = setting(ClosedLoopSpec.finetune_flops, "fine-tune budget of every model (0: a tenth "
+                                                                   "of the study's smallest budget)", "closedloop")
+    scenes: tuple[str, ...] = setting(ClosedLoopSpec.scenes, "closed-loop scenes, any source (default: SUMO scenes of "
+                                                             "the study's preset made for the loop in "
+                                                             "DIR/closedloop/scenes, 35 s each)",
                                       "closedloop", flag=False)
-    synth_scenarios: int = setting(32, "scenes to make without --scenes", "closedloop")
-    calibration: int = setting(8, "scenes for alpha, mined for interest (standing starts, junction turns, lead "
-                                  "vehicles first)", "closedloop")
-    evaluation: int = setting(24, "scenes for eta: the first of the others, in order", "closedloop")
+    synth_scenarios: int = setting(ClosedLoopSpec.synth_scenarios, "scenes to make without --scenes", "closedloop")
+    calibration: int = setting(ClosedLoopSpec.calibration, "scenes for alpha, mined for interest (standing starts, "
+                                                           "junction turns, lead vehicles first)", "closedloop")
+    evaluation: int = setting(ClosedLoopSpec.evaluation, "scenes for eta: the first of the others, in order",
+                              "closedloop")
     alphas: tuple[float, ...] = _search_setting("alphas")
     alpha_max: float = _search_setting("alpha_max")
     alpha_evaluations: int = _search_setting("alpha_evaluations")
@@ -106,15 +109,20 @@ class ClosedLoopSettings:
     selection: RunSelection = setting(RunSelection(), "which finished runs", flag=False)
 
     def __post_init__(self) -> None:
-        if self.finetune_flops is not None and not self.finetune_flops > 0:
-            raise ConfigError(f"--finetune-flops must be > 0, got {self.finetune_flops}")
-        for name in ("synth_scenarios", "calibration", "evaluation"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        self.search  # refuses a search it cannot run, before any fine-tune
-        if self.synth_scenarios < self.calibration + self.evaluation and not self.scenes:
-            raise ConfigError(f"--synth-scenarios {self.synth_scenarios} is fewer than --calibration "
-                              f"{self.calibration} + --evaluation {self.evaluation}")
+        # The spec section's checks, by flag name: a search it cannot run is refused before any fine-tune.
+        ClosedLoopSpec(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                          if f.name not in ("sim", "selection")}).check(lambda name: "--" + name.replace("_", "-"))
+
+    @classmethod
+    def from_spec(cls, section: ClosedLoopSpec, **given) -> ClosedLoopSettings:
+        """The settings of a study's ``[closedloop]`` section, the values in ``given`` (fields of
+        this class or of :class:`~motionscale.closedloop.settings.SimSettings`, by name: the flags
+        of ``study closedloop``) overriding it."""
+        values = {f.name: getattr(section, f.name) for f in dataclasses.fields(section) if f.name != "enabled"}
+        values.update(given)
+        simulation = {f.name for f in dataclasses.fields(SimSettings)}
+        return cls(sim=SimSettings(**{k: v for k, v in values.items() if k in simulation}),
+                   **{k: v for k, v in values.items() if k not in simulation})
 
     @property
     def search(self) -> AlphaSearch:
