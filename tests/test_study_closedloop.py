@@ -227,8 +227,13 @@ def test_a_rerun_redoes_nothing_and_other_settings_are_refused(chain, capsys):
     root = StudyFolder(chain).closedloop
     stamps = {p: p.stat().st_mtime_ns for p in root.glob("*/*/summary.json")}
     assert len(stamps) == 6  # three fine-tunes, three evaluations
+    capsys.readouterr()
     assert main(["study", "closedloop", str(chain), "--runs", "all", *CHAIN]) == 0
     assert {p: p.stat().st_mtime_ns for p in root.glob("*/*/summary.json")} == stamps
+    printed = capsys.readouterr().out
+    for row in _rows(root / TABLE_CSV):  # each model's line says what its calibration reached
+        assert (f"alpha {float(row['alpha']):g} (calibration more / less {row['calibration_more']} / "
+                f"{row['calibration_less']}, ratio {float(row['calibration_ratio']):.2f})") in printed
     changed = [("0,2" if value == "0,1" else value) for value in CHAIN]
     capsys.readouterr()
     assert main(["study", "closedloop", str(chain), "--runs", "all", *changed]) == 2

@@ -247,12 +247,15 @@ def _closedloop(args: argparse.Namespace) -> int:
 
 
 def _print_closedloop(result) -> None:
-    """Each model's alpha and eta, the fit's headline and the outputs (a ``ClosedLoopResult``)."""
+    """Each model's alpha (with the more / less ratio its calibration reached there) and eta, the
+    fit's headline and the outputs (a ``ClosedLoopResult``)."""
     from motionscale.study.analyses.closedloop import headline
 
     for row in result.rows:
-        print(f"{row['label']} (C = {float(row['compute']):.3g}): alpha {row['alpha']:g}, {row['failed']} of "
-              f"{row['scenarios']} failed, eta {row['eta']:.3f} [{row['eta_low']:.3f}, {row['eta_high']:.3f}]")
+        reached = (f" (calibration more / less {row['calibration_more']} / {row['calibration_less']}, ratio "
+                   f"{float(row['calibration_ratio']):.2f})" if row.get("calibration_ratio") is not None else "")
+        print(f"{row['label']} (C = {float(row['compute']):.3g}): alpha {row['alpha']:g}{reached}, {row['failed']} "
+              f"of {row['scenarios']} failed, eta {row['eta']:.3f} [{row['eta_low']:.3f}, {row['eta_high']:.3f}]")
     print(headline(result.fits))
     print(f"table {result.table}; fits {result.fits_json}")
 
