@@ -38,6 +38,7 @@ from motionscale.closedloop.taxonomy import scenario_kind
 from motionscale.data.route import arc_length
 from motionscale.data.scene import Scene, State, Tracks
 from motionscale.errors import ConfigError, DataError
+from motionscale.metrics.trajectory_types import wrap_angle
 
 STEP_SECONDS = 0.1
 PLAN_SECONDS = 0.5
@@ -88,9 +89,9 @@ def state_from(previous: np.ndarray, xy: np.ndarray, velocity: np.ndarray) -> np
     state[State.XY] = xy
     state[State.VELOCITY] = velocity
     heading = float(previous[State.HEADING])
-    turn = np.angle(np.exp(1j * (np.arctan2(velocity[1], velocity[0]) - heading)))
+    turn = float(wrap_angle(np.arctan2(velocity[1], velocity[0]) - heading))
     if abs(turn) > np.pi / 2:
-        turn = np.angle(np.exp(1j * (turn + np.pi)))
+        turn = float(wrap_angle(turn + np.pi))
     limit = MAX_CURVATURE * float(np.hypot(*(np.asarray(xy) - previous[State.XY])))
     state[State.HEADING] = heading + float(np.clip(turn, -limit, limit))
     return state
