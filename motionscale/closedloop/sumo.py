@@ -52,7 +52,8 @@ def synth_config_of(manifest: dict):
     settings = manifest["settings"]
     names = {f.name for f in dataclasses.fields(SynthConfig)}
     values = {k: v for k, v in settings.items() if k in names}
-    values["levers"] = tuple(tuple(pair) for pair in values.get("levers", ()))
+    for pairs in ("levers", "av_driver"):  # JSON lists back to the (name, value) tuples the config holds
+        values[pairs] = tuple(tuple(pair) for pair in values.get(pairs, ()))
     return SynthConfig(**values)
 
 

@@ -66,6 +66,8 @@ def write_vehicle_types(params: RunParams, path: Path) -> None:
             "speedDev": f"{t.speed_dev:.3f}", "lcAssertive": f"{t.lc_assertive:.3f}",
             "lcSpeedGain": f"{t.lc_speed_gain:.3f}",
         }
+        optional = {"accel": t.accel, "decel": t.decel, "lcCooperative": t.lc_cooperative}
+        attrs.update({k: f"{v:.3f}" for k, v in optional.items() if v is not None})
         lines.append("        <vType " + " ".join(f"{k}={quoteattr(v)}" for k, v in attrs.items()) + "/>")
     lines += ["    </vTypeDistribution>", "</additional>", ""]
     path.write_text("\n".join(lines))

@@ -12,10 +12,12 @@ def cmd_synth(args: argparse.Namespace) -> int:
     """Generate (or complete) a sharded SUMO dataset of WOMD Scenario TFRecords."""
     from motionscale.settings import overrides
     from motionscale.synth.engine import SynthConfig, generate_dataset
-    from motionscale.synth.presets import parse_lever
+    from motionscale.synth.presets import parse_av_driver, parse_lever
 
     levers = tuple(sorted(parse_lever(text) for text in args.set or ()))
-    config = SynthConfig(**overrides(SynthConfig, vars(args)), levers=levers)
+    driver = tuple(sorted(parse_av_driver(text) for text in args.av_driver or ()))
+    given = {k: v for k, v in vars(args).items() if k != "av_driver"}  # parsed above, as NAME=VALUE pairs
+    config = SynthConfig(**overrides(SynthConfig, given), levers=levers, av_driver=driver)
     print(generate_dataset(config, args.out, workers=args.workers, show_progress=not args.quiet).describe())
     return 0
 
@@ -67,7 +69,7 @@ def register_data_commands(data_subparsers) -> None:
     from motionscale.cliargs import add_settings_arguments
     from motionscale.settings import help_of
     from motionscale.synth.engine import SynthConfig
-    from motionscale.synth.presets import lever_names
+    from motionscale.synth.presets import AV_DRIVER_LIMITS, lever_names
 
     fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
 
@@ -83,8 +85,12 @@ def register_data_commands(data_subparsers) -> None:
     synth.add_argument("--set", action="append", metavar="LEVER=VALUE",
                        help="override one lever of the urban preset (repeatable; ranges as LOW,HIGH), e.g. "
                             "--set curvature=0.1 --set parking_occupancy=0.2,0.5. Levers: " + ", ".join(lever_names()))
+    synth.add_argument("--av-driver", action="append", metavar="NAME=VALUE",
+                       help="a driver setting of the AV fleet (repeatable; needs --av-fleet-share > 0), e.g. "
+                            "--av-driver speed_factor=0.8 --av-driver tau=2: the AV then drives unlike the agents "
+                            "it observes. Settings: " + ", ".join(AV_DRIVER_LIMITS))
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_settings_arguments(synth, SynthConfig, skip=("scenarios", "levers"))
+    add_settings_arguments(synth, SynthConfig, skip=("scenarios", "levers", "av_driver"))
     synth.set_defaults(func=cmd_synth)
 
     stats = data_subparsers.add_parser(

@@ -32,7 +32,8 @@ from motionscale.data.sources import (SYNTH_MANIFEST_FORMAT, SYNTH_MANIFEST_NAME
                                       synth_shard_path)
 from motionscale.io import differing_keys, exclusive_lock, write_json
 from motionscale.settings import setting
-from motionscale.synth.presets import DEFAULT_PRESET, PRESETS, sample_run_params, urban_levers
+from motionscale.synth.presets import (AV_TYPE_ID, DEFAULT_PRESET, PRESETS, check_av_driver, sample_run_params,
+                                      urban_levers, with_av_fleet)
 from motionscale.synth.runtime import sumo_version
 from motionscale.synth.scenes import (CURRENT_INDEX, SceneConfig, build_tracks, choose_avs, cut_segment, make_scene,
                                      smooth_parking)
@@ -64,6 +65,12 @@ class SynthConfig:
     max_failed_runs: int = setting(20, "simulation runs of a shard that may fail in a row", "engine", flag=False)
     levers: tuple[tuple[str, object], ...] = setting(
         (), "(name, value) overrides of the urban preset's levers (data synth --set NAME=VALUE)", "dataset")
+    av_fleet_share: float = setting(
+        0.0, "share of the passenger cars that belong to the AV fleet, among which each scene picks its AV "
+             "(0: the AV is any passenger car)", "dataset")
+    av_driver: tuple[tuple[str, float], ...] = setting(
+        (), "(name, value) driver settings of the AV fleet (data synth --av-driver NAME=VALUE): a driver gap "
+            "between the AV and the agents it observes", "dataset")
 
     def __post_init__(self) -> None:
         if self.scenarios < 1:
@@ -74,6 +81,13 @@ class SynthConfig:
             raise ConfigError(f"levers ({', '.join(n for n, _ in self.levers)}) apply to the urban preset only, "
                               f"not {self.preset!r}")
         urban_levers(self.levers)  # unknown names and bad values fail here, before any simulation
+        share = self.av_fleet_share
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share < 1.0:
+            raise ConfigError(f"av_fleet_share must be a number in [0, 1), got {share!r}")
+        check_av_driver(self.av_driver)
+        if self.av_driver and not share:
+            raise ConfigError(f"av_driver ({', '.join(n for n, _ in self.av_driver)}) needs an AV fleet: set "
+                              "av_fleet_share above 0")
         for name in ("segment_seconds", "radius"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -109,11 +123,12 @@ class SynthConfig:
         """How scenes are cut from a run's recording."""
         static = urban_levers(self.levers).predict_parked_max if self.preset == "urban" else None
         return SceneConfig(num_steps=self.num_steps, min_agents=self.min_agents, radius=self.radius,
-                           max_static_predict=static)
+                           max_static_predict=static, av_type=AV_TYPE_ID if self.av_fleet_share else None)
 
     def run_params(self, run_seed: int):
         """The :class:`~motionscale.synth.presets.RunParams` of the run seeded ``run_seed``."""
-        return sample_run_params(self.preset, run_seed, urban_levers(self.levers) if self.preset == "urban" else None)
+        params = sample_run_params(self.preset, run_seed, urban_levers(self.levers) if self.preset == "urban" else None)
+        return with_av_fleet(params, self.av_fleet_share, self.av_driver) if self.av_fleet_share else params
 
 
 @dataclass
@@ -255,8 +270,10 @@ def generate_shard(config: SynthConfig, shard: int, out_dir: Path,
 def _settings(config: SynthConfig) -> dict:
     settings = {"format": SYNTH_MANIFEST_FORMAT, **asdict(config), "num_steps": config.num_steps,
                 "current_index": CURRENT_INDEX, "step_seconds": STEP_SECONDS, "num_shards": config.num_shards}
-    if not config.levers:
-        del settings["levers"]  # manifests of datasets without levers read as before they existed
+    # Manifests of datasets without levers or an AV fleet read as before those settings existed.
+    for name, default in (("levers", ()), ("av_fleet_share", 0.0), ("av_driver", ())):
+        if getattr(config, name) == default:
+            del settings[name]
     return json.loads(json.dumps(settings))  # tuples as lists, as the manifest on disk has them
 
 

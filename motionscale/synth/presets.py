@@ -61,6 +61,10 @@ class VehicleType:
     speed_dev: float  # per-vehicle spread of that multiplier
     lc_assertive: float  # accepted gap scaling when changing lanes
     lc_speed_gain: float  # eagerness to change lanes for speed
+    # SUMO's per-class defaults where None (only an AV fleet's driver sets them, :func:`with_av_fleet`)
+    accel: float | None = None  # m/s^2
+    decel: float | None = None  # m/s^2, comfortable braking
+    lc_cooperative: float | None = None  # willingness to make room for others' lane changes, 0-1
 
 
 @dataclass(frozen=True)
@@ -271,6 +275,70 @@ def _vehicle_types_with(rng: np.random.Generator, vclasses: dict[str, float],
     """:func:`_vehicle_types` with lane-change eagerness from ``lc_speed_gain``; zero-weight classes dropped."""
     types = _vehicle_types(rng, {c: w for c, w in vclasses.items() if w > 0})
     return tuple(replace(t, lc_speed_gain=_uniform(rng, *lc_speed_gain)) for t in types)
+
+
+AV_TYPE_ID = "av"
+"""The ``vType`` id of the AV fleet's cars (:func:`with_av_fleet`); scenes pick their AV among them."""
+
+AV_DRIVER_LIMITS: dict[str, tuple[float, float]] = {
+    "speed_factor": (0.3, 2.0), "speed_dev": (0.0, 1.0), "sigma": (0.0, 1.0), "tau": (0.05, 10.0),
+    "accel": (0.1, 10.0), "decel": (0.1, 10.0), "lc_speed_gain": (0.0, 100.0), "lc_assertive": (0.1, 10.0),
+    "lc_cooperative": (0.0, 1.0),
+}
+"""The AV fleet's driver settings (``data synth --av-driver NAME=VALUE``) and the range each must be in:
+Krauss car following (speed factor of the limit and its spread, dawdling ``sigma``, headway
+``tau``, acceleration, comfortable deceleration) and LC2013 lane changing (speed gain,
+assertiveness, cooperation)."""
+
+
+def parse_av_driver(text: str) -> tuple[str, float]:
+    """``"NAME=VALUE"`` -> ``(name, value)`` of one AV fleet driver setting (:data:`AV_DRIVER_LIMITS`);
+    :class:`ConfigError` naming the setting for an unknown name or a value out of its range."""
+    name, sep, raw = text.partition("=")
+    name = name.strip().replace("-", "_")
+    if not sep or name not in AV_DRIVER_LIMITS:
+        raise ConfigError(f"--av-driver {text!r}: expected NAME=VALUE with NAME one of {', '.join(AV_DRIVER_LIMITS)}")
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ConfigError(f"--av-driver {name}: {raw!r} is not a number") from None
+    check_av_driver(((name, value),))
+    return name, value
+
+
+def check_av_driver(driver: tuple[tuple[str, float], ...]) -> None:
+    """Refuse unknown AV driver settings, repeated ones and values outside :data:`AV_DRIVER_LIMITS`."""
+    names = [name for name, _ in driver]
+    for name, value in driver:
+        if name not in AV_DRIVER_LIMITS:
+            raise ConfigError(f"av_driver {name!r}: unknown; choose among {', '.join(AV_DRIVER_LIMITS)}")
+        low, high = AV_DRIVER_LIMITS[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+            raise ConfigError(f"av_driver {name}: {value!r} is not a number in [{low:g}, {high:g}]")
+        if names.count(name) > 1:
+            raise ConfigError(f"av_driver {name}: given more than once")
+
+
+def with_av_fleet(params: RunParams, share: float, driver: tuple[tuple[str, float], ...] = ()) -> RunParams:
+    """``params`` with an AV fleet: the type :data:`AV_TYPE_ID`, a passenger car whose geometry and
+    driver are drawn like the run's other cars (from a generator of its own, so every other draw
+    of the run stays as it is), then ``driver``'s settings applied; it takes ``share`` of the
+    passenger cars' probability, the other passenger types keep the rest.
+
+    Without ``driver`` the fleet drives like everyone else (no driver gap); with it, the AV and
+    the agents it observes come from different driver models, as two fleets' would.
+    """
+    check_av_driver(driver)
+    if not 0.0 < share < 1.0:
+        raise ConfigError(f"av_fleet_share must be in (0, 1), got {share!r}")
+    cars = [t for t in params.vehicle_types if t.vclass == "passenger"]
+    if not cars:
+        raise ConfigError(f"run {params.seed}: the type mix has no passenger cars to make an AV fleet of")
+    base = _vehicle_types(np.random.default_rng([params.seed, 0xA5]), {"passenger": 1.0})[0]
+    fleet = replace(base, type_id=AV_TYPE_ID, probability=share * sum(t.probability for t in cars), **dict(driver))
+    others = tuple(replace(t, probability=t.probability * (1.0 - share)) if t.vclass == "passenger" else t
+                   for t in params.vehicle_types)
+    return replace(params, vehicle_types=(*others, fleet))
 
 
 def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> RunParams:

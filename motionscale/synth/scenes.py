@@ -14,7 +14,7 @@ Mapping from SUMO:
 - tracks: an agent's rows become one track per stretch of consecutive steps without a jump (a
   SUMO teleport of a jammed vehicle, or a pedestrian's jam jump, starts a new track), so a track
   is valid exactly while the agent is in the simulation and moves without jumps;
-- the AV: a passenger car valid over the whole segment, drawn weighted by how many agents are
+- the AV: a passenger car (one of the AV fleet's, where the run has one) valid over the whole segment, drawn weighted by how many agents are
   around it; several AVs per segment are kept apart so their scenes show different places;
   tracks_to_predict: up to ``max_predict`` tracks valid over the whole segment, nearest the AV
   at the current step first, the AV first of all;
@@ -52,6 +52,7 @@ class SceneConfig:
     max_jump: float = 6.0  # m in one step (60 m/s): more is a teleport, not motion
     av_min_travel: float = 10.0  # m: an AV that never moves is not an interesting ego
     max_static_predict: int | None = None  # static (parked) tracks among tracks_to_predict; None = any
+    av_type: str | None = None  # the vType an AV must have (an AV fleet's); None = any passenger car
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,14 +230,19 @@ def choose_avs(segment: Segment, table: TrackTable, recording: Recording, config
                count: int, rng: np.random.Generator) -> np.ndarray:
     """Rows of up to ``count`` AV choices: crowded cars, spread over the network.
 
-    A candidate is a passenger car valid over the whole segment that moves at least
+    A candidate is a passenger car (of ``config.av_type`` where given: the AV fleet's) valid over
+    the whole segment that moves at least
     ``config.av_min_travel``; its crowdedness is the mean number of agents within 30 m. Choices
     are drawn (weighted by crowdedness) one at a time among candidates farther than
     ``config.radius`` from every earlier choice at the current step, so one run's scenes show
     different parts of the network; only when none is left that far may they overlap.
     """
     full = segment.valid.all(axis=1)
-    is_car = np.array([recording.vclass[a] == "passenger" for a in table.track_agent[segment.tracks]], bool)
+    agents = table.track_agent[segment.tracks]
+    if config.av_type is None:
+        is_car = np.array([recording.vclass[a] == "passenger" for a in agents], bool)
+    else:
+        is_car = np.array([recording.type_ids[a] == config.av_type for a in agents], bool)
     xy = segment.state[:, :, :2]
     travel = np.where(full, np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)).sum(axis=1), 0.0)
     candidates = np.flatnonzero(full & is_car & (travel >= config.av_min_travel))

@@ -30,7 +30,7 @@ class Recording:
     Rows are sorted by step: ``step [N]`` (0 = first recorded step), ``agent [N]`` (index into the
     per-agent arrays), SUMO's ``x, y`` (front-bumper centre), ``angle`` (degrees clockwise from
     north) and ``speed`` (m/s). Per agent: ``object_type`` (WOMD codes), ``vclass`` (SUMO vehicle
-    class), ``extent [A, 3]`` (length, width, height). ``signal_chars [T, L]`` holds the SUMO
+    class), ``type_ids`` (SUMO vType), ``extent [A, 3]`` (length, width, height). ``signal_chars [T, L]`` holds the SUMO
     signal character of every signalled connection per step (see :class:`RoadMap`).
     ``parking_events`` lists the steps at which an agent entered or left a parking space (SUMO
     moves it between lane and space in one step; :func:`~motionscale.synth.scenes.smooth_parking`
@@ -51,6 +51,7 @@ class Recording:
     road_map: RoadMap
     parking_events: np.ndarray | None = None  # [E, 3] (step, agent, +1 parked / -1 pulled out)
     names: tuple[str, ...] = ()  # SUMO id of each agent
+    type_ids: tuple[str, ...] = ()  # SUMO vType id of each agent
 
 
 def _object_type(vclass: str) -> int:
@@ -116,6 +117,7 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         index: dict[str, int] = {}
         vclass_of_type: dict[str, tuple[str, tuple[float, float, float]]] = {}
         vclasses: list[str] = []
+        type_ids: list[str] = []
         extents: list[tuple[float, float, float]] = []
         rows: list[tuple[int, int, float, float, float, float]] = []
         domains = [(d.getIDList, d.getPosition, d.getAngle, d.getSpeed, d.getTypeID) for d in (ls.vehicle, ls.person)]
@@ -154,6 +156,7 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
                         vclass, extent = vclass_of_type[type_id]
                         agent = index[name] = len(vclasses)
                         vclasses.append(vclass)
+                        type_ids.append(type_id)
                         extents.append(extent)
                     x, y = position(name)
                     if name in to_cache:  # in its space from this step on (SUMO may report a residual speed)
@@ -179,4 +182,5 @@ def simulate(files: RunFiles, params: RunParams, num_steps: int, workdir: Path) 
         object_type=np.array([_object_type(v) for v in vclasses], np.int8), vclass=tuple(vclasses),
         extent=np.asarray(extents, np.float64).reshape(-1, 3), signal_chars=chars, road_map=road_map,
         parking_events=np.asarray(events, np.int64).reshape(-1, 3), names=tuple(index),
+        type_ids=tuple(type_ids),
     )

@@ -4,6 +4,10 @@ The behaviour buckets are the WOMD mAP trajectory types of each ``tracks_to_pred
 (current step vs its last valid future step, :func:`motionscale.metrics.trajectory_types.classify_tracks`):
 a dataset whose futures are all "straight" or "stationary" cannot teach a multimodal model.
 Speeds are accumulated in a fine histogram, so any number of scenes streams in constant memory.
+``av_driving`` compares how the AV drives with how the vehicles it could have been drive (those
+valid over the whole scene that travel at least :data:`MOVING_TRAVEL`): the mean over tracks of
+each one's 90th-percentile speed (its cruising speed: in queues everyone's mean is alike) and of
+its mean absolute acceleration (a driver gap, docs/synth.md, shows in both).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from motionscale.metrics.trajectory_types import TRAJECTORY_TYPE_NAMES, classify
 SPEED_BIN = 0.05  # m/s
 SPEED_MAX = 80.0  # m/s; faster samples land in the last bin
 PERCENTILES = (10, 25, 50, 75, 90, 99)
+MOVING_TRAVEL = 10.0  # m: the AV's own threshold (synth.scenes.SceneConfig.av_min_travel)
 _TYPES = (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST, ObjectType.OTHER)
 
 
@@ -28,6 +33,21 @@ def _percentiles(histogram: np.ndarray) -> dict[str, float]:
     cumulative = np.cumsum(histogram) / total
     # The upper edge of the bin in which the share is reached (resolution SPEED_BIN).
     return {f"p{q}": round(float((np.searchsorted(cumulative, q / 100.0) + 1) * SPEED_BIN), 2) for q in PERCENTILES}
+
+
+def _cruise_and_accel(tracks, rows: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """``[len(rows), 2]``: each track's 90th-percentile speed and mean absolute acceleration."""
+    speed = np.hypot(tracks.state[rows, :, 7], tracks.state[rows, :, 8])
+    accel = np.abs(np.diff(speed, axis=1)) / dt
+    return np.stack([np.percentile(speed, 90, axis=1), accel.mean(axis=1)], axis=1).reshape(-1, 2)
+
+
+def _driving_summary(values: list[np.ndarray]) -> dict:
+    table = np.concatenate(values) if values else np.zeros((0, 2))
+    if not len(table):
+        return {"tracks": 0}
+    return {"tracks": len(table), "p90_speed_mps": round(float(table[:, 0].mean()), 3),
+            "mean_abs_accel_mps2": round(float(table[:, 1].mean()), 3)}
 
 
 def dataset_stats(scenes: Iterable[Scene], *, future_steps: int | None = 80) -> dict:
@@ -43,8 +63,18 @@ def dataset_stats(scenes: Iterable[Scene], *, future_steps: int | None = 80) -> 
     bucket_counts = np.zeros((len(_TYPES), len(TRAJECTORY_TYPE_NAMES)), np.int64)
     agents_per_scene, predicted, unclassifiable = [], 0, 0
     duration = 0.0
+    av_driving: list[np.ndarray] = []
+    other_driving: list[np.ndarray] = []
     for scene in scenes:
         tracks = scene.tracks
+        if scene.num_steps > 1:
+            full = tracks.valid.all(axis=1) & (tracks.object_type == ObjectType.VEHICLE)
+            travel = np.hypot(*np.diff(tracks.xy, axis=1).transpose(2, 0, 1)).sum(axis=1)
+            moving = np.flatnonzero(full & (travel >= MOVING_TRAVEL))
+            driving = _cruise_and_accel(tracks, moving, np.diff(scene.timestamps))
+            is_av = moving == scene.sdc_index
+            av_driving.append(driving[is_av])
+            other_driving.append(driving[~is_av])
         agents_per_scene.append(tracks.num_tracks)
         if scene.num_steps > 1:
             duration += float(scene.timestamps[-1] - scene.timestamps[0])
@@ -101,6 +131,7 @@ def dataset_stats(scenes: Iterable[Scene], *, future_steps: int | None = 80) -> 
             "buckets_by_type": {t.name.lower(): shares(bucket_counts[i])
                                 for i, t in enumerate(_TYPES) if bucket_counts[i].any()},
         },
+        "av_driving": {"av": _driving_summary(av_driving), "other_moving_vehicles": _driving_summary(other_driving)},
     }
 
 
@@ -123,6 +154,14 @@ def format_stats(stats: dict) -> str:
     for name in TRAJECTORY_TYPE_NAMES:
         row = [ttp["buckets"][name]] + [ttp["buckets_by_type"][k][name] for k in kinds]
         lines.append(f"| {name} | " + " | ".join(f"{100 * v:.1f}%" for v in row) + " |")
+    driving = stats.get("av_driving")  # absent from files saved before it existed
+    if driving:
+        lines += ["", "| driving (tracks valid all along, 10 m of travel) | tracks | mean p90 speed (m/s) | "
+                      "mean abs accel (m/s²) |", "|---|---:|---:|---:|"]
+        for name, label in (("av", "the AV"), ("other_moving_vehicles", "other moving vehicles")):
+            v = driving[name]
+            lines.append(f"| {label} | {v['tracks']} | {v.get('p90_speed_mps', float('nan')):.2f} | "
+                         f"{v.get('mean_abs_accel_mps2', float('nan')):.2f} |")
     return "\n".join(lines)
 
 
