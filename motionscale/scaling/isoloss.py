@@ -4,6 +4,8 @@ metric-vs-inference-compute curves of different models (report §7).
 Both fit each curve with ``y = a x^b + c`` (:func:`~motionscale.scaling.powerlaw.fit_power_law`).
 Runs carry no error of their own unless a sigma column is named, so the covariance is by default
 the residual-scaled one (chi2/dof, unit weights): the noise level is estimated from the curve.
+With sigmas the covariance is theirs (absolute), or with ``birge`` theirs widened by
+``max(1, chi2/dof)`` (the Birge ratio), so that scatter beyond the stated sigmas still counts.
 
 Iso-loss: for each loss level in the range both tables observed (no extrapolation outside either
 curve's data), the ``x`` each source needs, ``sigma(ln x)`` by the delta method, and the exchange
@@ -16,7 +18,7 @@ error of the crossing point is ``sigma(ln x*) = sigma_diff(x*) / |d diff / d ln 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import combinations
 
 import numpy as np
@@ -27,14 +29,18 @@ from motionscale.scaling.powerlaw import PowerLawFit, fit_power_law
 from motionscale.scaling.table import RunsTable
 
 
-def _fit_curve(x, y, sigma, where: str, path: str) -> PowerLawFit:
+def _fit_curve(x, y, sigma, where: str, path: str, birge: bool = False) -> PowerLawFit:
     if len(x) < 4:
         raise SchemaError(
             f"{where}: {len(x)} runs; a power law with constant needs at least 4", path=path
         )
     if np.ptp(np.log(x)) == 0:
         raise SchemaError(f"{where}: every run has the same x", path=path)
-    return fit_power_law(x, y, sigma, with_constant=True)
+    fit = fit_power_law(x, y, sigma, with_constant=True)
+    if birge and sigma is not None and fit.chi2 > fit.dof > 0:
+        # The sigmas' covariance scaled by chi2/dof is fit_power_law's "scaled" convention.
+        fit = replace(fit, cov=fit.cov * (fit.chi2 / fit.dof), covariance="scaled")
+    return fit
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,7 @@ def isoloss(
     n_levels: int = 5,
     sigma_a: np.ndarray | None = None,
     sigma_b: np.ndarray | None = None,
+    birge: bool = False,
     x_name: str = "x",
     y_name: str = "loss",
     paths: tuple[str, str] = ("A", "B"),
@@ -79,10 +86,11 @@ def isoloss(
     """Iso-loss comparison of source A ``(x_a, y_a)`` and source B ``(x_b, y_b)``.
 
     ``levels`` default to ``n_levels`` evenly spaced over the common observed loss range; levels
-    outside it, or not finite, are refused.
+    outside it, or not finite, are refused. ``birge`` widens a fit with sigmas by
+    ``max(1, chi2/dof)`` (module docstring).
     """
-    fit_a = _fit_curve(np.asarray(x_a), np.asarray(y_a), sigma_a, "table A", paths[0])
-    fit_b = _fit_curve(np.asarray(x_b), np.asarray(y_b), sigma_b, "table B", paths[1])
+    fit_a = _fit_curve(np.asarray(x_a), np.asarray(y_a), sigma_a, "table A", paths[0], birge)
+    fit_b = _fit_curve(np.asarray(x_b), np.asarray(y_b), sigma_b, "table B", paths[1], birge)
     lo = max(np.min(y_a), np.min(y_b))
     hi = min(np.max(y_a), np.max(y_b))
     if lo >= hi:

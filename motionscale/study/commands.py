@@ -354,9 +354,10 @@ def register(subparsers) -> None:
     commands = (
         ("transfer", "cross-agent transfer: observed miles per demonstrated mile (report §8)",
          "On a study whose runs are done: prepare its scenarios again with the AV excluded from the "
-         "targets (it stays in the context), train every run of every band again on them, evaluate all "
-         "runs zero-shot on the AV-included validation split, fit the AV loss of each variant's "
-         "compute-optimal runs against training miles and compare them at equal loss. Writes "
+         "targets (it stays in the context), train each budget's compute-optimal shape (by the study's "
+         "validation loss) again on them once per seed, evaluate those runs of both variants zero-shot "
+         "on the AV-included validation split, fit each variant's seed-mean AV loss against training "
+         "miles (with the AV: demonstrated miles, and all miles) and compare them at equal loss. Writes "
          "DIR/transfer/ (transfer.csv, fits.json); resumable. `study run` does it too when the spec has "
          "[transfer] enabled = true. See docs/study.md.",
          lambda parser: add_analysis_arguments(parser, analyses.transfer.TransferSettings), _transfer),

@@ -272,17 +272,34 @@ def _table(section: Any, always: tuple[str, ...]) -> dict[str, Any]:
                if f.name not in always and values[f.name] != f.default}}
 
 
+TRANSFER_READINGS = ("demonstrated", "all_miles")
+"""The abscissae of the with-AV curve (``transfer.abscissa``): the AV's own miles it saw, or every mile."""
+TRANSFER_ENTRIES = ("enabled", "levels")
+"""The ``[transfer]`` entries a resolved spec always writes; the others only where given."""
+
+
 @dataclass(frozen=True)
 class TransferSpec:
-    """Cross-agent transfer (report §8): every run of every band trained again on examples of the
-    same scenarios with the AV excluded from the targets (it stays in the context), every run of
-    both variants evaluated zero-shot on the AV-included validation split, and the AV loss of each
-    variant's compute-optimal runs fitted against training miles for an iso-loss ratio."""
+    """Cross-agent transfer (report §8, SPEC §8): per budget the main study's compute-optimal shape
+    trained again, once per seed, on examples of the same scenarios with the AV excluded from the
+    targets (it stays in the context), both variants evaluated zero-shot on the AV-included
+    validation split, and each variant's AV loss fitted against its training miles for iso-loss
+    ratios (docs/study.md, "Cross-agent transfer")."""
 
     enabled: bool = False
     """``study run`` also runs the analysis (``study transfer DIR`` runs it either way)."""
     levels: int = 5
-    """Iso-loss levels, evenly spaced over the AV-loss range both variants reach."""
+    """Iso-loss levels (>= 2), evenly spaced over the AV-loss range both variants reach."""
+    abscissa: str = "demonstrated"
+    """The reading the headline takes (both are fitted and reported): ``demonstrated``, the with-AV
+    curve against the demonstrated (AV) miles it saw, or ``all_miles``, against every mile it saw.
+    ``demonstrated`` is the default because it is the report's and SPEC §8's question: what one
+    mile driven by the AV is worth in observed miles, the other agents' miles recorded with it
+    counted as part of what a demonstrated mile brings."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``[transfer]`` table: :data:`TRANSFER_ENTRIES`, then the other settings where given."""
+        return _table(self, TRANSFER_ENTRIES)
 
 
 @dataclass(frozen=True)
@@ -374,7 +391,7 @@ class StudySpec:
         differ from their defaults, and only where one does, so a spec without it keeps its text
         and digest."""
         values = dataclasses.asdict(self)
-        for section in ("grid", "recipe", "evaluation", "execution"):
+        for section in ("grid", "recipe", "evaluation", "execution", "transfer"):
             values[section] = getattr(self, section).to_dict()
         values["closedloop"] = _table(self.closedloop, ())
         if not values["closedloop"]:
@@ -554,8 +571,11 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
         raise bad("execution.gpu_mfu", f"must be in (0, 1], got {x.gpu_mfu}")
     if x.gpu_peak_flops < 0 or x.gpu_memory_gb < 0:
         raise bad("execution.gpu_peak_flops/gpu_memory_gb", "must be >= 0 (0: the slurm_gpu type's)")
-    if spec.transfer.levels < 1:
-        raise bad("transfer.levels", f"must be >= 1, got {spec.transfer.levels}")
+    if spec.transfer.levels < 2:
+        raise bad("transfer.levels", f"must be >= 2 (a ratio at two AV-loss levels), got {spec.transfer.levels}")
+    if spec.transfer.abscissa not in TRANSFER_READINGS:
+        raise bad("transfer.abscissa",
+                  f"must be one of {', '.join(TRANSFER_READINGS)}, got {spec.transfer.abscissa!r}")
     if spec.transfer.enabled and len(b.flops) < MIN_TRANSFER_BUDGETS:
         raise bad("transfer.enabled", f"needs at least {MIN_TRANSFER_BUDGETS} budgets (a power law with a constant "
                                       f"through each variant's compute-optimal runs), budgets.flops has {len(b.flops)}")
@@ -588,20 +608,22 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 32, "plot_examples": 1},
         "execution": {"threads_per_run": 1},
     },
-    # The transfer study (§8) on CPU: cpu-mini's data and recipe, four budgets an octave apart
-    # below cpu-mini's (a power law with constant needs four compute-optimal runs per variant;
-    # 24 runs must fit a shared 2-core machine), three sizes each around the same guessed optimum,
-    # no widening and no open-loop metrics (only the AV loss is used): 12 runs with the AV in the
-    # targets, 12 without.
+    # The transfer study (§8) on CPU: cpu-mini's data and recipe, seven budgets an octave apart (1.8
+    # decades, ending at cpu-mini's largest: the compute-optimal runs then span a decade of miles)
+    # x 5 sizes over ±0.4 decades about the same guessed optimum, two seeds (each point of a
+    # transfer curve the mean of two runs, their spread its error), no widening and no open-loop
+    # metrics (only the AV loss is used): 70 runs with the AV in the targets, and 14 without (each
+    # budget's compute-optimal shape, once per seed).
     "cpu-mini-transfer": {
         "data": {"synth_scenarios": 360, "synth_segment_seconds": 30.0},
-        "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 3, "max_layers": 4},
-        "budgets": {"flops": [1.5625e10, 3.125e10, 6.25e10, 1.25e11]},
-        "window": {"guess_params": 4e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.3,
+        "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 5, "max_layers": 4},
+        "budgets": {"flops": [7.8125e9, 1.5625e10, 3.125e10, 6.25e10, 1.25e11, 2.5e11, 5e11]},
+        "window": {"guess_params": 4e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.4,
                    "widen_sizes": 0, "max_widenings": 0},
         "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 5.0,
                    "precision": "auto"},
         "evaluation": {"open_loop": "none"},
+        "seeds": {"seeds": [0, 1]},
         "execution": {"threads_per_run": 1},
         "transfer": {"enabled": True, "levels": 5},
     },
