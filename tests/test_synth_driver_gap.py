@@ -9,6 +9,7 @@ import dataclasses
 import hashlib
 import importlib.util
 import json
+import tomllib
 
 import pytest
 
@@ -108,3 +109,24 @@ def test_the_driver_gap_changes_how_the_av_drives_and_only_the_av(tmp_path):
     assert gap_av[accel] / gap_others[accel] < 0.7
     # The others are (up to the fleet's share among them) the same drivers in both datasets.
     assert gap_others[speed] == pytest.approx(same_others[speed], rel=0.15)
+
+
+def test_a_study_spec_makes_its_sumo_data_with_the_fleet_and_its_gap():
+    from motionscale.study.data import synth_config
+    from motionscale.study.plan import plan_study
+    from motionscale.study.spec import build_spec, preset_spec
+
+    gap = {"synth_av_fleet_share": 0.1, "synth_av_driver": ["tau=2.5", "speed_factor=0.55"]}
+    spec = build_spec({"preset": "cpu-mini-transfer", "data": gap})
+    config = synth_config(spec.data)
+    assert (config.av_fleet_share, config.av_driver) == (0.1, (("speed_factor", 0.55), ("tau", 2.5)))
+    assert build_spec(tomllib.loads(spec.to_toml())) == spec
+    # Other data, other runs; a spec without a fleet keeps its digest and run ids.
+    plain = preset_spec("cpu-mini-transfer")
+    assert not {r.id for r in plan_study(spec)} & {r.id for r in plan_study(plain)}
+    assert "synth_av" not in plain.to_toml()
+    for data, field in (({"synth_av_driver": ["tau=2"]}, "needs an AV fleet"),
+                        ({**gap, "synth_av_driver": ["headway=2"]}, "headway"),
+                        ({**gap, "sources": ["scenes"]}, "not to data.shards or data.sources")):
+        with pytest.raises(ConfigError, match=field):
+            build_spec({"data": data})

@@ -142,7 +142,7 @@ def _run_id(train: dict[str, Any], data_digest: str) -> str:
 def data_digest(spec: StudySpec, variant: str = "") -> str:
     """Hash of the data section and of the data variant when one is named: runs on other data are
     other runs."""
-    values = {**asdict(spec.data), "variant": variant} if variant else asdict(spec.data)
+    values = {**spec.data.to_dict(), "variant": variant} if variant else spec.data.to_dict()
     return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -53,6 +53,12 @@ class DataSpec:
     synth_segment_seconds: float = 20.0
     synth_preset: str = "city"
     synth_seed: int = 0
+    synth_av_fleet_share: float = 0.0
+    """The SUMO AV fleet's share of the passenger cars (``data synth --av-fleet-share``; 0: the AV is
+    any car)."""
+    synth_av_driver: tuple[str, ...] = ()
+    """The fleet's own driver settings as ``NAME=VALUE`` (``data synth --av-driver``): a driver gap
+    between the AV and the agents it observes (docs/synth.md)."""
     example_preset: str = "womd"
     window_stride_s: float = 0.5
     max_agents: int = 32
@@ -62,6 +68,15 @@ class DataSpec:
     val_fraction: float = 0.1
     workers: int = 0
     """Processes for synth and prepare (0: every core)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``[data]`` table: every setting, the AV fleet's only where given (a spec without a
+        fleet keeps its text, digest and run ids)."""
+        values = dataclasses.asdict(self)
+        for name in ("synth_av_fleet_share", "synth_av_driver"):
+            if values[name] == getattr(DataSpec, name):
+                del values[name]
+        return values
 
 
 @dataclass(frozen=True)
@@ -391,7 +406,7 @@ class StudySpec:
         differ from their defaults, and only where one does, so a spec without it keeps its text
         and digest."""
         values = dataclasses.asdict(self)
-        for section in ("grid", "recipe", "evaluation", "execution", "transfer"):
+        for section in ("data", "grid", "recipe", "evaluation", "execution", "transfer"):
             values[section] = getattr(self, section).to_dict()
         values["closedloop"] = _table(self.closedloop, ())
         if not values["closedloop"]:
@@ -504,6 +519,16 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
     d, g, b, w, e, x = spec.data, spec.grid, spec.budgets, spec.window, spec.evaluation, spec.execution
     if d.shards and d.sources:
         raise bad("data.shards", "and data.sources are exclusive: give prepared shards or sources to prepare")
+    if d.synth_av_fleet_share or d.synth_av_driver:
+        from motionscale.study.data import synth_config
+
+        if d.shards or d.sources:
+            raise bad("data.synth_av_fleet_share", "applies to SUMO data the study makes, not to data.shards or "
+                                                   "data.sources (make those with data synth --av-fleet-share)")
+        try:
+            synth_config(d)
+        except ConfigError as exc:
+            raise bad("data.synth_av_fleet_share/synth_av_driver", f"refused: {exc}") from None
     for name in ("synth_scenarios",):
         if getattr(d, name) < 1:
             raise bad(f"data.{name}", f"must be >= 1, got {getattr(d, name)}")
