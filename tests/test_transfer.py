@@ -246,6 +246,27 @@ def test_same_curves_give_ratio_one_and_the_all_miles_ratio_the_share():
     assert all(r == pytest.approx(0.18, rel=1e-9) for r in readings["all_miles"]["headline"]["ratio_over_levels"])
 
 
+def test_equal_compute_excess_is_the_loss_the_missing_av_costs_per_budget():
+    """Without-AV runs of the same shapes and seeds, each 0.05 nats worse on the AV: the excess is
+    0.05 at every budget, its 1-sigma the two variants' pooled seed SDs combined."""
+    rows = _transfer_rows(np.random.default_rng(11), 1.0, noise=0.02)
+    with_av = {(r["budget_flops"], r["seed"]): r["loss_av"] for r in rows
+               if r["variant"] == WITH_AV and r["loss_av"] is not None}
+    for row in rows:
+        if row["variant"] == WITHOUT_AV and row["loss_av"] is not None:
+            row["loss_av"] = with_av[(row["budget_flops"], row["seed"])] + 0.05
+    _, fits = transfer_fits(rows, levels=3)
+    excess = fits["equal_compute"]
+    assert len(excess) == len(DEMONSTRATED)
+    assert all(e["excess"] == pytest.approx(0.05, abs=1e-12) for e in excess)
+    pooled = fits["error_model"][WITH_AV]["pooled_sd"]
+    assert fits["error_model"][WITHOUT_AV]["pooled_sd"] == pytest.approx(pooled)
+    assert all(e["sigma"] == pytest.approx(np.sqrt(pooled**2 / 2 + pooled**2 / 2)) for e in excess)
+    # One seed: no spread to state an error from.
+    assert {e["sigma"] for e in transfer_fits(_transfer_rows(np.random.default_rng(1), 1.0, seeds=1), 3)[1][
+        "equal_compute"]} == {None}
+
+
 def test_seed_error_pools_the_within_point_spread():
     points = [{"seeds": 2, "loss_av_sd": 0.1}, {"seeds": 2, "loss_av_sd": 0.2}, {"seeds": 3, "loss_av_sd": 0.3},
               {"seeds": 1, "loss_av_sd": None}]

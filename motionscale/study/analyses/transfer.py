@@ -238,6 +238,26 @@ def seed_error(points: list[dict]) -> tuple[np.ndarray | None, dict]:
         "text": "sigma_i = pooled within-point SD / sqrt(seeds_i); covariance widened by max(1, chi2/dof) (Birge)"}
 
 
+def equal_compute_excess(points: dict[str, list[dict]], errors: dict[str, dict]) -> list[dict]:
+    """Per budget both variants reached with the same shape, the without-AV runs' AV loss minus
+    the with-AV runs' (seed means): what leaving the AV's own trajectories out of the targets
+    costs at equal compute, shape, steps and seeds (no fit involved). ``sigma`` combines both
+    variants' pooled seed SDs (:func:`seed_error`), None without a seed spread."""
+    without = {(p["budget_flops"], p["layers"], p["width"]): p for p in points[WITHOUT_AV]}
+    pooled = {variant: errors[variant].get("pooled_sd") for variant in (WITH_AV, WITHOUT_AV)}
+    out = []
+    for a in points[WITH_AV]:
+        b = without.get((a["budget_flops"], a["layers"], a["width"]))
+        if b is None:
+            continue
+        sigma = (math.sqrt(pooled[WITH_AV] ** 2 / a["seeds"] + pooled[WITHOUT_AV] ** 2 / b["seeds"])
+                 if pooled[WITH_AV] and pooled[WITHOUT_AV] else None)
+        out.append({"budget_flops": a["budget_flops"], "layers": a["layers"], "width": a["width"],
+                    "loss_av_with": a["loss_av"], "loss_av_without": b["loss_av"],
+                    "excess": b["loss_av"] - a["loss_av"], "sigma": sigma})
+    return out
+
+
 def _reading(points: dict[str, list[dict]], sigmas: dict, reading: str, levels: int):
     """``(IsolossResult or None, the reading's fits)``: with-AV points at :data:`WITH_AV_X`
     ``[reading]``, without-AV points at their observed miles; the headline at the middle level."""
@@ -276,7 +296,8 @@ def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated")
 
     A = with the AV, B = without it; each reading of :data:`WITH_AV_X` its own iso-loss result
     (``readings``), the ratio ``x_B / x_A`` per loss level. The dict also holds the points
-    (``compute_optimal_runs``), their ``error_model`` (:func:`seed_error`), the with-AV points'
+    (``compute_optimal_runs``), their ``error_model`` (:func:`seed_error`), the AV-loss excess
+    without the AV at equal compute (``equal_compute``, :func:`equal_compute_excess`), the with-AV points'
     ``demonstrated_share`` (demonstrated / all miles: with no driver gap the demonstrated ratio
     is about the all-miles ratio over it), the AV loss against compute of both variants (``a
     C^b``), and the ``headline`` of reading ``abscissa`` — or ``error`` saying why there is none."""
@@ -292,6 +313,7 @@ def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated")
         if len(compute) >= 3 and np.ptp(np.log(compute)) > 0:
             fits["av_loss_vs_compute"][variant] = fit_power_law(compute, column(curve, "loss_av"),
                                                                 with_constant=False).to_dict()
+    fits["equal_compute"] = equal_compute_excess(points, fits["error_model"])
     demonstrated, miles = column(points[WITH_AV], "miles_demonstrated"), column(points[WITH_AV], "miles")
     fits["demonstrated_share"] = {"per_point": (demonstrated / miles).tolist(),
                                   "overall": float(demonstrated.sum() / miles.sum()) if len(miles) else None}
@@ -437,6 +459,18 @@ def _levels_table(reading: str, out: dict) -> str:
                           f"observed per {WITH_AV_MILES[reading]}", "1σ range"], body))
 
 
+def _equal_compute_table(excess: list[dict]) -> str:
+    """The AV-loss excess of the runs without the AV at each budget (empty without any)."""
+    if not excess:
+        return ""
+    body = [[number(e["budget_flops"], ".3g"), f"L{e['layers']} d{e['width']}", number(e["loss_av_with"], ".4f"),
+             number(e["loss_av_without"], ".4f"), f"{e['excess']:+.4f}" + (f" ± {e['sigma']:.4f}" if e["sigma"] else "")]
+            for e in excess]
+    return ("<p>At equal compute (same shape, steps and seeds): the AV loss without the AV's trajectories in the "
+            "targets minus with them (± 1σ from the seeds).</p>"
+            + table_html(["budget", "shape", "AV loss with AV", "without AV", "excess"], body))
+
+
 def _runs_table(rows: list[dict]) -> str:
     """Every run of both variants, the compute-optimal ones (evaluated zero-shot) in bold."""
     body = []
@@ -487,6 +521,7 @@ def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, .
                               "curve's miles (±3σ)")
     body = f"<p>{html.escape(headline_text(fits))}.</p>"
     body += "".join(_levels_table(reading, out) for reading, out in readings.items())
+    body += _equal_compute_table(fits.get("equal_compute", []))
     body += _runs_table(rows)
     return ReportSection(key="transfer", title="Cross-agent transfer (observed vs demonstrated miles)",
                          body_html=body, figures=tuple(figures), captions=captions, fits=fits)
