@@ -247,21 +247,25 @@ def test_same_curves_give_ratio_one_and_the_all_miles_ratio_the_share():
 
 
 def test_equal_compute_excess_is_the_loss_the_missing_av_costs_per_budget():
-    """Without-AV runs of the same shapes and seeds, each 0.05 nats worse on the AV: the excess is
-    0.05 at every budget, its 1-sigma the two variants' pooled seed SDs combined."""
-    rows = _transfer_rows(np.random.default_rng(11), 1.0, noise=0.02)
+    """Without-AV runs of the same shapes and seeds, each 0.05 nats worse on the AV than its seed's
+    with-AV twin plus a small per-seed wobble: the excess is 0.05 at every budget, and its error is
+    that of the paired differences, not of the (much larger) spread between seeds."""
+    rng = np.random.default_rng(11)
+    rows = _transfer_rows(rng, 1.0, noise=0.2, seeds=3)
     with_av = {(r["budget_flops"], r["seed"]): r["loss_av"] for r in rows
                if r["variant"] == WITH_AV and r["loss_av"] is not None}
+    wobble = {key: 0.001 * rng.standard_normal() for key in with_av}
     for row in rows:
         if row["variant"] == WITHOUT_AV and row["loss_av"] is not None:
-            row["loss_av"] = with_av[(row["budget_flops"], row["seed"])] + 0.05
-    _, fits = transfer_fits(rows, levels=3)
-    excess = fits["equal_compute"]
-    assert len(excess) == len(DEMONSTRATED)
-    assert all(e["excess"] == pytest.approx(0.05, abs=1e-12) for e in excess)
-    pooled = fits["error_model"][WITH_AV]["pooled_sd"]
-    assert fits["error_model"][WITHOUT_AV]["pooled_sd"] == pytest.approx(pooled)
-    assert all(e["sigma"] == pytest.approx(np.sqrt(pooled**2 / 2 + pooled**2 / 2)) for e in excess)
+            key = (row["budget_flops"], row["seed"])
+            row["loss_av"] = with_av[key] + 0.05 + wobble[key]
+    excess = transfer_fits(rows, levels=3)[1]["equal_compute"]
+    assert len(excess) == len(DEMONSTRATED) and {e["seeds"] for e in excess} == {3}
+    for e in excess:
+        diffs = [0.05 + wobble[(e["budget_flops"], seed)] for seed in range(3)]
+        assert e["excess"] == pytest.approx(np.mean(diffs), abs=1e-12)
+        assert e["sigma"] == pytest.approx(np.std(diffs, ddof=1) / np.sqrt(3), rel=1e-9)
+        assert e["sigma"] < 0.002  # the paired error, not the 0.2 spread between seeds
     # One seed: no spread to state an error from.
     assert {e["sigma"] for e in transfer_fits(_transfer_rows(np.random.default_rng(1), 1.0, seeds=1), 3)[1][
         "equal_compute"]} == {None}

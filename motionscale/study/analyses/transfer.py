@@ -238,23 +238,29 @@ def seed_error(points: list[dict]) -> tuple[np.ndarray | None, dict]:
         "text": "sigma_i = pooled within-point SD / sqrt(seeds_i); covariance widened by max(1, chi2/dof) (Birge)"}
 
 
-def equal_compute_excess(points: dict[str, list[dict]], errors: dict[str, dict]) -> list[dict]:
+def equal_compute_excess(rows: list[dict]) -> list[dict]:
     """Per budget both variants reached with the same shape, the without-AV runs' AV loss minus
-    the with-AV runs' (seed means): what leaving the AV's own trajectories out of the targets
-    costs at equal compute, shape, steps and seeds (no fit involved). ``sigma`` combines both
-    variants' pooled seed SDs (:func:`seed_error`), None without a seed spread."""
-    without = {(p["budget_flops"], p["layers"], p["width"]): p for p in points[WITHOUT_AV]}
-    pooled = {variant: errors[variant].get("pooled_sd") for variant in (WITH_AV, WITHOUT_AV)}
+    the with-AV runs', paired by seed (the same shape, steps, initialisation and data order; only
+    the AV's trajectories left out of the targets): what they cost at equal compute, no fit
+    involved. ``excess`` is the mean of the paired differences, ``sigma`` its standard error
+    (``seeds - 1`` degrees of freedom; None with one seed)."""
+    losses: dict[tuple, dict[str, dict[int, float]]] = {}
+    for row in rows:
+        if row["compute_optimal"] and row["loss_av"] is not None:
+            key = (row["budget_flops"], row["layers"], row["width"])
+            losses.setdefault(key, {}).setdefault(row["variant"], {})[row["seed"]] = row["loss_av"]
     out = []
-    for a in points[WITH_AV]:
-        b = without.get((a["budget_flops"], a["layers"], a["width"]))
-        if b is None:
+    for (budget, layers, width), variants in sorted(losses.items()):
+        with_av, without_av = variants.get(WITH_AV, {}), variants.get(WITHOUT_AV, {})
+        seeds = sorted(set(with_av) & set(without_av))
+        if not seeds:
             continue
-        sigma = (math.sqrt(pooled[WITH_AV] ** 2 / a["seeds"] + pooled[WITHOUT_AV] ** 2 / b["seeds"])
-                 if pooled[WITH_AV] and pooled[WITHOUT_AV] else None)
-        out.append({"budget_flops": a["budget_flops"], "layers": a["layers"], "width": a["width"],
-                    "loss_av_with": a["loss_av"], "loss_av_without": b["loss_av"],
-                    "excess": b["loss_av"] - a["loss_av"], "sigma": sigma})
+        diffs = np.array([without_av[seed] - with_av[seed] for seed in seeds])
+        out.append({"budget_flops": budget, "layers": layers, "width": width, "seeds": len(seeds),
+                    "loss_av_with": float(np.mean([with_av[seed] for seed in seeds])),
+                    "loss_av_without": float(np.mean([without_av[seed] for seed in seeds])),
+                    "excess": float(diffs.mean()),
+                    "sigma": float(diffs.std(ddof=1) / math.sqrt(len(seeds))) if len(seeds) > 1 else None})
     return out
 
 
@@ -313,7 +319,7 @@ def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated")
         if len(compute) >= 3 and np.ptp(np.log(compute)) > 0:
             fits["av_loss_vs_compute"][variant] = fit_power_law(compute, column(curve, "loss_av"),
                                                                 with_constant=False).to_dict()
-    fits["equal_compute"] = equal_compute_excess(points, fits["error_model"])
+    fits["equal_compute"] = equal_compute_excess(rows)
     demonstrated, miles = column(points[WITH_AV], "miles_demonstrated"), column(points[WITH_AV], "miles")
     fits["demonstrated_share"] = {"per_point": (demonstrated / miles).tolist(),
                                   "overall": float(demonstrated.sum() / miles.sum()) if len(miles) else None}
@@ -463,12 +469,13 @@ def _equal_compute_table(excess: list[dict]) -> str:
     """The AV-loss excess of the runs without the AV at each budget (empty without any)."""
     if not excess:
         return ""
-    body = [[number(e["budget_flops"], ".3g"), f"L{e['layers']} d{e['width']}", number(e["loss_av_with"], ".4f"),
+    body = [[number(e["budget_flops"], ".3g"), f"L{e['layers']} d{e['width']}", str(e["seeds"]),
+             number(e["loss_av_with"], ".4f"),
              number(e["loss_av_without"], ".4f"), f"{e['excess']:+.4f}" + (f" ± {e['sigma']:.4f}" if e["sigma"] else "")]
             for e in excess]
     return ("<p>At equal compute (same shape, steps and seeds): the AV loss without the AV's trajectories in the "
-            "targets minus with them (± 1σ from the seeds).</p>"
-            + table_html(["budget", "shape", "AV loss with AV", "without AV", "excess"], body))
+            "targets minus with them, paired by seed (± the standard error of the paired differences).</p>"
+            + table_html(["budget", "shape", "seeds", "AV loss with AV", "without AV", "excess"], body))
 
 
 def _runs_table(rows: list[dict]) -> str:
