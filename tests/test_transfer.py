@@ -184,7 +184,7 @@ def _transfer_rows(rng, ratio: float, *, share: float = 0.2, noise: float = 0.01
             observed = x * (1 / share - 1) if variant == WITH_AV else x
             base = {"variant": variant, "status": "done", "budget_flops": budget, "layers": 2, "width": 8,
                     "params": 1000, "compute": budget, "miles_demonstrated": demonstrated, "miles_observed": observed,
-                    "miles": demonstrated + observed, "compute_optimal": 1, "reason": "vertex"}
+                    "miles": demonstrated + observed, "compute_optimal": 1, "reason": "vertex", "bracketed": 1}
             for seed in range(seeds):
                 loss = _curve(dem) + noise * rng.standard_normal()
                 rows.append({**base, "id": f"{variant}-{k}-{seed}", "seed": seed, "loss_av": loss, "loss": loss})
@@ -269,6 +269,28 @@ def test_equal_compute_excess_is_the_loss_the_missing_av_costs_per_budget():
     # One seed: no spread to state an error from.
     assert {e["sigma"] for e in transfer_fits(_transfer_rows(np.random.default_rng(1), 1.0, seeds=1), 3)[1][
         "equal_compute"]} == {None}
+
+
+def test_budgets_without_a_bracketed_vertex_are_left_out_of_the_fits_unless_all_are_asked_for():
+    """The two smallest budgets' shapes are their bands' edges (no compute-optimal model there) and
+    the without-AV losses there far off its curve: the default fits leave them out and recover the ratio; with
+    points = all they are fitted and the ratio is lost."""
+    rows = _transfer_rows(np.random.default_rng(2), 4.0, noise=0.0, seeds=1)
+    for row in rows:
+        if row["budget_flops"] < 2e10:
+            row["bracketed"], row["reason"] = 0, "lowest validation loss of band (no minimum bracketed)"
+            if row["loss_av"] is not None and row["variant"] == WITHOUT_AV:
+                row["loss_av"] += 0.3
+    _, fits = transfer_fits(rows, levels=3)
+    assert fits["points"] == "bracketed" and fits["left_out"] == [7.8125e9, 1.5625e10]
+    assert len(fits["compute_optimal_runs"][WITH_AV]) == len(fits["compute_optimal_runs"][WITHOUT_AV]) == 4
+    assert fits["headline"]["ratio"] == pytest.approx(4.0, rel=1e-6)
+    assert len(fits["equal_compute"]) == 6  # every budget
+    _, every = transfer_fits(rows, levels=3, points_rule="all")
+    assert every["left_out"] == [] and len(every["compute_optimal_runs"][WITH_AV]) == 6
+    assert every["headline"]["ratio"] != pytest.approx(4.0, rel=0.05)
+    with pytest.raises(ConfigError, match=r"transfer\.points must be one of bracketed, all"):
+        build_spec({"transfer": {"points": "some"}})
 
 
 def test_seed_error_pools_the_within_point_spread():

@@ -289,6 +289,8 @@ def _table(section: Any, always: tuple[str, ...]) -> dict[str, Any]:
 
 TRANSFER_READINGS = ("demonstrated", "all_miles")
 """The abscissae of the with-AV curve (``transfer.abscissa``): the AV's own miles it saw, or every mile."""
+TRANSFER_POINTS = ("bracketed", "all")
+"""Which budgets' compute-optimal points the transfer fits use (``transfer.points``)."""
 TRANSFER_ENTRIES = ("enabled", "levels")
 """The ``[transfer]`` entries a resolved spec always writes; the others only where given."""
 
@@ -311,6 +313,12 @@ class TransferSpec:
     ``demonstrated`` is the default because it is the report's and SPEC §8's question: what one
     mile driven by the AV is worth in observed miles, the other agents' miles recorded with it
     counted as part of what a demonstrated mile brings."""
+
+    points: str = "bracketed"
+    """The budgets the fits use: ``bracketed``, those whose compute-optimal shape sits at a bracketed
+    iso-FLOP vertex (the report's compute-optimal models; a band whose lowest loss is at its smallest
+    size has none, its runs are still early in training), or ``all``. The runs of every budget are
+    trained either way, and the equal-compute excess covers every budget."""
 
     def to_dict(self) -> dict[str, Any]:
         """The ``[transfer]`` table: :data:`TRANSFER_ENTRIES`, then the other settings where given."""
@@ -598,6 +606,8 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
         raise bad("execution.gpu_peak_flops/gpu_memory_gb", "must be >= 0 (0: the slurm_gpu type's)")
     if spec.transfer.levels < 2:
         raise bad("transfer.levels", f"must be >= 2 (a ratio at two AV-loss levels), got {spec.transfer.levels}")
+    if spec.transfer.points not in TRANSFER_POINTS:
+        raise bad("transfer.points", f"must be one of {', '.join(TRANSFER_POINTS)}, got {spec.transfer.points!r}")
     if spec.transfer.abscissa not in TRANSFER_READINGS:
         raise bad("transfer.abscissa",
                   f"must be one of {', '.join(TRANSFER_READINGS)}, got {spec.transfer.abscissa!r}")

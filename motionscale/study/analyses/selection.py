@@ -58,6 +58,11 @@ def _finished(folder: StudyFolder) -> list[dict]:
     return done
 
 
+AT_VERTEX = "nearest the iso-FLOP vertex"
+"""How :func:`compute_optimal`'s reason starts for a run picked at a bracketed vertex (a band whose
+optimum lies inside its sizes; otherwise the band's lowest-loss run, at or near its edge)."""
+
+
 def compute_optimal(done: list[dict]) -> list[tuple[dict, str]]:
     """Per budget, ``(row, why)`` of the runs-table row nearest the iso-FLOP vertex of the
     validation loss in ln N, or the band's lowest-loss row where the vertex is no minimum inside
@@ -83,7 +88,7 @@ def compute_optimal(done: list[dict]) -> list[tuple[dict, str]]:
             continue
         best = min(members, key=lambda r: abs(math.log(float(r["params"]) / band.x_opt)))
         flags = f"; band flags: {', '.join(band.flags)}" if band.flags else ""
-        picks.append((best, f"nearest the iso-FLOP vertex N_opt = {band.x_opt:.3g} of band C = {band.compute:.3g}"
+        picks.append((best, f"{AT_VERTEX} N_opt = {band.x_opt:.3g} of band C = {band.compute:.3g}"
                             f"{flags}"))
     return picks
 

@@ -48,7 +48,7 @@ from motionscale.errors import ConfigError, DataError, SchemaError
 from motionscale.io import read_json, write_json
 from motionscale.settings import setting
 from motionscale.study.analyses.rows import write_rows
-from motionscale.study.analyses.selection import compute_optimal
+from motionscale.study.analyses.selection import AT_VERTEX, compute_optimal
 from motionscale.study.folder import StudyFolder
 from motionscale.study.page import ReportSection, number, table_html
 from motionscale.study.plan import PlannedRun, plan_band, study_example_config
@@ -112,6 +112,12 @@ class OptimalShape:
     widening: int
     reason: str
 
+    @property
+    def bracketed(self) -> bool:
+        """Whether the shape sits at its band's bracketed iso-FLOP vertex: a compute-optimal model
+        the study found, not the lowest-loss edge of a band whose optimum lies outside its sizes."""
+        return self.reason.startswith(AT_VERTEX)
+
 
 def optimal_shapes(rows: list[dict]) -> list[OptimalShape]:
     """Per budget (increasing), the shape of the finished run that
@@ -163,17 +169,19 @@ def _finite(value) -> float | None:
 
 
 def transfer_row(run: PlannedRun, runs_folder: StudyFolder, shards: Path, cache_dir: Path, batch_size: int,
-                 reason: str) -> dict:
+                 reason: str, bracketed: bool = False) -> dict:
     """One row of the transfer table for ``run``, a run of ``runs_folder`` (the study's, or the
     without-AV runs' ``transfer/``): ``reason`` says why it is a compute-optimal run, evaluated
-    zero-shot; a run with none (an unchosen shape of the main study) keeps its losses None."""
+    zero-shot; a run with none (an unchosen shape of the main study) keeps its losses None;
+    ``bracketed``: its shape is at its band's bracketed vertex (:attr:`OptimalShape.bracketed`)."""
     paths = runs_folder.run(run.id)
     variant = WITHOUT_AV if run.variant == NO_AV else WITH_AV
     row = {"variant": variant, "id": run.id, "status": runs_folder.run_state(run), "budget_flops": run.budget_flops,
            "layers": run.layers, "width": run.width, "seed": run.seed, "params": run.params,
            "compute": run.examples * run.train_flops_per_example, "examples": run.examples,
            "miles_demonstrated": None, "miles_observed": None, "miles": None, "loss_av": None, "loss": None,
-           "own_val_loss": None, "compute_optimal": int(bool(reason)), "reason": reason, "run_dir": str(paths.root)}
+           "own_val_loss": None, "compute_optimal": int(bool(reason)), "reason": reason,
+           "bracketed": int(bracketed), "run_dir": str(paths.root)}
     if not paths.summary.exists():
         return row
     summary = read_json(paths.summary, "a run summary")
@@ -207,10 +215,22 @@ def frontier(rows: list[dict], variant: str) -> list[dict]:
         runs = by_budget[budget]
         losses = [r["loss_av"] for r in runs]
         points.append({"budget_flops": budget, "layers": runs[0]["layers"], "width": runs[0]["width"],
-                       "reason": runs[0].get("reason", ""), "ids": [r["id"] for r in runs], "seeds": len(runs),
+                       "reason": runs[0].get("reason", ""), "bracketed": bool(runs[0].get("bracketed", 0)),
+                       "ids": [r["id"] for r in runs], "seeds": len(runs),
                        **{key: float(np.mean([r[key] for r in runs])) for key in POINT_MEANS},
                        "loss_av_sd": float(np.std(losses, ddof=1)) if len(runs) > 1 else None})
     return points
+
+
+def fitted_points(rows: list[dict], rule: str) -> dict[str, list[dict]]:
+    """Both variants' :func:`frontier` points the fits use: ``all`` budgets, or (``bracketed``)
+    the budgets whose shape is at its band's bracketed vertex, the compute-optimal models the
+    study found (the with-AV point decides for both variants)."""
+    points = {variant: frontier(rows, variant) for variant in (WITH_AV, WITHOUT_AV)}
+    if rule == "all":
+        return points
+    kept = {p["budget_flops"] for p in points[WITH_AV] if p["bracketed"]}
+    return {variant: [p for p in curve if p["budget_flops"] in kept] for variant, curve in points.items()}
 
 
 def column(points: list[dict], key: str) -> np.ndarray:
@@ -297,7 +317,7 @@ def _reading(points: dict[str, list[dict]], sigmas: dict, reading: str, levels: 
     return result, out
 
 
-def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated"):
+def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated", points_rule: str = "bracketed"):
     """``({reading: IsolossResult or None}, fits dict)`` from the table's compute-optimal rows.
 
     A = with the AV, B = without it; each reading of :data:`WITH_AV_X` its own iso-loss result
@@ -309,8 +329,10 @@ def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated")
     C^b``), and the ``headline`` of reading ``abscissa`` — or ``error`` saying why there is none."""
     from motionscale.scaling.powerlaw import fit_power_law
 
-    points = {variant: frontier(rows, variant) for variant in (WITH_AV, WITHOUT_AV)}
-    fits: dict = {"y": Y_NAME, "a": WITH_AV, "b": WITHOUT_AV, "abscissa": abscissa,
+    points = fitted_points(rows, points_rule)
+    fits: dict = {"y": Y_NAME, "a": WITH_AV, "b": WITHOUT_AV, "abscissa": abscissa, "points": points_rule,
+                  "left_out": [p["budget_flops"] for p in frontier(rows, WITH_AV)
+                               if p["budget_flops"] not in {q["budget_flops"] for q in points[WITH_AV]}],
                   "compute_optimal_runs": points, "error_model": {}, "av_loss_vs_compute": {}, "readings": {}}
     sigmas = {}
     for variant, curve in points.items():
@@ -377,15 +399,19 @@ def run(folder: StudyFolder, settings: TransferSettings = TransferSettings(), *,
         say("== transfer: zero-shot evaluation on the AV-included validation split ==")
         if threads:
             torch.set_num_threads(threads)
-        chosen = {(s.budget_flops, s.layers, s.width): s.reason for s in shapes}
-        jobs = [(r, folder, chosen.get((r.budget_flops, r.layers, r.width), "")) for r in with_av]
-        jobs += [(r, runs_folder, "the with-AV compute-optimal shape of its budget") for r in without_av]
+        chosen = {(s.budget_flops, s.layers, s.width): s for s in shapes}
+        jobs = []
+        for r in with_av:
+            shape = chosen.get((r.budget_flops, r.layers, r.width))
+            jobs.append((r, folder, shape.reason if shape else "", bool(shape and shape.bracketed)))
+        jobs += [(r, runs_folder, "the with-AV compute-optimal shape of its budget",
+                  chosen[(r.budget_flops, r.layers, r.width)].bracketed) for r in without_av]
         rows = [transfer_row(planned, owner, shards, runs_folder.root / ZERO_SHOT_DIR, max(spec.recipe.batch, 64),
-                             reason)
-                for planned, owner, reason in tqdm(jobs, unit="run", desc="zero-shot", disable=quiet)]
+                             reason, bracketed)
+                for planned, owner, reason, bracketed in tqdm(jobs, unit="run", desc="zero-shot", disable=quiet)]
         write_rows(runs_folder.root / TABLE_CSV, rows)
         write_json(runs_folder.root / ROWS_JSON, rows)
-        _, fits = transfer_fits(rows, spec.transfer.levels, spec.transfer.abscissa)
+        _, fits = transfer_fits(rows, spec.transfer.levels, spec.transfer.abscissa, spec.transfer.points)
         fits["shards"] = {"with_av": str(shards), "without_av": str(no_av)}
         write_json(runs_folder.root / FITS_JSON, fits)
     return TransferResult(table=runs_folder.root / TABLE_CSV, fits_json=runs_folder.root / FITS_JSON, fits=fits,
@@ -513,8 +539,9 @@ def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, .
     if readings:
         # The fit objects the iso-loss figures draw, from the same rows by the same function as fits.json.
         levels = len(next(iter(readings.values()))["isoloss"]["levels"])
-        results = transfer_fits(rows, levels, fits["abscissa"])[0]
-        points = {variant: frontier(rows, variant) for variant in (WITH_AV, WITHOUT_AV)}
+        rule = fits.get("points", "all")  # fits written before the rule existed used every budget
+        results = transfer_fits(rows, levels, fits["abscissa"], rule)[0]
+        points = fitted_points(rows, rule)
         b_xy = (column(points[WITHOUT_AV], "miles_observed"), column(points[WITHOUT_AV], "loss_av"))
         for reading, out in readings.items():
             a_xy = (column(points[WITH_AV], out["x_a"]), column(points[WITH_AV], "loss_av"))
