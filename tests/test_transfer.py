@@ -91,7 +91,7 @@ def test_miles_split_sums_to_the_total_and_matches_the_targets(womd_variants):
 def test_transfer_spec_section_and_preset():
     spec = preset_spec("cpu-mini-transfer")
     assert spec.transfer.enabled and spec.evaluation.open_loop == "none" and spec.transfer.levels == 5
-    assert spec.budgets.flops == (7.8125e9, 1.5625e10, 3.125e10, 6.25e10, 1.25e11, 2.5e11, 5e11)
+    assert spec.budgets.flops == (7.8125e9, 1.5625e10, 3.125e10, 6.25e10, 1.25e11, 2.5e11, 5e11, 1e12)
     assert (spec.grid.sizes_per_budget, spec.window.half_width_decades, spec.seeds.seeds) == (5, 0.4, (0, 1))
     assert spec.transfer.abscissa == "demonstrated" and "abscissa" not in spec.to_toml()
     with pytest.raises(ConfigError, match=r"transfer\.enabled"):
@@ -148,7 +148,7 @@ def test_without_av_runs_are_the_chosen_shapes_once_per_seed_on_other_data():
     picks = [sorted((r for r in with_av if r.budget_flops == b), key=lambda r: r.params)[2] for b in spec.budgets.flops]
     shapes = [OptimalShape(r.budget_flops, r.layers, r.width, r.widening, "test") for r in picks]
     without_av = plan_without_av(spec, with_av, shapes)
-    assert len(with_av) == 70 and len(without_av) == len(spec.budgets.flops) * len(spec.seeds.seeds) == 14
+    assert len(with_av) == 80 and len(without_av) == len(spec.budgets.flops) * len(spec.seeds.seeds) == 16
     assert not {r.id for r in with_av} & {r.id for r in without_av}
     assert {r.variant for r in with_av} == {""} and {r.variant for r in without_av} == {NO_AV}
     assert not any(r.open_loop for r in without_av)
@@ -454,4 +454,4 @@ def test_transfer_on_a_study_with_unfinished_runs_is_refused(tmp_path, capsys):
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "ready.json").write_text(json.dumps({"digest": data_digest(spec)}))
     assert main(["study", "transfer", str(tmp_path)]) == 2
-    assert "70 of the study's 70 runs are not done" in capsys.readouterr().err
+    assert "80 of the study's 80 runs are not done" in capsys.readouterr().err

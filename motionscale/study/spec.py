@@ -643,19 +643,22 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "evaluation": {"open_loop": "all", "rollouts": 16, "modes": 6, "max_examples": 32, "plot_examples": 1},
         "execution": {"threads_per_run": 1},
     },
-    # The transfer study (§8) on CPU: cpu-mini's data and recipe, seven budgets an octave apart (1.8
-    # decades, ending at cpu-mini's largest: the compute-optimal runs then span a decade of miles)
-    # x 5 sizes over ±0.4 decades about the same guessed optimum, two seeds (each point of a
-    # transfer curve the mean of two runs, their spread its error), no widening and no open-loop
-    # metrics (only the AV loss is used): 70 runs with the AV in the targets, and 14 without (each
-    # budget's compute-optimal shape, once per seed).
+    # The transfer study (§8) on CPU: cpu-mini's data and recipe, eight budgets an octave apart (2.1
+    # decades, past cpu-mini's largest: the lower three bands' optimum lies below their smallest
+    # size, so the fits' compute-optimal points are the upper five or six, and the chosen runs of
+    # all eight span a decade of miles) x 5 sizes over ±0.4 decades about the same guessed optimum,
+    # two seeds (each point the mean of two runs, paired by seed across the variants), no widening
+    # and no open-loop metrics (only the AV loss is used): 80 runs with the AV in the targets, and
+    # 16 without (each budget's compute-optimal shape, once per seed). The smallest size of the
+    # largest band sees its 13.4k training examples 5.7 times (allow_over_max_epochs).
     "cpu-mini-transfer": {
         "data": {"synth_scenarios": 360, "synth_segment_seconds": 30.0},
         "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 5, "max_layers": 4},
-        "budgets": {"flops": [7.8125e9, 1.5625e10, 3.125e10, 6.25e10, 1.25e11, 2.5e11, 5e11]},
+        "budgets": {"flops": [7.8125e9, 1.5625e10, 3.125e10, 6.25e10, 1.25e11, 2.5e11, 5e11, 1e12]},
         "window": {"guess_params": 4e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.4,
                    "widen_sizes": 0, "max_widenings": 0},
         "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 5.0,
+                   "allow_over_max_epochs": True,
                    "precision": "auto"},
         "evaluation": {"open_loop": "none"},
         "seeds": {"seeds": [0, 1]},
