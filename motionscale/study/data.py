@@ -37,12 +37,11 @@ def data_ready(spec: StudySpec, folder: StudyFolder | None) -> bool:
 
 def synth_config(data: DataSpec) -> SynthConfig:
     """The :class:`~motionscale.synth.engine.SynthConfig` of the data spec's SUMO recipe."""
-    from motionscale.synth.presets import parse_av_driver
+    from motionscale.synth.presets import parse_av_drivers
 
-    driver = tuple(sorted(parse_av_driver(text) for text in data.synth_av_driver))
     return SynthConfig(scenarios=data.synth_scenarios, seed=data.synth_seed, preset=data.synth_preset,
                        segment_seconds=data.synth_segment_seconds, av_fleet_share=data.synth_av_fleet_share,
-                       av_driver=driver)
+                       av_driver=parse_av_drivers(data.synth_av_driver))
 
 
 def prepare_settings(data: DataSpec, sources: tuple[str, ...], workers: int) -> PrepareSettings:

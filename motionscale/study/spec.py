@@ -528,13 +528,15 @@ def _check(spec: StudySpec, source: str) -> StudySpec:
     if d.shards and d.sources:
         raise bad("data.shards", "and data.sources are exclusive: give prepared shards or sources to prepare")
     if d.synth_av_fleet_share or d.synth_av_driver:
-        from motionscale.study.data import synth_config
+        from motionscale.synth.engine import SynthConfig
+        from motionscale.synth.presets import parse_av_drivers
 
         if d.shards or d.sources:
             raise bad("data.synth_av_fleet_share", "applies to SUMO data the study makes, not to data.shards or "
                                                    "data.sources (make those with data synth --av-fleet-share)")
         try:
-            synth_config(d)
+            SynthConfig(scenarios=1, av_fleet_share=d.synth_av_fleet_share,
+                        av_driver=parse_av_drivers(d.synth_av_driver))
         except ConfigError as exc:
             raise bad("data.synth_av_fleet_share/synth_av_driver", f"refused: {exc}") from None
     for name in ("synth_scenarios",):

@@ -12,10 +12,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
     """Generate (or complete) a sharded SUMO dataset of WOMD Scenario TFRecords."""
     from motionscale.settings import overrides
     from motionscale.synth.engine import SynthConfig, generate_dataset
-    from motionscale.synth.presets import parse_av_driver, parse_lever
+    from motionscale.synth.presets import parse_av_drivers, parse_lever
 
     levers = tuple(sorted(parse_lever(text) for text in args.set or ()))
-    driver = tuple(sorted(parse_av_driver(text) for text in args.av_driver or ()))
+    driver = parse_av_drivers(args.av_driver or ())
     given = {k: v for k, v in vars(args).items() if k != "av_driver"}  # parsed above, as NAME=VALUE pairs
     config = SynthConfig(**overrides(SynthConfig, given), levers=levers, av_driver=driver)
     print(generate_dataset(config, args.out, workers=args.workers, show_progress=not args.quiet).describe())

@@ -306,6 +306,11 @@ def parse_av_driver(text: str) -> tuple[str, float]:
     return name, value
 
 
+def parse_av_drivers(texts) -> tuple[tuple[str, float], ...]:
+    """``NAME=VALUE`` texts -> the sorted ``(name, value)`` pairs :class:`SynthConfig`'s ``av_driver`` holds."""
+    return tuple(sorted(parse_av_driver(text) for text in texts))
+
+
 def check_av_driver(driver: tuple[tuple[str, float], ...]) -> None:
     """Refuse unknown AV driver settings, repeated ones and values outside :data:`AV_DRIVER_LIMITS`."""
     names = [name for name, _ in driver]
