@@ -131,7 +131,7 @@ def test_plan_is_deterministic_and_ids_follow_the_resolved_config(capsys):
 PRESET_PINS = {
     "": ("b4045266d5667ad4", "89a8bb01da9f0a0d", "57e4693c33428cfc"),
     "cpu-mini": ("ebec2c911157c520", "59fe4a8622255e84", "6682aeed306d4bf4"),
-    "cpu-mini-transfer": ("60ace60b09ad3283", "b3d1ec49587ea969", "8b0a04d07d10b72b"),
+    "cpu-mini-transfer": ("127e85462010ecf6", "1f6a8941472b2801", "8b0a04d07d10b72b"),
     "paper": ("53b3c40cd34f4b2c", "358a2727308c448f", "89fa98fdb062e119"),
     "gpu-quick": ("992e43cd664ddb35", "01c216a37ffcbc08", "68aa1d7a5be39635"),
 }

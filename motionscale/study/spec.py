@@ -652,15 +652,14 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # two seeds (each point the mean of two runs, paired by seed across the variants), no widening
     # and no open-loop metrics (only the AV loss is used): 80 runs with the AV in the targets, and
     # 16 without (each budget's compute-optimal shape, once per seed). The smallest size of the
-    # largest band sees its 13.4k training examples 5.7 times (allow_over_max_epochs).
+    # largest band sees its 13.4k training examples 5.7 times (max_epochs 6).
     "cpu-mini-transfer": {
         "data": {"synth_scenarios": 360, "synth_segment_seconds": 30.0},
         "grid": {"ratio": 16, "width_multiple": 2, "sizes_per_budget": 5, "max_layers": 4},
         "budgets": {"flops": [7.8125e9, 1.5625e10, 3.125e10, 6.25e10, 1.25e11, 2.5e11, 5e11, 1e12]},
         "window": {"guess_params": 4e3, "guess_compute": 2.5e11, "guess_exponent": 0.63, "half_width_decades": 0.4,
                    "widen_sizes": 0, "max_widenings": 0},
-        "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 5.0,
-                   "allow_over_max_epochs": True,
+        "recipe": {"batch": 16, "peak_lr": 2e-3, "min_lr": 2e-4, "warmup_steps": 3000, "max_epochs": 6.0,
                    "precision": "auto"},
         "evaluation": {"open_loop": "none"},
         "seeds": {"seeds": [0, 1]},
