@@ -56,7 +56,7 @@ def _readout_ms(files, params, mode: str) -> float:
     variables = (ls.constants.VAR_POSITION, ls.constants.VAR_ANGLE, ls.constants.VAR_SPEED)
     ls.start([str(sumo_binary("sumo")), "-n", str(files.network), "-r", ",".join(map(str, files.routes)),
               "-a", ",".join(map(str, (files.vehicle_types, *files.additional))), "--step-length", "0.1",
-              "--seed", str(params.seed),
+              "--seed", str(params.seed), "--ignore-route-errors",
               "--no-step-log", "--no-warnings", "--xml-validation", "never"])
     try:
         ls.simulationStep(params.warmup_seconds)

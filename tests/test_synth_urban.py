@@ -17,10 +17,10 @@ from motionscale.data.sources import read_scenes
 from motionscale.errors import ConfigError
 from motionscale.metrics.trajectory_types import TRAJECTORY_TYPE_NAMES, classify_tracks
 from motionscale.synth.build import build_run_files
-from motionscale.synth.demand import UNTIL_NEVER
+from motionscale.synth.demand import UNTIL_NEVER, write_freeway_trips
 from motionscale.data.sources import synth_shard_path as shard_path
 from motionscale.synth.engine import SynthConfig, generate_dataset
-from motionscale.synth.network import NetworkPlan, reshape_plain_network
+from motionscale.synth.network import FREEWAY_THROUGH, NetworkPlan, reshape_plain_network
 from motionscale.synth.presets import DEFAULT_PRESET, parse_lever, sample_run_params, urban_levers
 from motionscale.synth.scenes import build_tracks, smooth_parking
 from motionscale.synth.simulate import Recording, simulate
@@ -31,13 +31,9 @@ needs_sumo = pytest.mark.skipif(
     reason="SUMO wheels (eclipse-sumo, libsumo) are not installed",
 )
 
-# The issue's real column: 92 WOMD scenes (tracks_to_predict, 8 s futures). It gives
-# straight_left + straight_right as one number (7.4%), so the bucket distance below is taken
-# over 7 buckets with those two merged.
-REAL_TYPES = {"vehicle": 0.901, "pedestrian": 0.093, "cyclist": 0.006}
-REAL_VEHICLE_SPEED = {"p50": 0.05, "p90": 8.4, "p99": 23.5}
-REAL_BUCKETS = {"stationary": 0.347, "straight": 0.431, "straight_sideways": 0.074, "left_u_turn": 0.013,
-                "left_turn": 0.066, "right_u_turn": 0.0, "right_turn": 0.068}
+# The real column of issues 20 / 31: 92 WOMD scenes (tracks_to_predict, 8 s futures), as a
+# `data stats --json` file (its NOTE says where the numbers come from).
+REAL_STATS = Path(__file__).parent / "data" / "womd_real_stats_92.json"
 
 RECORD_STEPS = 300  # 30 s
 
@@ -47,12 +43,6 @@ def _sag(points: np.ndarray) -> float:
     chord = (points[-1] - points[0]) / np.hypot(*(points[-1] - points[0]))
     rel = points - points[0]
     return float(np.abs(chord[0] * rel[:, 1] - chord[1] * rel[:, 0]).max())
-
-
-def _merged_buckets(buckets: dict) -> dict:
-    merged = {k: v for k, v in buckets.items() if k not in ("straight_left", "straight_right")}
-    merged["straight_sideways"] = buckets["straight_left"] + buckets["straight_right"]
-    return merged
 
 
 def _record(seed: int, levers: tuple = ()) -> tuple[Recording, dict[str, float], object]:
@@ -117,6 +107,33 @@ def test_run_parameters_follow_the_levers():
     assert sample_run_params("city", 11).urban is None
     probabilities = [t.probability for t in base.vehicle_types]
     assert sum(probabilities) == pytest.approx(1.0)
+
+
+def _freeway_params(seed: int = 0, levers: tuple = ()):
+    """The parameters of the first urban run from ``seed`` on whose network has a freeway."""
+    while True:
+        params = SynthConfig(scenarios=1, levers=levers).run_params(seed)
+        if params.urban.plan.freeway_speed > 0:
+            return params
+        seed += 1
+
+
+def test_freeway_through_trips_follow_the_drawn_flow(tmp_path):
+    params = _freeway_params()
+    flow, hours = params.urban.freeway_flow, 2.0
+    assert 600.0 <= flow <= 1500.0
+    count = write_freeway_trips(params, 3600.0 * hours, tmp_path / "fw.xml", np.random.default_rng(0))
+    trips = list(ET.parse(tmp_path / "fw.xml").getroot().iter("trip"))
+    assert len(trips) == count
+    departs = [float(t.get("depart")) for t in trips]
+    assert departs == sorted(departs) and 0.0 <= departs[0] and departs[-1] < 3600.0 * hours
+    vclass = {t.type_id: t.vclass for t in params.vehicle_types}
+    assert "bicycle" not in {vclass[t.get("type")] for t in trips}  # no bicycle on the freeway
+    for first, last in FREEWAY_THROUGH:  # each carriageway end to end, a Poisson count of flow x hours
+        n = sum(t.get("from") == first and t.get("to") == last for t in trips)
+        assert abs(n - flow * hours) < 4.0 * np.sqrt(flow * hours), (first, n)
+    assert sum(n for n in (sum(t.get("from") == f for t in trips) for f, _ in FREEWAY_THROUGH)) == count
+    assert SynthConfig(scenarios=1, levers=(("freeway_share", 0.0),)).run_params(0).urban.freeway_flow == 0.0
 
 
 def _recording_with_jump(front_y: np.ndarray, x: np.ndarray, events: list) -> Recording:
@@ -184,6 +201,45 @@ def test_curvature_lever_bends_streets_and_zero_keeps_them_straight(tmp_path):
     assert len(ring) == 4 and all(len(e.get("shape").split()) > 2 for e in ring)
 
 
+@needs_sumo
+def test_a_planned_freeway_is_built_beside_any_network(tmp_path):
+    from motionscale.synth.build import _finish, _start
+    from motionscale.synth.runtime import sumo_binary
+
+    shapes = {"grid": ("--grid", "--grid.number", "3", "--grid.length", "120", "--grid.attach-length", "80"),
+              "rand": ("--rand", "--rand.iterations", "25", "--seed", "3")}
+    for kind, shape in shapes.items():
+        prefix = tmp_path / kind
+        _finish(_start([str(sumo_binary("netgenerate")), *shape, "--no-warnings", "--plain-output-prefix",
+                        str(prefix)], tmp_path), "netgenerate", Path(f"{prefix}.edg.xml"))
+        streets = ET.parse(f"{prefix}.nod.xml").getroot()
+        lowest = min(float(n.get("y")) for n in streets.iter("node"))
+        for seed in range(4):
+            # Every 3 x 3 grid junction has 4 arms (the attached stubs), so each could become a
+            # roundabout; two of them are drawn, yet the ramps still meet a bottom-row junction.
+            plan = NetworkPlan(kind=kind, netgenerate_args=(), node_jitter=2.0, curvature=0.02,
+                               junction_types=(("priority", 1.0),), roundabouts=2, roundabout_radius=15.0,
+                               arterial_speed=0.0, arterial_lanes=2, freeway_speed=27.0, kerb_parking_share=0.5,
+                               netconvert_args=())
+            nodes_file, edges_file = reshape_plain_network(plan, prefix, seed)
+            edges = {e.get("id"): e for e in ET.parse(edges_file).getroot().iter("edge")}
+            nodes = {n.get("id"): n for n in ET.parse(nodes_file).getroot().iter("node")}
+            assert all(float(edges[e].get("speed")) == 27.0 for e in np.ravel(FREEWAY_THROUGH))
+            link = edges["rampEoff"].get("to")
+            assert link == edges["rampEon"].get("from") == edges["rampWoff"].get("to") == edges["rampWon"].get("from")
+            if kind == "grid":
+                assert link == "B0"  # the interior bottom-row junction of a 3-wide grid
+            else:  # the southernmost junction of two or more streets
+                arms: dict[str, set] = {}
+                for e in edges.values():
+                    if not e.get("id").startswith(("fw", "ramp")):
+                        arms.setdefault(e.get("from"), set()).add(e.get("to"))
+                        arms.setdefault(e.get("to"), set()).add(e.get("from"))
+                junctions = [n for n, near in arms.items() if len(near) >= 2]
+                assert link == min(junctions, key=lambda n: float(nodes[n].get("y")))
+            assert float(nodes["fwE1"].get("y")) < lowest - 40.0  # south of every street
+
+
 # --- levers in simulation -----------------------------------------------------------------------
 
 @needs_sumo
@@ -225,6 +281,26 @@ def test_recorded_map_has_curved_lanes(urban_run):
     # decimetres, long ones by metres; netgenerate's own lanes deviate by nothing (~1e-14 m).
     bent = np.array(bent)
     assert len(bent) > 20 and np.mean(bent > 0.3) > 0.3 and bent.max() > 1.5
+
+
+@needs_sumo
+def test_freeway_through_traffic_drives_at_freeway_speeds():
+    params = _freeway_params(levers=(("corridor_share", 0.0),))
+    seed = params.seed
+
+    def fast_rows(levers: tuple) -> np.ndarray:
+        recording, _, run = _record(seed, (("corridor_share", 0.0), *levers))
+        assert run.urban.plan == params.urban.plan  # the same network either way
+        speed = recording.speed[recording.object_type[recording.agent] == ObjectType.VEHICLE]
+        return speed[speed >= 20.0]
+
+    through = fast_rows(())
+    without = fast_rows((("freeway_flow", (0.0, 0.0)),))
+    # Trips across the network mostly leave the freeway at its one off-ramp; the through
+    # traffic is what fills it with vehicles at 20-30 m/s, around its speed limit (25-30.6 m/s;
+    # each driver keeps his own speed factor of it).
+    assert through.size > 1000 and through.size > 3 * without.size
+    assert 0.8 <= np.median(through) / params.urban.plan.freeway_speed <= 1.2
 
 
 @needs_sumo
@@ -273,15 +349,14 @@ def test_urban_generation_is_deterministic_and_levers_change_it(tmp_path):
 @needs_sumo
 @pytest.mark.slow
 def test_urban_stats_on_a_fixed_seed_are_near_the_real_column(tmp_path):
-    # 64 scenarios from 16 runs (a minute on one core).
-    generate_dataset(SynthConfig(scenarios=64, seed=1, shard_size=4), tmp_path, show_progress=False)
-    stats = dataset_stats(read_scenes([tmp_path]))
-    for name, share in REAL_TYPES.items():
-        assert abs(stats["agent_types"][name]["share"] - share) <= 0.05, name
-    merged = _merged_buckets(stats["tracks_to_predict"]["buckets"])
-    assert 0.5 * sum(abs(merged[k] - REAL_BUCKETS[k]) for k in REAL_BUCKETS) <= 0.10
-    for q, value in REAL_VEHICLE_SPEED.items():
-        assert abs(stats["speed_mps"]["vehicle"][q] - value) <= 0.3 * value, q
+    # 128 WOMD-length scenarios from 32 runs (about a minute on one core): WOMD's own length,
+    # so tracks_to_predict are, as there, the tracks valid for 9.1 s.
+    generate_dataset(SynthConfig(scenarios=128, seed=1, segment_seconds=9.1, shard_size=4), tmp_path,
+                     show_progress=False)
+    distances = compare_stats(dataset_stats(read_scenes([tmp_path])), json.loads(REAL_STATS.read_text()))
+    assert distances["type_mix_points"]["max"] <= 3.0, distances
+    assert distances["bucket_tv"] <= 0.10, distances
+    assert distances["vehicle_speed_rel"]["max"] <= 0.15, distances
 
 
 # --- stats --compare ----------------------------------------------------------------------------

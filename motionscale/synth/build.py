@@ -23,7 +23,8 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from motionscale.errors import MotionscaleError
-from motionscale.synth.demand import add_parking_arrivals, parking_areas, write_parked_vehicles, write_parking
+from motionscale.synth.demand import (add_parking_arrivals, parking_areas, write_freeway_trips, write_parked_vehicles,
+                                      write_parking)
 from motionscale.synth.network import reshape_plain_network
 from motionscale.synth.presets import RunParams
 from motionscale.synth.runtime import sumo_binary, sumo_home, sumo_tool
@@ -179,7 +180,11 @@ def build_run_files(params: RunParams, workdir: Path, duration: float, record_st
         raise errors[0]
     if params.urban is None:
         return RunFiles(network=network, vehicle_types=vtypes, routes=tuple(commands))
-    return _add_parking(params, workdir, network, vtypes, tuple(commands),
+    routes = tuple(commands)
+    if params.urban.freeway_flow > 0:
+        routes += (workdir / "freeway.trips.xml",)
+        write_freeway_trips(params, duration, routes[-1], np.random.default_rng([params.seed, 0xF7]))
+    return _add_parking(params, workdir, network, vtypes, routes,
                         params.warmup_seconds if record_start is None else record_start, duration)
 
 

@@ -11,6 +11,11 @@ parking in a free space, so parking manoeuvres happen on camera.
 Route choice: ``randomTrips --intermediate`` adds random via edges to every trip, so routes turn
 more often than shortest paths between two fringe edges would; with turnarounds in the network
 the router also uses U-turns to reach a via edge behind the vehicle.
+
+Freeway through traffic: random trips start and end on every street, so nearly every car that
+enters the freeway leaves it again at its one off-ramp and the freeway carries little traffic,
+most of it queuing for the ramp. Real expressways carry long-distance traffic at 25-30 m/s, so
+each carriageway also gets a Poisson stream of trips from its first edge to its last.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from motionscale.synth.network import PARKING_MAX_SPEED
+from motionscale.synth.network import FREEWAY_THROUGH, PARKING_MAX_SPEED
 from motionscale.synth.presets import RunParams
 
 KERB_SPACE = 6.5  # m of kerb per parallel space
@@ -90,10 +95,11 @@ def write_parking(areas: list[ParkingArea], path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
-def _parked_type_ids(params: RunParams) -> tuple[list[str], np.ndarray]:
-    cars = [t for t in params.vehicle_types if t.vclass == "passenger"] or list(params.vehicle_types)
-    weights = np.array([t.probability for t in cars])
-    return [t.type_id for t in cars], weights / weights.sum()
+def _type_ids(params: RunParams, vclasses: tuple[str, ...]) -> tuple[list[str], np.ndarray]:
+    """The run's vehicle types of ``vclasses`` (all types where it has none) and their probabilities."""
+    chosen = [t for t in params.vehicle_types if t.vclass in vclasses] or list(params.vehicle_types)
+    weights = np.array([t.probability for t in chosen])
+    return [t.type_id for t in chosen], weights / weights.sum()
 
 
 def write_parked_vehicles(params: RunParams, areas: list[ParkingArea], record_start: float, record_end: float,
@@ -105,7 +111,7 @@ def write_parked_vehicles(params: RunParams, areas: list[ParkingArea], record_st
     street at its start, one after the other.
     """
     urban = params.urban
-    type_ids, weights = _parked_type_ids(params)
+    type_ids, weights = _type_ids(params, ("passenger",))
     edges = sorted({a.edge for a in areas})
     vehicles = []
     free = {}
@@ -129,6 +135,25 @@ def write_parked_vehicles(params: RunParams, areas: list[ParkingArea], record_st
     lines += ["</routes>", ""]
     path.write_text("\n".join(lines))
     return free
+
+
+def write_freeway_trips(params: RunParams, duration: float, path: Path, rng: np.random.Generator) -> int:
+    """Through trips along both freeway carriageways, ``params.urban.freeway_flow`` vehicles per
+    hour each (Poisson departures over ``duration`` s; motor vehicles only); returns how many."""
+    type_ids, weights = _type_ids(params, ("passenger", "truck", "bus", "motorcycle"))
+    trips = []
+    rate = params.urban.freeway_flow / 3600.0  # vehicles per second
+    for side, (first, last) in enumerate(FREEWAY_THROUGH):
+        # Twice the expected number of gaps: their sum passes ``duration`` but for a negligible chance.
+        departs = np.cumsum(rng.exponential(1.0 / rate, int(2 * rate * duration) + 8))
+        for k, depart in enumerate(departs[departs < duration].tolist()):
+            trips.append((depart, f"fw{side}_{k}", str(rng.choice(type_ids, p=weights)), first, last))
+    trips.sort()
+    lines = ["<routes>"] + [
+        f'    <trip id="{vid}" type={quoteattr(type_id)} depart="{depart:.1f}" from="{first}" to="{last}" '
+        'departLane="best" departSpeed="max"/>' for depart, vid, type_id, first, last in trips] + ["</routes>", ""]
+    path.write_text("\n".join(lines))
+    return len(trips)
 
 
 def add_parking_arrivals(trips: Path, areas: list[ParkingArea], free: dict[str, int], share: float,

@@ -11,9 +11,9 @@ network by ``netconvert``:
 - **roundabouts**: an interior 4-arm junction becomes a one-way ring of 4 nodes (netconvert's
   roundabout detection gives the ring priority over the arms);
 - **arterials**: one row and one column of a grid get more lanes and a higher speed limit;
-- **ramps**: a freeway (two one-way carriageways) runs along the south side of a grid with an
-  off-ramp to and an on-ramp from the nearest grid junction (``--ramps.guess`` adds the
-  acceleration / deceleration lanes).
+- **ramps**: a freeway (two one-way carriageways) runs along the south side of the network with
+  an off-ramp to and an on-ramp from one junction: a bottom-row one in a grid, else the
+  southernmost (``--ramps.guess`` adds the acceleration / deceleration lanes).
 
 Everything is a pure function of the :class:`NetworkPlan` drawn by
 :func:`~motionscale.synth.presets.sample_run_params`.
@@ -32,6 +32,8 @@ import numpy as np
 
 _GRID_NODE = re.compile(r"^([A-Z]+)(\d+)$")
 PARKING_MAX_SPEED = 16.0  # m/s: faster streets (arterials, ramps, freeways) have no parking or sidewalk
+FREEWAY_THROUGH = (("fwE0", "fwE2"), ("fwW0", "fwW2"))
+"""First and last edge of each freeway carriageway (:func:`_freeway`): through traffic drives from one to the other."""
 SIDEWALK_WIDTH = 2.0  # m
 
 
@@ -48,7 +50,7 @@ class NetworkPlan:
     roundabout_radius: float
     arterial_speed: float  # speed limit of the arterial row / column (grid only; 0 = none)
     arterial_lanes: int
-    freeway_speed: float  # speed limit of the freeway with ramps (grid only; 0 = none)
+    freeway_speed: float  # speed limit of the freeway with ramps (0 = none)
     kerb_parking_share: float  # of the slow streets that get a parking lane instead of a sidewalk
     netconvert_args: tuple[str, ...]
 
@@ -105,14 +107,19 @@ def _arterial(edges: list[_Edge], speed: float, lanes: int, rng: np.random.Gener
             edge.speed, edge.lanes, edge.priority = speed, max(edge.lanes, lanes), 10
 
 
-def _roundabouts(nodes: dict[str, list], edges: list[_Edge], count: int, radius: float,
+def _bottom_row(nodes: dict[str, list]) -> list[str]:
+    """The grid's bottom-row junctions, west to east (where :func:`_freeway` connects)."""
+    return sorted((n for n in nodes if (_grid_index(n) or (0, 1))[1] == 0), key=lambda n: nodes[n][0])
+
+
+def _roundabouts(nodes: dict[str, list], edges: list[_Edge], count: int, radius: float, spare: set[str],
                  rng: np.random.Generator) -> list[_Edge]:
-    """Turn ``count`` interior 4-arm priority junctions into one-way rings of ``radius``."""
+    """Turn ``count`` interior 4-arm priority junctions, none of ``spare``, into one-way rings of ``radius``."""
     neighbours: dict[str, set[str]] = {}
     for e in edges:
         neighbours.setdefault(e.src, set()).add(e.dst)
         neighbours.setdefault(e.dst, set()).add(e.src)
-    eligible = sorted(n for n, near in neighbours.items() if len(near) == 4)
+    eligible = sorted(n for n, near in neighbours.items() if len(near) == 4 and n not in spare)
     chosen: list[str] = []
     for name in rng.permutation(eligible).tolist():
         if len(chosen) == count:
@@ -164,15 +171,32 @@ def _curve(nodes: dict[str, list], edges: list[_Edge], curvature: float, rng: np
         edge.shape = [tuple(p) for p in points.tolist()]
 
 
-def _freeway(nodes: dict[str, list], edges: list[_Edge], speed: float, rng: np.random.Generator) -> list[_Edge]:
-    """A freeway south of the grid with an off-ramp to and an on-ramp from one bottom-row junction."""
-    bottom = sorted((n for n in nodes if (_grid_index(n) or (0, 1))[1] == 0), key=lambda n: nodes[n][0])
-    if len(bottom) < 3:
-        return edges
-    xs = [nodes[n][0] for n in bottom]
+def _freeway_link(nodes: dict[str, list], edges: list[_Edge], grid: bool,
+                  rng: np.random.Generator) -> tuple[str, float, float]:
+    """Where a freeway's ramps meet the streets, and the freeway's west and east ends' x.
+
+    In a grid: an interior bottom-row junction, the freeway as long as the bottom row; elsewhere
+    the southernmost junction of two or more streets, the freeway as wide as the network; both
+    ends reach 200 m beyond.
+    """
+    bottom = _bottom_row(nodes) if grid else []
+    if len(bottom) >= 3:
+        xs = [nodes[n][0] for n in bottom]
+        return bottom[int(rng.integers(1, len(bottom) - 1))], xs[0] - 200.0, xs[-1] + 200.0
+    arms: dict[str, set[str]] = {}
+    for e in edges:
+        arms.setdefault(e.src, set()).add(e.dst)
+        arms.setdefault(e.dst, set()).add(e.src)
+    junctions = [n for n in sorted(nodes) if len(arms.get(n, ())) >= 2] or sorted(nodes)
+    xs = [v[0] for v in nodes.values()]
+    return min(junctions, key=lambda n: nodes[n][1]), min(xs) - 200.0, max(xs) + 200.0
+
+
+def _freeway(nodes: dict[str, list], edges: list[_Edge], speed: float, grid: bool,
+             rng: np.random.Generator) -> list[_Edge]:
+    """A freeway south of the network with an off-ramp to and an on-ramp from one junction (:func:`_freeway_link`)."""
     y0 = min(v[1] for v in nodes.values()) - float(rng.uniform(50.0, 80.0))
-    west, east = xs[0] - 200.0, xs[-1] + 200.0
-    link = bottom[int(rng.integers(1, len(bottom) - 1))]
+    link, west, east = _freeway_link(nodes, edges, grid, rng)
     lx = nodes[link][0]
     # Eastbound carriageway at y0, westbound 12 m further south; each has one off and one on point.
     for name, x, y in (("fwE0", west, y0), ("fwE1", lx - 180.0, y0), ("fwE2", lx + 180.0, y0), ("fwE3", east, y0),
@@ -251,10 +275,12 @@ def reshape_plain_network(plan: NetworkPlan, prefix: Path, seed: int) -> tuple[P
         if plan.arterial_speed > 0:
             _arterial(edges, plan.arterial_speed, plan.arterial_lanes, rng)
         if plan.roundabouts > 0:
-            edges = _roundabouts(nodes, edges, plan.roundabouts, plan.roundabout_radius, rng)
+            # The freeway's ramps need the bottom row's junctions, so they stay junctions.
+            spare = set(_bottom_row(nodes)) if plan.freeway_speed > 0 else set()
+            edges = _roundabouts(nodes, edges, plan.roundabouts, plan.roundabout_radius, spare, rng)
     if plan.curvature > 0:
         _curve(nodes, edges, plan.curvature, rng)
-    if plan.kind == "grid" and plan.freeway_speed > 0:
-        edges = _freeway(nodes, edges, plan.freeway_speed, rng)
+    if plan.freeway_speed > 0:
+        edges = _freeway(nodes, edges, plan.freeway_speed, plan.kind == "grid", rng)
     _sidewalks(edges, plan.kerb_parking_share, rng)
     return _write_plain(nodes, edges, prefix)

@@ -90,7 +90,7 @@ class UrbanLevers:
     """
 
     # Network shape
-    corridor_share: float = 0.06  # runs on a fast multi-lane road with side-road junctions (as ``highway``)
+    corridor_share: float = 0.0  # runs on a fast multi-lane road with side-road junctions (as ``highway``)
     grid_share: float = 0.6  # of the other runs on an irregular grid (else random planar 70%, spider 30%)
     block_length: tuple[float, float] = (80.0, 180.0)  # m between grid junctions
     node_jitter: float = 2.0  # m, standard deviation of the junction offsets
@@ -98,8 +98,9 @@ class UrbanLevers:
     roundabout_share: float = 0.5  # chance of each of up to two roundabouts per grid run
     street_speed: tuple[float, float] = (11.1, 15.6)  # m/s (40-56 km/h, 25-35 mph)
     arterial_speed: tuple[float, float] = (19.4, 25.0)  # m/s (70-90 km/h), one row and column of a grid
-    freeway_share: float = 0.6  # grid runs with a freeway and ramps along one side
+    freeway_share: float = 0.6  # runs (not corridor) with a freeway and ramps along one side
     freeway_speed: tuple[float, float] = (25.0, 30.6)  # m/s (90-110 km/h)
+    freeway_flow: tuple[float, float] = (600.0, 1500.0)  # through vehicles per hour on each freeway carriageway
     # Junction control and signal phasing
     signal_share: float = 0.55  # of junctions with 3+ arms; the rest: priority / stop / all-way stop
     actuated_share: float = 0.5  # signalised runs with vehicle-actuated (gap-out) programs
@@ -123,19 +124,21 @@ class UrbanLevers:
     bus_share: float = 0.02
     motorcycle_share: float = 0.02
     bicycle_share: float = 0.03
-    pedestrian_density: tuple[float, float] = (60.0, 150.0)  # departures per hour per km of road
+    pedestrian_density: tuple[float, float] = (75.0, 190.0)  # departures per hour per km of road
     warmup_seconds: tuple[float, float] = (45.0, 90.0)  # before recording: parked cars are in place by then
     # Scene cutting
-    predict_parked_max: int = 2  # parked cars among the tracks_to_predict (WOMD picks moving ones)
+    predict_parked_max: int = 3  # parked cars among the tracks_to_predict (WOMD picks mostly moving ones)
 
 
 @dataclass(frozen=True)
 class UrbanRun:
-    """One urban run's draws beyond :class:`RunParams`: its levers, network plan and parking occupancy."""
+    """One urban run's draws beyond :class:`RunParams`: its levers, network plan, parking occupancy
+    and the through traffic of its freeway (vehicles per hour on each carriageway; 0 = none)."""
 
     levers: UrbanLevers
     plan: NetworkPlan
     parking_occupancy: float
+    freeway_flow: float
 
 
 def lever_names() -> tuple[str, ...]:
@@ -384,7 +387,8 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
         roundabout_radius=_uniform(rng, 12.0, 20.0),
         arterial_speed=_uniform(rng, *levers.arterial_speed) if levers.arterial_speed[1] > 0 else 0.0,
         arterial_lanes=int(rng.integers(2, 4)),
-        freeway_speed=_uniform(rng, *levers.freeway_speed) if rng.uniform() < levers.freeway_share else 0.0,
+        freeway_speed=_uniform(rng, *levers.freeway_speed)
+        if rng.uniform() < levers.freeway_share and kind != "corridor" else 0.0,
         kerb_parking_share=levers.kerb_parking_share,
         netconvert_args=(
             "--tls.default-type", "actuated" if rng.uniform() < levers.actuated_share else "static",
@@ -397,13 +401,16 @@ def _urban_params(seed: int, levers: UrbanLevers, rng: np.random.Generator) -> R
     if not any(w > 0 for w in mix.values()):
         raise ConfigError("urban levers: every vehicle class share is 0")
     vehicle_types = _vehicle_types_with(rng, mix, levers.lc_speed_gain)
-    urban = UrbanRun(levers=levers, plan=plan, parking_occupancy=_uniform(rng, *levers.parking_occupancy))
+    parking_occupancy = _uniform(rng, *levers.parking_occupancy)
+    vehicle_density = _uniform(rng, *levers.vehicle_density)
+    pedestrian_density = _uniform(rng, *levers.pedestrian_density)
+    warmup_seconds, lanechange_duration = _uniform(rng, *levers.warmup_seconds), _uniform(rng, 2.0, 4.0)
+    freeway_flow = _uniform(rng, *levers.freeway_flow) if plan.freeway_speed > 0 else 0.0
     return RunParams(
         seed=int(seed), network=kind, netgenerate_args=plan.netgenerate_args, vehicle_types=vehicle_types,
-        vehicle_density=_uniform(rng, *levers.vehicle_density),
-        pedestrian_density=_uniform(rng, *levers.pedestrian_density),
-        warmup_seconds=_uniform(rng, *levers.warmup_seconds), lanechange_duration=_uniform(rng, 2.0, 4.0),
-        urban=urban,
+        vehicle_density=vehicle_density, pedestrian_density=pedestrian_density, warmup_seconds=warmup_seconds,
+        lanechange_duration=lanechange_duration,
+        urban=UrbanRun(levers=levers, plan=plan, parking_occupancy=parking_occupancy, freeway_flow=freeway_flow),
     )
 
 
