@@ -309,3 +309,30 @@ def test_scratch_folders_of_killed_synth_runs_are_removed(tmp_path):
     (tmp_path / "unmarked").mkdir()
     assert remove_abandoned_scratch(tmp_path) == [tmp_path / "killed"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "other-host", "parent", "unmarked"]
+
+
+def test_a_terminated_prepare_worker_exits_quietly_with_143():
+    """Leaving prepare's process pool terminates its forked workers; they inherit the command
+    line's SIGTERM handler, whose exception multiprocessing would print as a traceback per worker.
+    The pool's initializer makes SIGTERM a quiet exit with status 143 instead."""
+    import multiprocessing
+    import os
+    import signal
+    import time
+
+    from motionscale.shards.prepare import exit_on_sigterm
+
+    def worker(ready):
+        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(RuntimeError("inherited handler")))
+        exit_on_sigterm()
+        ready.set()
+        time.sleep(30)
+
+    context = multiprocessing.get_context("fork")
+    ready = context.Event()
+    process = context.Process(target=worker, args=(ready,))
+    process.start()
+    assert ready.wait(10)
+    os.kill(process.pid, signal.SIGTERM)
+    process.join(10)
+    assert process.exitcode == 143

@@ -20,6 +20,8 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import os
+import signal
+import sys
 from collections import Counter
 from dataclasses import MISSING, dataclass
 from pathlib import Path
@@ -173,6 +175,14 @@ def plan_units(sources: Iterable[str | os.PathLike], examples_per_shard: int) ->
     av2_files = sorted(dict.fromkeys(os.path.abspath(p) for p in av2))
     groups += [tuple(av2_files[i:i + examples_per_shard]) for i in range(0, len(av2_files), examples_per_shard)]
     return [Unit(i, g) for i, g in enumerate(groups)]
+
+
+def exit_on_sigterm() -> None:
+    """A forked pool worker's SIGTERM handler: exit with status 143 (what leaving the pool sends
+    when it terminates the workers), so the worker's cleanup runs and nothing is printed. The
+    worker would otherwise inherit the command line's handler, whose exception multiprocessing
+    prints as a traceback for every worker it finds waiting on its task queue."""
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 
 def _run_unit_of(args: tuple, unit: Unit) -> dict:
@@ -444,7 +454,7 @@ def _prepare_locked(sources, config: ExampleConfig, out: Path, units: list, plan
         else:
             # Leaving the pool terminates its workers: an interrupted or failed prepare stops at once
             # (every unit's shards are written atomically, so a re-run completes the rest).
-            with multiprocessing.get_context().Pool(min(workers, len(todo))) as pool:
+            with multiprocessing.get_context().Pool(min(workers, len(todo)), initializer=exit_on_sigterm) as pool:
                 for record in pool.imap_unordered(functools.partial(_run_unit_of, args), todo):
                     finished(record)
     return _finalise(out, plan, config, [records[u.index] for u in units])
