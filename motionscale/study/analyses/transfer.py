@@ -222,15 +222,17 @@ def frontier(rows: list[dict], variant: str) -> list[dict]:
     return points
 
 
-def fitted_points(rows: list[dict], rule: str) -> dict[str, list[dict]]:
-    """Both variants' :func:`frontier` points the fits use: ``all`` budgets, or (``bracketed``)
-    the budgets whose shape is at its band's bracketed vertex, the compute-optimal models the
-    study found (the with-AV point decides for both variants)."""
+def fitted_points(rows: list[dict], rule: str) -> tuple[dict[str, list[dict]], list[float]]:
+    """``(points, left out)``: both variants' :func:`frontier` points the fits use — ``all``
+    budgets, or (``bracketed``) the budgets whose shape is at its band's bracketed vertex, the
+    compute-optimal models the study found (the with-AV point decides for both variants) — and
+    the budgets of the with-AV points not used."""
     points = {variant: frontier(rows, variant) for variant in (WITH_AV, WITHOUT_AV)}
     if rule == "all":
-        return points
-    kept = {p["budget_flops"] for p in points[WITH_AV] if p["bracketed"]}
-    return {variant: [p for p in curve if p["budget_flops"] in kept] for variant, curve in points.items()}
+        return points, []
+    left_out = [p["budget_flops"] for p in points[WITH_AV] if not p["bracketed"]]
+    return {variant: [p for p in curve if p["budget_flops"] not in left_out]
+            for variant, curve in points.items()}, left_out
 
 
 def column(points: list[dict], key: str) -> np.ndarray:
@@ -329,11 +331,9 @@ def transfer_fits(rows: list[dict], levels: int, abscissa: str = "demonstrated",
     C^b``), and the ``headline`` of reading ``abscissa`` — or ``error`` saying why there is none."""
     from motionscale.scaling.powerlaw import fit_power_law
 
-    points = fitted_points(rows, points_rule)
+    points, left_out = fitted_points(rows, points_rule)
     fits: dict = {"y": Y_NAME, "a": WITH_AV, "b": WITHOUT_AV, "abscissa": abscissa, "points": points_rule,
-                  "left_out": [p["budget_flops"] for p in frontier(rows, WITH_AV)
-                               if p["budget_flops"] not in {q["budget_flops"] for q in points[WITH_AV]}],
-                  "compute_optimal_runs": points, "error_model": {}, "av_loss_vs_compute": {}, "readings": {}}
+                  "left_out": left_out, "compute_optimal_runs": points, "error_model": {}, "av_loss_vs_compute": {}, "readings": {}}
     sigmas = {}
     for variant, curve in points.items():
         sigmas[variant], fits["error_model"][variant] = seed_error(curve)
@@ -541,7 +541,7 @@ def report_section(folder: StudyFolder, figures_dir: Path, formats: tuple[str, .
         levels = len(next(iter(readings.values()))["isoloss"]["levels"])
         rule = fits.get("points", "all")  # fits written before the rule existed used every budget
         results = transfer_fits(rows, levels, fits["abscissa"], rule)[0]
-        points = fitted_points(rows, rule)
+        points = fitted_points(rows, rule)[0]
         b_xy = (column(points[WITHOUT_AV], "miles_observed"), column(points[WITHOUT_AV], "loss_av"))
         for reading, out in readings.items():
             a_xy = (column(points[WITH_AV], out["x_a"]), column(points[WITH_AV], "loss_av"))
